@@ -1,0 +1,425 @@
+"""The ``svflash`` command. Every subcommand takes Hydra-style ``key=value`` arguments.
+
+    svflash run capture=DIR output=DIR [group=option] [key=value ...] [-m for sweeps]
+    svflash render result=DIR cameras=COLMAP_MODEL_DIR [lights=JSON] out=DIR [json=FILE]
+    svflash synth out=DIR [mesh=bumpy_sphere|sphere|torus|twisted_box|FILE] [num_photos=24 ...]
+    svflash plugins [json=FILE]
+
+User mistakes (bad keys, values, files) print one error naming the key or file and exit 2.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import List, Optional
+
+__all__ = ["main"]
+
+COMMANDS = {
+    "run": "run the configured reconstruction on a capture",
+    "render": "render a result for COLMAP cameras, lit by their flash or by given point lights",
+    "synth": "write a synthetic capture (with ground truth) in the capture format",
+    "plugins": "list the registered stages, their distributions, and plugins that failed to load",
+}
+log = logging.getLogger("svflash")
+
+
+def _fail(message: str) -> int:
+    print(f"svflash: error: {message}", file=sys.stderr)
+    return 2
+
+
+def _usage() -> str:
+    lines = ["usage: svflash COMMAND [key=value ...]", "", "commands:"]
+    lines += [f"  {name:<9} {text}" for name, text in COMMANDS.items()]
+    lines += ["", "`svflash run --help` shows the run config and its groups."]
+    return "\n".join(lines)
+
+
+def parse_options(schema: type, arguments: List[str], command: str):
+    """Parse ``key=value`` arguments into a ``schema`` dataclass, strictly."""
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    from svflash.config import ConfigError, validate_fields
+
+    keys = [f.name for f in dataclasses.fields(schema)]
+    for argument in arguments:
+        if "=" not in argument:
+            raise ConfigError(f"`svflash {command}` takes key=value arguments, got {argument!r}; "
+                              f"keys: {', '.join(keys)}")
+        key = argument.split("=", 1)[0].lstrip("+")
+        if key.split(".")[0] not in keys:
+            raise ConfigError(f"unknown key {key!r} for `svflash {command}`; allowed keys: {', '.join(keys)}")
+    base = OmegaConf.structured(schema)
+    try:
+        merged = OmegaConf.merge(base, OmegaConf.from_dotlist([a.lstrip("+") for a in arguments]))
+        missing = [k for k in keys if OmegaConf.is_missing(merged, k)]
+        if missing:
+            raise ConfigError(f"`svflash {command}` needs {', '.join(f'{k}=...' for k in missing)}")
+        options = OmegaConf.to_object(merged)
+    except OmegaConfBaseException as error:
+        raise ConfigError(_omegaconf_message(error)) from None
+    validate_fields(options)
+    return options
+
+
+def _omegaconf_message(error) -> str:
+    key = getattr(error, "full_key", None)
+    text = str(error).splitlines()[0]
+    return f"{key}: {text}" if key else text
+
+
+# ----------------------------------------------------------------------------- run
+
+def _split_run_arguments(arguments: List[str]):
+    flags = [a for a in arguments if a.startswith("-")]
+    overrides = [a for a in arguments if not a.startswith("-")]
+    return flags, overrides
+
+
+def _allowed_keys(cfg, dotted: str) -> str:
+    from omegaconf import OmegaConf
+
+    parent = ".".join(dotted.split(".")[:-1])
+    node = OmegaConf.select(cfg, parent) if parent else cfg
+    if node is None or not OmegaConf.is_dict(node):
+        return ""
+    return ", ".join(str(k) for k in node.keys())
+
+
+def _compose(overrides: List[str]):
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    with initialize_config_module(config_module="svflash_configs", version_base=None):
+        return compose(config_name="config", overrides=overrides)
+
+
+def _sweep_variants(overrides: List[str]) -> List[List[str]]:
+    """Override lists that together try every value of every sweep once."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parsed = OverridesParser.create().parse_overrides(overrides)
+    first = []
+    sweeps = []
+    for override in parsed:
+        if override.is_sweep_override():
+            values = [str(v) for v in override.sweep_string_iterator()]
+            first.append(f"{override.get_key_element()}={values[0]}")
+            sweeps.append((len(first) - 1, override.get_key_element(), values))
+        else:
+            first.append(override.input_line)
+    variants = [first]
+    for position, key, values in sweeps:
+        for value in values[1:]:
+            variant = list(first)
+            variant[position] = f"{key}={value}"
+            variants.append(variant)
+    return variants
+
+
+def validate_run_overrides(overrides: List[str]) -> None:
+    """Compose and check the run config for every sweep value, before any work."""
+    from hydra.errors import HydraException
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    from svflash.config import ConfigError, register_configs, stage_from_config, validate_fields, RunConfig
+    from svflash.registry import KINDS
+
+    register_configs()
+    plain = [o for o in overrides if not o.lstrip("+~").startswith("hydra")]
+    try:
+        variants = _sweep_variants(plain)
+    except HydraException as error:
+        raise ConfigError(f"cannot parse the overrides: {error}") from None
+    for variant in variants:
+        try:
+            cfg = _compose(variant)
+        except (HydraException, OmegaConfBaseException) as error:
+            raise ConfigError(_explain_compose_error(error, variant)) from None
+        for key in ("capture", "output"):
+            if OmegaConf.is_missing(cfg, key):
+                raise ConfigError(f"{key}=DIR is required (e.g. `svflash run capture=CAPTURE_DIR output=OUT_DIR`)")
+        if not Path(cfg.capture).is_dir():
+            raise ConfigError(f"capture={cfg.capture}: no such directory")
+        root = OmegaConf.to_container(cfg, resolve=True)
+        groups = {kind: root.pop(kind) for kind in KINDS}
+        try:
+            options = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(RunConfig), root))
+        except OmegaConfBaseException as error:
+            raise ConfigError(_explain_compose_error(error, variant)) from None
+        validate_fields(options)
+        for kind in KINDS:
+            stage_from_config(kind, groups[kind])
+
+
+def _explain_compose_error(error, overrides: List[str]) -> str:
+    """One line naming the key or group and what is allowed there."""
+    import re
+
+    from omegaconf.errors import ConfigAttributeError, ConfigKeyError
+
+    unknown_key = (ConfigKeyError, ConfigAttributeError)
+    text = str(error)
+    cause = error
+    while cause.__cause__ is not None and not isinstance(cause, unknown_key):
+        cause = cause.__cause__
+    missing_option = re.search(r"Could not find '([^'/]+)/([^']+)'", text)
+    if missing_option:
+        group, option = missing_option.groups()
+        from svflash import registry
+        from svflash.config import SKIP
+        available = ([SKIP] if group not in ("init", "observe") else []) + \
+            [info.name for info in registry.list_stages(group)]
+        return f"{group}={option}: no such option; available for {group}: {', '.join(available)}" + \
+            registry.failure_hint()
+    key = getattr(cause, "full_key", None)
+    if isinstance(cause, unknown_key) and key:
+        return _unknown_key_message(key, overrides)
+    message = str(cause).splitlines()[0] if str(cause) else text.splitlines()[0]
+    return f"{key}: {message}" if key else " ".join(text.split())
+
+
+def _unknown_key_message(key: str, overrides: List[str]) -> str:
+    kept = [o for o in overrides if o.lstrip("+~").split("=")[0] != key]
+    try:
+        allowed = _allowed_keys(_compose(kept), key)
+    except Exception:
+        allowed = ""
+    hint = f"; allowed keys there: {allowed}" if allowed else ""
+    return f"unknown config key {key!r}{hint}"
+
+
+def _run_job(cfg) -> Optional[float]:
+    """The Hydra task: run one job; returns its best test RMSE (for sweepers)."""
+    from hydra.core.hydra_config import HydraConfig
+
+    from svflash.errors import UserError
+    from svflash.pipeline import run_pipeline
+
+    output = Path(HydraConfig.get().runtime.output_dir)
+    try:
+        metrics = run_pipeline(cfg, output)
+    except UserError as error:
+        log.error("%s", error)
+        raise SystemExit(2) from None
+    values = [it.get("test_rmse") for it in metrics["iterations"] if it.get("test_rmse") is not None]
+    return min(values) if values else None
+
+
+def command_run(arguments: List[str]) -> int:
+    import hydra
+
+    from svflash.config import register_configs
+
+    flags, overrides = _split_run_arguments(arguments)
+    if "--help" not in flags and "-h" not in flags and "--cfg" not in flags:
+        validate_run_overrides(overrides)
+    else:
+        register_configs()
+    task = hydra.main(version_base=None, config_path="pkg://svflash_configs", config_name="config")(_run_job)
+    saved = sys.argv
+    sys.argv = ["svflash run"] + arguments
+    try:
+        task()
+    finally:
+        sys.argv = saved
+    return 0
+
+
+# -------------------------------------------------------------------------- render
+
+@dataclass
+class RenderOptions:
+    result: str = "???"
+    cameras: str = "???"
+    out: str = "???"
+    lights: str = ""
+    flash: str = ""
+    device: str = "auto"
+    dtype: str = "float32"
+    png: bool = True
+    exposure: float = 1.0
+    json: str = ""
+
+
+def _read_lights(path: str) -> dict:
+    from svflash.config import ConfigError
+
+    file = Path(path)
+    try:
+        data = json.loads(file.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"lights={path}: no such file") from None
+    except json.JSONDecodeError as error:
+        raise ConfigError(f"lights={path}: not valid JSON ({error})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"lights={path}: must map image names to {{\"position\": [x,y,z], \"intensity\": [r,g,b]}}")
+    for name, light in data.items():
+        if not isinstance(light, dict) or len(light.get("position", [])) != 3 or len(light.get("intensity", [])) != 3:
+            raise ConfigError(f"lights={path}: entry {name!r} needs position [x, y, z] and intensity [r, g, b]")
+    return data
+
+
+def _light_for(lights: dict, name: str):
+    stem = Path(name).stem
+    for key in (name, f"{stem}.exr", stem):
+        if key in lights:
+            return lights[key]
+    return None
+
+
+def command_render(arguments: List[str]) -> int:
+    import torch
+    from tqdm.auto import tqdm
+
+    from svflash.config import ConfigError
+    from svflash.io.capture import read_flash
+    from svflash.io.colmap import read_model
+    from svflash.io.images import write_exr, write_png
+    from svflash.io.result import load_result
+    from svflash.pipeline import resolve_device
+    from svflash.render.rasterize import Rasterizer
+    from svflash.render.shade import BrdfOptions, PointLight, render_view
+
+    options = parse_options(RenderOptions, arguments, "render")
+    device = resolve_device(options.device)
+    dtype = getattr(torch, options.dtype)
+    state, brdf = load_result(options.result, dtype=dtype, device=device)
+    brdf_options = BrdfOptions(**brdf)
+    model_dir = Path(options.cameras)
+    poses = read_model(model_dir)
+    lights = _read_lights(options.lights) if options.lights else {}
+    flash = None
+    if len(lights) < len(poses):
+        flash_file = Path(options.flash) if options.flash else _find_flash_yaml(model_dir)
+        if flash_file is None:
+            raise ConfigError(f"no lights given and no flash.yaml found above {model_dir}; pass flash=FILE "
+                              "or lights=JSON")
+        flash = read_flash(flash_file)
+    out = Path(options.out)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    sizes = {(p.width, p.height) for p in poses.values()}
+    rasterizers = {}
+    try:
+        for name, pose in tqdm(sorted(poses.items()), desc="rendering", leave=False):
+            size = (pose.width, pose.height)
+            if size not in rasterizers:
+                rasterizers[size] = Rasterizer(state.vertices, state.faces, *size)
+            light_spec = _light_for(lights, name)
+            intrinsics = torch.as_tensor(pose.intrinsics, dtype=dtype, device=device)
+            world_to_camera = torch.as_tensor(pose.world_to_camera, dtype=dtype, device=device)
+            if light_spec is None:
+                rotation, translation = world_to_camera[:3, :3], world_to_camera[:3, 3]
+                local = torch.as_tensor(flash["position"], dtype=dtype, device=device)
+                position = rotation.T @ (local - translation)
+                light = PointLight(position, torch.as_tensor(flash["intensity"], dtype=dtype, device=device))
+            else:
+                light = PointLight(torch.as_tensor(light_spec["position"], dtype=dtype, device=device),
+                                   torch.as_tensor(light_spec["intensity"], dtype=dtype, device=device))
+            image, _ = render_view(state, intrinsics, world_to_camera, pose.width, pose.height, light,
+                                   brdf_options, rasterizers[size])
+            array = image.permute(1, 2, 0).cpu().numpy()
+            stem = Path(name).stem
+            write_exr(out / f"{stem}.exr", array)
+            if options.png:
+                write_png(out / "preview" / f"{stem}.png", array, exposure=options.exposure)
+            written.append(f"{stem}.exr")
+    finally:
+        for raster in rasterizers.values():
+            raster.close()
+    summary = {"out": str(out), "images": written, "sizes": sorted(sizes)}
+    print(f"rendered {len(written)} views into {out}")
+    if options.json:
+        Path(options.json).write_text(json.dumps(summary, indent=1))
+    return 0
+
+
+def _find_flash_yaml(model_dir: Path) -> Optional[Path]:
+    for parent in [model_dir, *model_dir.resolve().parents][:4]:
+        if (parent / "flash.yaml").is_file():
+            return parent / "flash.yaml"
+    return None
+
+
+# --------------------------------------------------------------------------- synth
+
+def command_synth(arguments: List[str]) -> int:
+    from svflash.synth import SynthOptions, make_capture
+
+    options = parse_options(SynthOptions, arguments, "synth")
+    summary = make_capture(options)
+    print(f"wrote a synthetic capture of {summary['photos']} photos ({summary['vertices']} vertices) "
+          f"to {summary['out']}; ground truth in {summary['out']}/ground_truth")
+    if options.json:
+        Path(options.json).write_text(json.dumps(summary, indent=1))
+    return 0
+
+
+# ------------------------------------------------------------------------- plugins
+
+@dataclass
+class PluginsOptions:
+    json: str = ""
+
+
+def command_plugins(arguments: List[str]) -> int:
+    from svflash import registry
+
+    options = parse_options(PluginsOptions, arguments, "plugins")
+    stages = registry.list_stages()
+    failures = registry.failed_plugins()
+    conflicts = registry.conflicts()
+    rows = [("KIND", "NAME", "DISTRIBUTION", "DESCRIPTION")]
+    rows += [(s.kind, s.name, s.distribution, s.summary) for s in stages]
+    widths = [max(len(r[i]) for r in rows) for i in range(3)]
+    for row in rows:
+        print("  ".join(value.ljust(width) for value, width in zip(row[:3], widths)) + "  " + row[3])
+    for (kind, name), sources in conflicts.items():
+        print(f"\nconflict: {kind}={name} is registered by {' and by '.join(sources)}")
+    for failure in failures:
+        print(f"\nplugin {failure.entry_point!r} from {failure.distribution} failed to load: {failure.error}")
+    if options.json:
+        Path(options.json).write_text(json.dumps({
+            "stages": [{"kind": s.kind, "name": s.name, "distribution": s.distribution, "source": s.source,
+                        "summary": s.summary} for s in stages],
+            "failed": [{"entry_point": f.entry_point, "distribution": f.distribution, "error": f.error}
+                       for f in failures],
+            "conflicts": [{"kind": k, "name": n, "sources": s} for (k, n), s in conflicts.items()]}, indent=1))
+    return 0
+
+
+HANDLERS = {"run": command_run, "render": command_render, "synth": command_synth, "plugins": command_plugins}
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0
+    command, arguments = argv[0], argv[1:]
+    if command not in HANDLERS:
+        return _fail(f"unknown command {command!r}; commands: {', '.join(COMMANDS)}")
+    if command != "run" and any(a in ("-h", "--help") for a in arguments):
+        print(f"svflash {command}: {COMMANDS[command]}\n{__doc__}")
+        return 0
+    logging.basicConfig(level=logging.INFO, format="[%(asctime)s] %(message)s", datefmt="%H:%M:%S")
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)
+    from svflash.errors import UserError
+
+    try:
+        return HANDLERS[command](arguments)
+    except UserError as error:
+        return _fail(str(error))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,100 @@
+"""COLMAP models (text or binary) read and written with pycolmap."""
+from __future__ import annotations
+
+from svflash.errors import UserError
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, Sequence
+
+import numpy as np
+
+__all__ = ["ColmapError", "CameraPose", "read_model", "write_model", "find_model_dir"]
+
+PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
+DISTORTED_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
+
+
+class ColmapError(UserError, ValueError):
+    """A COLMAP model is missing or cannot be used."""
+
+
+@dataclass(frozen=True)
+class CameraPose:
+    """One registered image: ``intrinsics`` (3, 3), ``world_to_camera`` (4, 4), size."""
+    intrinsics: np.ndarray
+    world_to_camera: np.ndarray
+    width: int
+    height: int
+
+
+def find_model_dir(root: Path) -> Path | None:
+    """``root/sparse/0`` or ``root/sparse`` if it holds a model, else None."""
+    for candidate in (root / "sparse" / "0", root / "sparse", root):
+        if any((candidate / f"cameras.{ext}").is_file() for ext in ("txt", "bin")):
+            return candidate
+    return None
+
+
+def _intrinsics(camera, model_dir: Path, image_name: str) -> np.ndarray:
+    model = camera.model.name
+    params = np.asarray(camera.params, dtype=np.float64)
+    if model in DISTORTED_MODELS:
+        distortion = params[3:] if model.startswith("SIMPLE") or model == "RADIAL" else params[4:]
+        if np.abs(distortion).max(initial=0.0) > 1e-9:
+            raise ColmapError(
+                f"{model_dir}: camera {camera.camera_id} of {image_name} is {model} with lens distortion; "
+                "svflash needs undistorted photos: run `colmap image_undistorter` and use its output")
+    elif model not in PINHOLE_MODELS:
+        raise ColmapError(f"{model_dir}: camera model {model} of {image_name} is not supported; "
+                          f"use one of {', '.join(PINHOLE_MODELS + DISTORTED_MODELS)}")
+    return np.asarray(camera.calibration_matrix(), dtype=np.float64)
+
+
+def read_model(model_dir: str | Path) -> Dict[str, CameraPose]:
+    """Registered images of a COLMAP model (text or binary) by image name."""
+    import pycolmap
+
+    model_dir = Path(model_dir)
+    try:
+        reconstruction = pycolmap.Reconstruction(str(model_dir))
+    except Exception as error:
+        raise ColmapError(f"{model_dir}: not a readable COLMAP model ({error}); "
+                          "it needs cameras, images and points3D as .txt or .bin") from error
+    poses = {}
+    for image in reconstruction.images.values():
+        if hasattr(image, "has_pose") and not image.has_pose:
+            continue
+        camera = reconstruction.cameras[image.camera_id]
+        world_to_camera = np.eye(4)
+        world_to_camera[:3, :] = np.asarray(image.cam_from_world().matrix(), dtype=np.float64)
+        poses[image.name] = CameraPose(_intrinsics(camera, model_dir, image.name), world_to_camera,
+                                       int(camera.width), int(camera.height))
+    return poses
+
+
+def write_model(model_dir: str | Path, names: Sequence[str], intrinsics: np.ndarray,
+                world_to_camera: np.ndarray, width: int, height: int, binary: bool = False) -> None:
+    """Write PINHOLE cameras (one per image) and poses as a COLMAP model without points.
+
+    Args:
+        intrinsics: ``(K, 3, 3)``; world_to_camera: ``(K, 4, 4)``.
+    """
+    import pycolmap
+
+    model_dir = Path(model_dir)
+    model_dir.mkdir(parents=True, exist_ok=True)
+    reconstruction = pycolmap.Reconstruction()
+    for index, name in enumerate(names):
+        k = np.asarray(intrinsics[index], dtype=np.float64)
+        camera = pycolmap.Camera(model="PINHOLE", width=int(width), height=int(height),
+                                 params=[k[0, 0], k[1, 1], k[0, 2], k[1, 2]], camera_id=index + 1)
+        reconstruction.add_camera_with_trivial_rig(camera)
+        pose = np.asarray(world_to_camera[index], dtype=np.float64)
+        rigid = pycolmap.Rigid3d(pycolmap.Rotation3d(pose[:3, :3]), pose[:3, 3])
+        image = pycolmap.Image(name=str(name), camera_id=index + 1, image_id=index + 1)
+        reconstruction.add_image_with_trivial_frame(image, rigid)
+    if binary:
+        reconstruction.write_binary(str(model_dir))
+    else:
+        reconstruction.write_text(str(model_dir))

@@ -1,0 +1,146 @@
+"""Reading and writing images as linear float arrays ``(H, W, C)``.
+
+EXR through OpenEXR (linear by definition); PNG, TIFF and JPEG through OpenCV (8 and
+16 bit), decoded from sRGB or taken as linear according to ``colour_space``.
+"""
+from __future__ import annotations
+
+from svflash.errors import UserError
+
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["ImageError", "IMAGE_SUFFIXES", "read_image", "write_exr", "write_png",
+           "srgb_to_linear", "linear_to_srgb", "read_mask"]
+
+IMAGE_SUFFIXES = (".exr", ".png", ".tif", ".tiff", ".jpg", ".jpeg")
+
+
+class ImageError(UserError, ValueError):
+    """An image file cannot be read or holds invalid values."""
+
+
+def srgb_to_linear(values: np.ndarray) -> np.ndarray:
+    """Inverse sRGB transfer function on values in [0, 1]."""
+    values = np.clip(values, 0.0, 1.0)
+    return np.where(values <= 0.04045, values / 12.92, ((values + 0.055) / 1.055) ** 2.4)
+
+
+def linear_to_srgb(values: np.ndarray) -> np.ndarray:
+    """sRGB transfer function; input clipped to [0, 1]."""
+    values = np.clip(values, 0.0, 1.0)
+    return np.where(values <= 0.0031308, values * 12.92, 1.055 * values ** (1 / 2.4) - 0.055)
+
+
+def _read_exr(path: Path) -> np.ndarray:
+    import OpenEXR
+
+    with OpenEXR.File(str(path)) as exr:
+        channels = exr.channels()
+        if "RGB" in channels:
+            pixels = channels["RGB"].pixels
+        elif "RGBA" in channels:
+            pixels = channels["RGBA"].pixels[..., :3]
+        elif {"R", "G", "B"} <= set(channels):
+            pixels = np.stack([channels[c].pixels for c in "RGB"], axis=-1)
+        elif "Y" in channels:
+            pixels = channels["Y"].pixels[..., None]
+        else:
+            raise ImageError(f"{path}: no RGB or Y channels (found {', '.join(channels)})")
+    return np.asarray(pixels, dtype=np.float32)
+
+
+def _read_raster(path: Path) -> tuple[np.ndarray, float]:
+    import cv2
+
+    data = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if data is None:
+        raise ImageError(f"{path}: not a readable image (corrupt or unsupported); re-export it as PNG, TIFF or EXR")
+    if data.ndim == 3:
+        data = data[..., :3][..., ::-1]  # BGR(A) -> RGB
+    else:
+        data = data[..., None]
+    if data.dtype == np.uint8:
+        scale = 255.0
+    elif data.dtype == np.uint16:
+        scale = 65535.0
+    elif data.dtype in (np.float32, np.float64):
+        scale = 1.0
+    else:
+        raise ImageError(f"{path}: unsupported sample type {data.dtype}; use 8/16-bit integers or float")
+    return np.ascontiguousarray(data), scale
+
+
+def read_image(path: str | Path, colour_space: str = "srgb") -> np.ndarray:
+    """Read ``path`` as linear float32 ``(H, W, C)``.
+
+    Args:
+        colour_space: ``"srgb"`` or ``"linear"``; ignored for EXR (always linear) and
+            float TIFFs.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ImageError(f"{path}: no such file")
+    suffix = path.suffix.lower()
+    if suffix not in IMAGE_SUFFIXES:
+        raise ImageError(f"{path}: unsupported image type {suffix!r}; use one of {', '.join(IMAGE_SUFFIXES)}")
+    try:
+        if suffix == ".exr":
+            image = _read_exr(path)
+        else:
+            raw, scale = _read_raster(path)
+            image = raw.astype(np.float32) / scale
+            if scale != 1.0 and colour_space == "srgb":
+                image = srgb_to_linear(image).astype(np.float32)
+    except ImageError:
+        raise
+    except Exception as error:
+        raise ImageError(f"{path}: cannot be read ({type(error).__name__}: {error}); check the file is complete") from error
+    if not np.isfinite(image).all():
+        bad = int((~np.isfinite(image)).any(axis=-1).sum())
+        raise ImageError(f"{path}: {bad} pixels are NaN or infinite; repair or re-export the image")
+    if image.shape[-1] == 1:
+        image = np.repeat(image, 3, axis=-1)
+    return image
+
+
+def read_mask(path: str | Path) -> np.ndarray:
+    """Read a mask image as bool ``(H, W)`` (nonzero = object)."""
+    import cv2
+
+    path = Path(path)
+    data = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.suffix.lower() != ".exr" else _read_exr(path)
+    if data is None:
+        raise ImageError(f"{path}: mask is not a readable image; write it as an 8-bit PNG (nonzero = object)")
+    if data.ndim == 3:
+        data = data.max(axis=-1)
+    return data > 0
+
+
+def write_exr(path: str | Path, image: np.ndarray) -> None:
+    """Write float ``(H, W, 3)`` (or ``(H, W)``) as a linear float32 EXR."""
+    import OpenEXR
+
+    image = np.ascontiguousarray(np.asarray(image, dtype=np.float32))
+    name = "RGB" if image.ndim == 3 else "Y"
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    with OpenEXR.File(header, {name: image}) as exr:
+        exr.write(str(path))
+
+
+def write_png(path: str | Path, image: np.ndarray, *, srgb: bool = True, bits: int = 8,
+              exposure: float = 1.0) -> None:
+    """Write linear ``(H, W, 3)`` / ``(H, W)`` as PNG (sRGB-encoded by default), clipped at 1."""
+    import cv2
+
+    values = np.asarray(image, dtype=np.float64) * exposure
+    values = linear_to_srgb(values) if srgb else np.clip(values, 0.0, 1.0)
+    top = 255 if bits == 8 else 65535
+    data = np.round(values * top).astype(np.uint8 if bits == 8 else np.uint16)
+    if data.ndim == 3:
+        data = data[..., ::-1]
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), np.ascontiguousarray(data)):
+        raise ImageError(f"{path}: could not write the PNG")

@@ -1,0 +1,148 @@
+"""A reconstruction on disk (the output of ``svflash run``, the ground truth of ``svflash synth``).
+
+    DIR/mesh.ply     binary PLY: x y z, nx ny nz (shading normals), weight_0..weight_{B-1}
+    DIR/basis.json   the basis BRDFs (format "svflash-basis", version 1):
+        {"format": "svflash-basis", "version": 1, "num_basis": B, "num_bins": M,
+         "channels": ["r", "g", "b"], "node_angles_deg": [M angles],
+         "ndf_mapping": "theta_h(j) = (j / (M - 1))^2 * 90 deg, linear interpolation in j",
+         "cutoff_deg": 60.0, "fresnel": "constant" | "schlick", "ior": 1.5,
+         "basis": [{"diffuse": [C], "specular": [[M] per channel]}, ... B entries]}
+        BRDF of basis b: diffuse/pi + specular(theta_h) * G * F / (4 cos_i cos_o).
+"""
+from __future__ import annotations
+
+from svflash.errors import UserError
+
+import json
+import math
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from svflash.types import State
+
+__all__ = ["ResultError", "save_mesh", "load_mesh", "save_basis", "load_basis", "save_result", "load_result",
+           "BASIS_FORMAT"]
+
+BASIS_FORMAT = "svflash-basis"
+MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl", ".glb")
+
+
+class ResultError(UserError, ValueError):
+    """A result directory or mesh file cannot be read."""
+
+
+def _numpy(tensor) -> Optional[np.ndarray]:
+    return None if tensor is None else tensor.detach().cpu().numpy()
+
+
+def save_mesh(path: str | Path, vertices, faces, normals=None, weights=None) -> None:
+    """Write a binary PLY with per-vertex shading normals and weights as attributes."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(_numpy(vertices).astype(np.float64), _numpy(faces), process=False)
+    if normals is not None:
+        for axis, values in zip("xyz", _numpy(normals).T):
+            mesh.vertex_attributes[f"n{axis}"] = values.astype(np.float32)
+    if weights is not None:
+        for b, values in enumerate(_numpy(weights).T):
+            mesh.vertex_attributes[f"weight_{b}"] = values.astype(np.float32)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    mesh.export(str(path))
+
+
+def load_mesh(path: str | Path) -> dict:
+    """Read a mesh: ``vertices`` (P, 3), ``faces`` (F, 3) and, from PLY attributes,
+    ``normals`` (P, 3) and ``weights`` (P, B) when present (numpy arrays)."""
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise ResultError(f"{path}: mesh file not found")
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise ResultError(f"{path}: unsupported mesh type; use one of {', '.join(MESH_SUFFIXES)}")
+    try:
+        mesh = trimesh.load(str(path), process=False, force="mesh")
+    except Exception as error:
+        raise ResultError(f"{path}: cannot be read as a mesh ({error})") from error
+    if len(mesh.faces) == 0:
+        raise ResultError(f"{path}: has no triangles")
+    result = {"vertices": np.asarray(mesh.vertices, np.float64), "faces": np.asarray(mesh.faces, np.int64)}
+    raw = mesh.metadata.get("_ply_raw", {}).get("vertex", {}).get("data")
+    if raw is not None and raw.dtype.names:
+        names = raw.dtype.names
+        if all(f"n{a}" in names for a in "xyz"):
+            result["normals"] = np.stack([raw[f"n{a}"] for a in "xyz"], axis=-1).astype(np.float64)
+        count = sum(1 for n in names if n.startswith("weight_"))
+        if count:
+            result["weights"] = np.stack([raw[f"weight_{b}"] for b in range(count)], axis=-1).astype(np.float64)
+    return result
+
+
+def save_basis(path: str | Path, basis: torch.Tensor, fresnel: str = "constant", ior: float = 1.5,
+               cutoff_deg: float = 60.0) -> None:
+    """Write basis BRDFs ``(B, C, M + 1)`` as documented in this module."""
+    values = _numpy(basis).astype(np.float64)
+    count, channels, columns = values.shape
+    bins = columns - 1
+    angles = [90.0 * (j / (bins - 1)) ** 2 for j in range(bins)]
+    document = {
+        "format": BASIS_FORMAT, "version": 1, "num_basis": count, "num_bins": bins,
+        "channels": ["r", "g", "b"][:channels] if channels <= 3 else [str(c) for c in range(channels)],
+        "node_angles_deg": angles,
+        "ndf_mapping": "theta_h(j) = (j / (M - 1))^2 * 90 deg, linear interpolation in j",
+        "cutoff_deg": cutoff_deg, "fresnel": fresnel, "ior": ior,
+        "basis": [{"diffuse": values[b, :, 0].tolist(), "specular": values[b, :, 1:].tolist()}
+                  for b in range(count)],
+    }
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(document, indent=1))
+
+
+def load_basis(path: str | Path) -> tuple[np.ndarray, dict]:
+    """Read ``basis.json``: the ``(B, C, M + 1)`` array and the model options."""
+    path = Path(path)
+    if not path.is_file():
+        raise ResultError(f"{path}: basis file not found")
+    try:
+        document = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise ResultError(f"{path}: not valid JSON ({error})") from error
+    if document.get("format") != BASIS_FORMAT:
+        raise ResultError(f"{path}: not an svflash basis file (format {document.get('format')!r})")
+    basis = np.stack([np.concatenate([np.asarray(b["diffuse"])[:, None], np.asarray(b["specular"])], axis=1)
+                      for b in document["basis"]])
+    options = {"fresnel": document.get("fresnel", "constant"), "ior": float(document.get("ior", 1.5)),
+               "cutoff_degrees": float(document.get("cutoff_deg", 60.0))}
+    return basis, options
+
+
+def save_result(directory: str | Path, state: State, brdf_options: Optional[dict] = None) -> None:
+    """Write ``mesh.ply`` and (when the state has a basis) ``basis.json``."""
+    directory = Path(directory)
+    save_mesh(directory / "mesh.ply", state.vertices, state.faces, state.normals, state.weights)
+    if state.basis is not None:
+        options = brdf_options or {}
+        save_basis(directory / "basis.json", state.basis, options.get("fresnel", "constant"),
+                   options.get("ior", 1.5), options.get("cutoff_degrees", 60.0))
+
+
+def load_result(directory: str | Path, dtype=torch.float32, device="cpu") -> tuple[State, dict]:
+    """Read a result directory into a ``State`` and its BRDF model options."""
+    directory = Path(directory)
+    if not (directory / "mesh.ply").is_file():
+        raise ResultError(f"{directory}: no mesh.ply; pass the output directory of `svflash run` "
+                          "(or the ground_truth/ of a synthetic capture)")
+    mesh = load_mesh(directory / "mesh.ply")
+    basis, options = (None, {})
+    if (directory / "basis.json").is_file():
+        basis, options = load_basis(directory / "basis.json")
+
+    def tensor(array):
+        return None if array is None else torch.as_tensor(array, dtype=dtype, device=device)
+
+    state = State(vertices=tensor(mesh["vertices"]), faces=torch.as_tensor(mesh["faces"], device=device),
+                  normals=tensor(mesh.get("normals")), basis=tensor(basis), weights=tensor(mesh.get("weights")))
+    return state, options

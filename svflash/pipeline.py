@@ -1,0 +1,206 @@
+"""The alternating loop: init, then (observe -> brdf -> weights -> normals -> geometry) repeated.
+
+Photos are split into train and test by a seeded shuffle; stages see only the training
+photos. After each iteration the train/test photometric RMSE is measured with the package's
+renderer (when the state has a basis and weights), logged, stored in ``metrics.json`` and the
+state is checkpointed, so an interrupted run resumes from its last finished iteration. The
+loop stops when the test RMSE rises (the best iteration's state is kept) or at
+``pipeline.max_iterations``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Dict, Optional
+
+import torch
+
+from svflash.types import Capture, State
+
+__all__ = ["split_photos", "resolve_device", "run_pipeline", "CHECKPOINT_DIR"]
+
+log = logging.getLogger("svflash")
+CHECKPOINT_DIR = "checkpoints"
+
+
+def split_photos(count: int, test_fraction: float, seed: int) -> torch.Tensor:
+    """``(K,)`` bool train mask: a seeded shuffle, ``round(test_fraction * K)`` held out
+    (at least one when ``test_fraction > 0`` and K > 1)."""
+    test_count = int(round(test_fraction * count))
+    if test_fraction > 0 and count > 1:
+        test_count = max(1, min(test_count, count - 1))
+    order = torch.randperm(count, generator=torch.Generator().manual_seed(seed))
+    train = torch.ones(count, dtype=torch.bool)
+    train[order[:test_count]] = False
+    return train
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        from svflash.config import ConfigError
+        raise ConfigError("device=cuda but no CUDA device is available; use device=cpu or device=auto")
+    return torch.device(name)
+
+
+def _json_ready(value):
+    if isinstance(value, dict):
+        return {str(k): _json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_ready(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, torch.Tensor):
+        return value.tolist()
+    return value
+
+
+def _summarise_info(info: dict) -> dict:
+    return {k: v for k, v in info.items() if isinstance(v, (int, float, str, bool))}
+
+
+def _checkpoint(output: Path, state: State, metrics: dict, best: Optional[State]) -> None:
+    directory = output / CHECKPOINT_DIR
+    directory.mkdir(parents=True, exist_ok=True)
+    payload = {"state": dataclasses.replace(state, observations=None), "metrics": metrics,
+               "best": None if best is None else dataclasses.replace(best, observations=None)}
+    temporary = directory / "latest.pt.tmp"
+    torch.save(payload, temporary)
+    temporary.replace(directory / "latest.pt")
+
+
+def _load_checkpoint(output: Path, device, dtype):
+    path = output / CHECKPOINT_DIR / "latest.pt"
+    if not path.is_file():
+        return None
+    payload = torch.load(path, weights_only=False, map_location=device)
+    state = payload["state"].to(device, dtype)
+    best = payload["best"].to(device, dtype) if payload["best"] is not None else None
+    return state, payload["metrics"], best
+
+
+def _photometric(state: State, capture: Capture, brdf_options, progress: bool) -> Dict[str, Optional[float]]:
+    from svflash.render.shade import photometric_error
+
+    if state.basis is None or state.weights is None:
+        return {"train_rmse": None, "test_rmse": None, "test_psnr_db": None}
+    train = photometric_error(state, capture, capture.train, brdf_options, progress)
+    result = {"train_rmse": train["rmse"], "test_rmse": None, "test_psnr_db": None,
+              "train_psnr_db": train["psnr_db"]}
+    if capture.test.any():
+        test = photometric_error(state, capture, capture.test, brdf_options, progress)
+        result.update(test_rmse=test["rmse"], test_psnr_db=test["psnr_db"])
+    return result
+
+
+def brdf_options_of(stages: dict):
+    """The BRDF model options (Fresnel variant, cut-off) of the selected brdf stage."""
+    from svflash.render.shade import BrdfOptions
+
+    stage = stages.get("brdf")
+    cfg = getattr(stage, "cfg", None)
+    return BrdfOptions(fresnel=getattr(cfg, "fresnel", "constant"), ior=getattr(cfg, "ior", 1.5),
+                       cutoff_degrees=getattr(cfg, "cutoff_degrees", 60.0))
+
+
+def run_pipeline(cfg, output: Path) -> dict:
+    """Run the configured reconstruction and write its outputs into ``output``.
+
+    Args:
+        cfg: the composed run config (``svflash.config.RunConfig`` layout, DictConfig).
+    Returns:
+        the metrics dict also written to ``output/metrics.json``.
+    """
+    from omegaconf import OmegaConf
+
+    from svflash.config import stage_from_config
+    from svflash.io.capture import load_capture
+    from svflash.io.result import save_result
+    from svflash.registry import KINDS
+
+    output = Path(output)
+    output.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    device = resolve_device(cfg.device)
+    dtype = getattr(torch, cfg.dtype)
+    stages = {kind: stage_from_config(kind, cfg[kind]) for kind in KINDS}
+    for kind in ("init", "observe"):
+        if stages[kind] is None:
+            from svflash.config import ConfigError
+            raise ConfigError(f"{kind}=none is not allowed: every run needs an {kind} stage")
+    (output / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+
+    started = time.perf_counter()
+    capture = load_capture(cfg.capture, dtype=dtype, device=device, progress=cfg.progress)
+    capture = capture.with_split(split_photos(len(capture), cfg.pipeline.test_fraction, cfg.pipeline.split_seed))
+    train_capture = capture.subset(capture.train)
+    log.info("capture %s: %d photos (%d train, %d test), %dx%d, on %s/%s", cfg.capture, len(capture),
+             int(capture.train.sum()), int(capture.test.sum()), capture.cameras.width, capture.cameras.height,
+             device, cfg.dtype)
+    brdf_options = brdf_options_of(stages)
+
+    resumed = _load_checkpoint(output, device, dtype) if cfg.pipeline.resume else None
+    if resumed is not None:
+        state, metrics, best = resumed
+        log.info("resuming from %s after iteration %d", output / CHECKPOINT_DIR, state.iteration)
+    else:
+        metrics = {"capture": str(cfg.capture), "photos": {"train": [n for n, t in zip(capture.names, capture.train) if t],
+                                                           "test": [n for n, t in zip(capture.names, capture.train) if not t]},
+                   "init": {}, "iterations": [], "stopped": None}
+        best = None
+        tick = time.perf_counter()
+        state = stages["init"](train_capture, None)
+        metrics["init"] = {"seconds": time.perf_counter() - tick, **_summarise_info(state.info)}
+        log.info("init=%s: %d vertices, %d faces (%.1f s)", stages["init"].name, state.num_vertices,
+                 len(state.faces), metrics["init"]["seconds"])
+
+    best_test = min((it["test_rmse"] for it in metrics["iterations"] if it.get("test_rmse") is not None),
+                    default=math.inf)
+    stopped = metrics.get("stopped")
+    while stopped is None and state.iteration < cfg.pipeline.max_iterations:
+        record = {"iteration": state.iteration + 1, "seconds": {}, "stages": {}}
+        for kind in cfg.pipeline.stages:
+            stage = stages[kind]
+            if stage is None:
+                continue
+            tick = time.perf_counter()
+            state = stage(train_capture, state)
+            seconds = time.perf_counter() - tick
+            record["seconds"][kind] = seconds
+            record["stages"][kind] = {"name": stage.name, **_summarise_info(state.info)}
+            log.info("iteration %d %s=%s: %.2f s %s", record["iteration"], kind, stage.name, seconds,
+                     " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                              for k, v in _summarise_info(state.info).items() if k not in ("init_mesh",)))
+        state = state.replace(iteration=state.iteration + 1)
+        tick = time.perf_counter()
+        record.update(_photometric(state, capture, brdf_options, cfg.progress))
+        record["seconds"]["evaluate"] = time.perf_counter() - tick
+        metrics["iterations"].append(record)
+        test_rmse = record.get("test_rmse")
+        if test_rmse is not None:
+            log.info("iteration %d: train RMSE %.5g, test RMSE %.5g (test PSNR %.2f dB)", record["iteration"],
+                     record["train_rmse"], test_rmse, record["test_psnr_db"])
+        if test_rmse is None or test_rmse <= best_test:
+            best, best_test = state, (test_rmse if test_rmse is not None else best_test)
+        elif cfg.pipeline.stop_when_test_rises:
+            stopped = {"reason": "test RMSE rose", "iteration": record["iteration"],
+                       "best_iteration": best.iteration}
+            log.info("test RMSE rose at iteration %d; keeping iteration %d", record["iteration"], best.iteration)
+        metrics["stopped"] = stopped
+        _checkpoint(output, state, metrics, best)
+    if stopped is None:
+        metrics["stopped"] = {"reason": "max_iterations", "iteration": state.iteration,
+                              "best_iteration": (best or state).iteration}
+    final = best if best is not None else state
+    metrics["best_iteration"] = final.iteration
+    metrics["seconds_total"] = metrics.get("seconds_total", 0.0) + time.perf_counter() - started
+    save_result(output, final, dataclasses.asdict(brdf_options))
+    (output / "metrics.json").write_text(json.dumps(_json_ready(metrics), indent=1))
+    log.info("wrote %s (mesh.ply%s, metrics.json, config.yaml) in %.1f s", output,
+             ", basis.json" if final.basis is not None else "", metrics["seconds_total"])
+    return metrics

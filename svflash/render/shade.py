@@ -1,0 +1,178 @@
+"""Per-pixel rendering of a reconstruction: pyrender face ids + exact barycentrics + torch
+shading with the package's BRDF, for any cameras and point lights.
+
+Also the photometric error that the pipeline reports (train/test RMSE) and its stop rule
+uses: the same renderer compared with the photos inside the masks.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict, Iterable, Optional, Sequence
+
+import torch
+from torch import Tensor
+
+from svflash.geometry.mesh import safe_normalize
+from svflash.types import Capture, State
+
+__all__ = ["PointLight", "BrdfOptions", "pixel_rays", "ray_triangle_barycentrics", "render_view",
+           "render_capture_views", "photometric_error"]
+
+
+@dataclass(frozen=True)
+class PointLight:
+    """A point light in the world frame: ``position`` (3,), ``intensity`` (C,)."""
+    position: Tensor
+    intensity: Tensor
+
+
+@dataclass(frozen=True)
+class BrdfOptions:
+    """Model options passed to ``svflash.brdf`` (the NDF cut-off and Fresnel variant)."""
+    fresnel: str = "constant"
+    ior: float = 1.5
+    cutoff_degrees: float = 60.0
+
+    def as_kwargs(self) -> dict:
+        import math
+        return {"fresnel": self.fresnel, "ior": self.ior, "cutoff": math.radians(self.cutoff_degrees)}
+
+
+def pixel_rays(pixels: Tensor, intrinsics: Tensor, world_to_camera: Tensor) -> tuple[Tensor, Tensor]:
+    """World-space rays through pixel positions.
+
+    Args:
+        pixels: ``(N, 2)`` (x, y), pixel centres at +0.5.
+    Returns:
+        origin ``(3,)`` (the camera centre) and unit directions ``(N, 3)``.
+    """
+    rotation, translation = world_to_camera[:3, :3], world_to_camera[:3, 3]
+    ones = torch.ones_like(pixels[:, :1])
+    camera_dirs = torch.cat([pixels, ones], dim=-1) @ torch.linalg.inv(intrinsics).T
+    directions = safe_normalize(camera_dirs @ rotation)  # R^T d, row form
+    origin = -(rotation.T @ translation)
+    return origin, directions
+
+
+def ray_triangle_barycentrics(origin: Tensor, directions: Tensor, triangles: Tensor) -> tuple[Tensor, Tensor]:
+    """Barycentric coordinates of ray hits on given triangles (Möller-Trumbore, no culling).
+
+    Args:
+        origin: ``(3,)``; directions: ``(N, 3)``; triangles: ``(N, 3, 3)`` corner positions.
+    Returns:
+        barycentrics ``(N, 3)`` (clamped to the triangle, renormalised) and ray distance ``(N,)``.
+    """
+    edge1 = triangles[:, 1] - triangles[:, 0]
+    edge2 = triangles[:, 2] - triangles[:, 0]
+    p = torch.linalg.cross(directions, edge2, dim=-1)
+    det = (edge1 * p).sum(-1)
+    det = torch.where(det.abs() < 1e-20, torch.full_like(det, 1e-20), det)
+    offset = origin - triangles[:, 0]
+    u = (offset * p).sum(-1) / det
+    q = torch.linalg.cross(offset, edge1, dim=-1)
+    v = (directions * q).sum(-1) / det
+    distance = (edge2 * q).sum(-1) / det
+    bary = torch.stack([1 - u - v, u, v], dim=-1).clamp_min(0.0)
+    bary = bary / bary.sum(-1, keepdim=True).clamp_min(1e-12)
+    return bary, distance
+
+
+def _shade_points(state: State, faces: Tensor, bary: Tensor, points: Tensor, view: Tensor,
+                  light: PointLight, brdf: BrdfOptions) -> Tensor:
+    from svflash.brdf import shade
+
+    normals = state.shading_normals()
+    normal = safe_normalize((normals[faces] * bary.unsqueeze(-1)).sum(1))
+    weights = (state.weights[faces] * bary.unsqueeze(-1)).sum(1)
+    to_light = light.position.to(points) - points
+    distance = to_light.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    irradiance = light.intensity.to(points) / distance.square()
+    return shade(state.basis, weights, to_light / distance, view, normal, irradiance, **brdf.as_kwargs())
+
+
+def render_view(state: State, intrinsics: Tensor, world_to_camera: Tensor, width: int, height: int,
+                light: PointLight, brdf: BrdfOptions = BrdfOptions(), rasterizer=None,
+                chunk: int = 1 << 18) -> tuple[Tensor, Tensor]:
+    """Render one view of ``state`` lit by ``light``.
+
+    Returns:
+        radiance ``(C, H, W)`` (0 off the mesh) and coverage ``(H, W)`` bool.
+    """
+    from svflash.render.rasterize import Rasterizer
+
+    if state.basis is None or state.weights is None:
+        raise ValueError("cannot render a state without basis BRDFs and weights; run the brdf and weights stages")
+    own = rasterizer is None
+    raster = Rasterizer(state.vertices, state.faces, width, height) if own else rasterizer
+    try:
+        ids, _ = raster.face_ids(intrinsics, world_to_camera)
+    finally:
+        if own:
+            raster.close()
+    ids = torch.from_numpy(ids).to(state.device)
+    covered = ids >= 0
+    ys, xs = covered.nonzero(as_tuple=True)
+    pixels = torch.stack([xs, ys], dim=-1).to(state.dtype) + 0.5
+    channels = state.basis.shape[1]
+    image = torch.zeros(channels, height, width, dtype=state.dtype, device=state.device)
+    origin, directions = pixel_rays(pixels, intrinsics.to(state.dtype), world_to_camera.to(state.dtype))
+    values = []
+    for start in range(0, len(pixels), chunk):
+        part = slice(start, start + chunk)
+        faces = state.faces[ids[ys[part], xs[part]]]
+        bary, distance = ray_triangle_barycentrics(origin, directions[part], state.vertices[faces])
+        points = (state.vertices[faces] * bary.unsqueeze(-1)).sum(1)
+        values.append(_shade_points(state, faces, bary, points, -directions[part], light, brdf))
+    if values:
+        image[:, ys, xs] = torch.cat(values).T
+    return image, covered
+
+
+def flash_light(capture: Capture, index: int) -> PointLight:
+    from svflash.render.observe import flash_positions
+
+    return PointLight(flash_positions(capture)[index], capture.flash.intensity[index])
+
+
+def render_capture_views(state: State, capture: Capture, indices: Optional[Iterable[int]] = None,
+                         brdf: BrdfOptions = BrdfOptions(), progress: bool = False):
+    """Yield ``(index, radiance (C, H, W), coverage (H, W))`` for photos of ``capture`` lit by their flash."""
+    from tqdm.auto import tqdm
+
+    from svflash.render.rasterize import Rasterizer
+
+    indices = list(range(len(capture))) if indices is None else list(indices)
+    width, height = capture.cameras.width, capture.cameras.height
+    with Rasterizer(state.vertices, state.faces, width, height) as raster:
+        for k in tqdm(indices, desc="rendering", disable=not progress, leave=False):
+            image, covered = render_view(state, capture.cameras.intrinsics[k], capture.cameras.world_to_camera[k],
+                                         width, height, flash_light(capture, k), brdf, raster)
+            yield k, image, covered
+
+
+def photometric_error(state: State, capture: Capture, which: Tensor, brdf: BrdfOptions = BrdfOptions(),
+                      progress: bool = False) -> Dict[str, float]:
+    """RMSE and PSNR of renders against photos where bool ``which`` ``(K,)`` is True.
+
+    Pixels count where the mask, the render's coverage and the photo's confidence agree.
+    PSNR uses the 99th percentile of the compared photo radiance as the peak.
+    """
+    squared, count, peaks = 0.0, 0, []
+    indices = which.nonzero().squeeze(-1).tolist()
+    for k, image, covered in render_capture_views(state, capture, indices, brdf, progress):
+        valid = covered & capture.masks[k]
+        if capture.confidence is not None:
+            valid &= capture.confidence[k] > 0
+        difference = (image - capture.photos[k].to(image))[:, valid]
+        squared += float(difference.square().sum())
+        count += difference.numel()
+        if valid.any():
+            peaks.append(torch.quantile(capture.photos[k][:, valid].flatten().float()[:1_000_000], 0.99).item())
+    if count == 0:
+        return {"rmse": float("nan"), "psnr_db": float("nan"), "pixels": 0}
+    import math
+
+    rmse = math.sqrt(squared / count)
+    peak = max(peaks) if peaks else 1.0
+    psnr = 20 * math.log10(peak / rmse) if rmse > 0 else float("inf")
+    return {"rmse": rmse, "psnr_db": psnr, "pixels": count // max(1, state.basis.shape[1])}
