@@ -18,7 +18,8 @@ class PyrenderObserve(Stage):
     class Config:
         platform: str = choices("auto", "egl", "osmesa", help="headless OpenGL platform")
         edge_factor: float = value_range(0.5, 0.0, 10.0, help="depth tolerance in mean edge lengths")
-        pixel_factor: float = value_range(2.0, 0.0, 50.0, help="depth tolerance in pixel footprints")
+        pixel_factor: float = value_range(1.0, 0.0, 50.0, help="depth tolerance in pixel footprints")
+        supersample: int = value_range(2, 1, 4, help="depth map resolution / photo resolution")
         min_cos_view: float = value_range(0.0, -1.0, 1.0, help="minimum cosine between normal and view")
         progress: bool = True
 
@@ -26,7 +27,7 @@ class PyrenderObserve(Stage):
 
     def __call__(self, capture: Capture, state: State) -> State:
         options = VisibilityOptions(self.cfg.edge_factor, self.cfg.pixel_factor, self.cfg.min_cos_view,
-                                    self.cfg.platform)
+                                    self.cfg.platform, self.cfg.supersample)
         observations = observe(capture, state.vertices, state.faces, options, progress=self.cfg.progress)
         counts = observations.counts_per_vertex()
         info = dict(state.info, observations=len(observations),

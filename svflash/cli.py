@@ -208,7 +208,8 @@ def _run_job(cfg) -> Optional[float]:
     try:
         metrics = run_pipeline(cfg, output)
     except UserError as error:
-        log.error("%s", error)
+        log.error("%s", error)  # into the run's log file
+        print(f"svflash: error: {error}", file=sys.stderr)
         raise SystemExit(2) from None
     values = [it.get("test_rmse") for it in metrics["iterations"] if it.get("test_rmse") is not None]
     return min(values) if values else None

@@ -29,7 +29,7 @@ def _check(name: str, tensor: Optional[Tensor], shape: Sequence, *, floating=Non
            integer=False, optional=False) -> dict:
     """Check ``tensor`` against ``shape`` (ints, or str names bound consistently).
 
-    Returns the mapping of named dimensions it bound, e.g. ``{"K": 72}``.
+    Returns the named dimensions it bound with their source, e.g. ``{"K": (72, name)}``.
     """
     if tensor is None:
         if optional:
@@ -47,6 +47,7 @@ def _check(name: str, tensor: Optional[Tensor], shape: Sequence, *, floating=Non
             if want in bound and bound[want] != dim:
                 raise ShapeError(f"{name}: dimension {want} is {dim} here and {bound[want]} elsewhere")
             bound[want] = dim
+    bound = {key: (value, name) for key, value in bound.items()}
     if floating and not tensor.is_floating_point():
         raise ShapeError(f"{name} must be a floating-point tensor, got {tensor.dtype}")
     if integer and (tensor.is_floating_point() or tensor.dtype == torch.bool):
@@ -55,13 +56,19 @@ def _check(name: str, tensor: Optional[Tensor], shape: Sequence, *, floating=Non
 
 
 def _merge_dims(owner: str, *bindings: dict) -> dict:
+    """Check that named dimensions agree across fields; returns ``{name: size}``.
+
+    A binding maps a dimension name to ``(size, source)`` or to a bare size (source = owner).
+    """
     merged: dict = {}
     for binding in bindings:
         for key, value in binding.items():
-            if key in merged and merged[key] != value:
-                raise ShapeError(f"{owner}: dimension {key} is {merged[key]} in one field and {value} in another")
-            merged[key] = value
-    return merged
+            size, source = value if isinstance(value, tuple) else (value, owner)
+            if key in merged and merged[key][0] != size:
+                raise ShapeError(f"{owner}: dimension {key} is {size} in {source} but {merged[key][0]} "
+                                 f"in {merged[key][1]}")
+            merged.setdefault(key, (size, source))
+    return {key: size for key, (size, _) in merged.items()}
 
 
 def _check_devices(owner: str, obj) -> None:
@@ -193,9 +200,10 @@ class Capture:
             _check("Capture.masks", self.masks, ("K", "H", "W")),
             _check("Capture.train", self.train, ("K",)),
             _check("Capture.confidence", self.confidence, ("K", "H", "W"), floating=True, optional=True),
-            {"K": len(self.cameras)}, {"K": len(self.flash)}, {"K": len(self.names)},
-            {"H": self.cameras.height, "W": self.cameras.width},
-            {"C": self.flash.intensity.shape[1]},
+            {"K": (len(self.cameras), "Capture.cameras")}, {"K": (len(self.flash), "Capture.flash")},
+            {"K": (len(self.names), "Capture.names")},
+            {"H": (self.cameras.height, "Capture.cameras.height"), "W": (self.cameras.width, "Capture.cameras.width")},
+            {"C": (self.flash.intensity.shape[1], "Capture.flash.intensity")},
         )
         if self.masks.dtype != torch.bool or self.train.dtype != torch.bool:
             raise ShapeError("Capture.masks and Capture.train must be bool tensors")

@@ -121,7 +121,8 @@ def list_images(images_dir: Path) -> List[Path]:
 
 
 def bracket_groups(files: List[Path], options: CaptureOptions, options_path: Path) -> Dict[str, List[Path]]:
-    """Photo name -> its files (one file, or a bracket listed in ``capture.yaml``)."""
+    """Photo name -> its files (one file, or a bracket listed in ``capture.yaml``; a bracket's
+    photo is named after its first file)."""
     by_name = {f.name: f for f in files}
     grouped: Dict[str, List[Path]] = {}
     used = set()
@@ -204,7 +205,8 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
         if (pose.width, pose.height) != (width, height):
             raise CaptureError(f"{members[0]}: is {width}x{height} but its COLMAP camera is "
                                f"{pose.width}x{pose.height}; use the images the model was made from")
-        mask_path = _mask_path(root / "masks", members[0])
+        group = next((g for g, files in options.brackets.items() if files and files[0] == members[0].name), None)
+        mask_path = _mask_path(root / "masks", members[0], group)
         if mask_path is not None:
             try:
                 mask = read_mask(mask_path)
@@ -235,12 +237,14 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
     return capture.to(device=device)
 
 
-def _mask_path(masks_dir: Path, photo: Path) -> Optional[Path]:
+def _mask_path(masks_dir: Path, photo: Path, group: Optional[str] = None) -> Optional[Path]:
+    """The mask of a photo: ``masks/<stem>.<ext>``, or for a bracket ``masks/<group>.<ext>``."""
     if not masks_dir.is_dir():
         return None
-    for suffix in (".png", ".tif", ".tiff", ".jpg", ".exr"):
-        candidate = masks_dir / f"{photo.stem}{suffix}"
-        if candidate.is_file():
-            return candidate
+    for stem in [photo.stem] + ([group] if group else []):
+        for suffix in (".png", ".tif", ".tiff", ".jpg", ".exr"):
+            candidate = masks_dir / f"{stem}{suffix}"
+            if candidate.is_file():
+                return candidate
     raise CaptureError(f"{masks_dir}: has no mask for {photo.name} (expected {photo.stem}.png); "
                        "add it, or remove masks/ to use whole photos")

@@ -2,9 +2,12 @@
 
 A vertex p is observed in photo k when it projects inside the image and the mask, faces
 the camera (geometric normal · view > ``min_cos_view``), and passes the depth test against
-the rasterised depth map: some depth sample in the 2x2 pixels around its projection lies
-within ``tolerance`` of the vertex's own depth, where tolerance = max(edge_factor · mean
-edge length, pixel_factor · pixel footprint at that depth).
+the rasterised depth map (rendered ``supersample`` times finer than the photo). Each depth
+sample is compared with the range between the vertex's own depth and the depth at which
+that sample's ray meets the vertex's tangent plane (so grazing views need no looser
+tolerance): some sample of the 2x2 around the projection must lie in that range widened by
+``tolerance``, and the sample containing the projection must show nothing in front of it;
+tolerance = max(edge_factor · mean edge length, pixel_factor · pixel footprint at that depth).
 """
 from __future__ import annotations
 
@@ -26,9 +29,10 @@ __all__ = ["VisibilityOptions", "project_points", "flash_positions", "flash_irra
 @dataclass(frozen=True)
 class VisibilityOptions:
     edge_factor: float = 0.5
-    pixel_factor: float = 2.0
+    pixel_factor: float = 1.0
     min_cos_view: float = 0.0
     platform: str = "auto"
+    supersample: int = 2
 
 
 def project_points(points: Tensor, intrinsics: Tensor, world_to_camera: Tensor):
@@ -93,17 +97,37 @@ def sample_bilinear(image: Tensor, pixel: Tensor) -> Tensor:
     return sampled[0, :, 0, :].T
 
 
-def _neighbour_depths(depth: Tensor, pixel: Tensor) -> Tensor:
-    """``(N, 4)`` depth samples of the 2x2 pixels whose centres surround ``pixel``."""
-    height, width = depth.shape
+def _sample_positions(pixel: Tensor, height: int, width: int) -> Tensor:
+    """``(N, 5, 2)`` integer (x, y) of the depth samples used for a projected point: the 2x2
+    samples whose centres surround it, then the sample that contains it."""
     base = torch.floor(pixel - 0.5).long()
-    samples = []
-    for dy in (0, 1):
-        for dx in (0, 1):
-            x = (base[:, 0] + dx).clamp(0, width - 1)
-            y = (base[:, 1] + dy).clamp(0, height - 1)
-            samples.append(depth[y, x])
-    return torch.stack(samples, dim=-1)
+    offsets = torch.tensor([[0, 0], [1, 0], [0, 1], [1, 1]], device=pixel.device)
+    positions = torch.cat([base.unsqueeze(1) + offsets, pixel.floor().long().unsqueeze(1)], dim=1)
+    positions[..., 0] = positions[..., 0].clamp(0, width - 1)
+    positions[..., 1] = positions[..., 1].clamp(0, height - 1)
+    return positions
+
+
+def tangent_plane_depth(camera_point: Tensor, camera_normal: Tensor, positions: Tensor,
+                        intrinsics: Tensor) -> Tensor:
+    """Depth (camera z) at which the rays through sample centres meet each vertex's tangent plane.
+
+    Args:
+        camera_point, camera_normal: ``(N, 3)`` vertex and normal in camera coordinates.
+        positions: ``(N, S, 2)`` integer sample (x, y); intrinsics: ``(3, 3)`` of the sampled grid.
+    Returns:
+        ``(N, S)`` depths (the vertex's own depth where a ray runs along the plane).
+    """
+    centres = positions.to(camera_point.dtype) + 0.5
+    rays = torch.stack([(centres[..., 0] - intrinsics[0, 2]) / intrinsics[0, 0],
+                        (centres[..., 1] - intrinsics[1, 2]) / intrinsics[1, 1],
+                        torch.ones_like(centres[..., 0])], dim=-1)
+    numerator = (camera_normal * camera_point).sum(-1, keepdim=True)
+    denominator = (rays * camera_normal.unsqueeze(1)).sum(-1)
+    parallel = denominator.abs() < 1e-3 * rays.norm(dim=-1)
+    depth = numerator / torch.where(parallel, torch.ones_like(denominator), denominator)
+    own = camera_point[:, 2:3].expand_as(depth)
+    return torch.where(parallel | (depth <= 0), own, depth)
 
 
 def visible_in_photo(vertices: Tensor, normals: Tensor, depth_map: Tensor, mask: Tensor, intrinsics: Tensor,
@@ -112,27 +136,35 @@ def visible_in_photo(vertices: Tensor, normals: Tensor, depth_map: Tensor, mask:
     """Which vertices one photo sees.
 
     Args:
-        vertices, normals: ``(P, 3)``; depth_map: ``(H, W)`` rendered z (0 = empty);
-        mask: ``(H, W)`` bool; intrinsics ``(3, 3)``; world_to_camera ``(4, 4)``;
-        camera_centre ``(3,)``.
+        vertices, normals: ``(P, 3)``; depth_map: ``(sH, sW)`` rendered z (0 = empty), s the
+        supersampling factor; mask: ``(H, W)`` bool, the photo's size; intrinsics ``(3, 3)``
+        of the photo; world_to_camera ``(4, 4)``; camera_centre ``(3,)``.
     Returns:
-        visible ``(P,)`` bool and pixel ``(P, 2)``.
+        visible ``(P,)`` bool and pixel ``(P, 2)`` (photo pixels).
     """
-    height, width = depth_map.shape
+    height, width = mask.shape
     pixel, depth = project_points(vertices, intrinsics, world_to_camera)
     inside = (depth > 0) & (pixel[:, 0] >= 0) & (pixel[:, 0] < width) & (pixel[:, 1] >= 0) & (pixel[:, 1] < height)
     view = safe_normalize(camera_centre - vertices)
-    facing = (normals * view).sum(-1) > options.min_cos_view
-    rounded = pixel.floor().long()
-    x = rounded[:, 0].clamp(0, width - 1)
-    y = rounded[:, 1].clamp(0, height - 1)
-    in_mask = mask[y, x]
+    facing = (normals * view).sum(-1) > max(options.min_cos_view, 0.0)
+    in_mask = mask[pixel[:, 1].floor().long().clamp(0, height - 1), pixel[:, 0].floor().long().clamp(0, width - 1)]
+    scale = depth_map.shape[1] / width
+    sample_intrinsics = intrinsics.clone()
+    sample_intrinsics[:2] *= scale
+    positions = _sample_positions(pixel * scale, *depth_map.shape)
+    rotation, translation = world_to_camera[:3, :3], world_to_camera[:3, 3]
+    expected = tangent_plane_depth(vertices @ rotation.T + translation, normals @ rotation.T, positions,
+                                   sample_intrinsics)
+    rendered = depth_map[positions[..., 1], positions[..., 0]]
     footprint = depth / intrinsics[0, 0]
     tolerance = torch.maximum(torch.full_like(depth, options.edge_factor * edge_length),
-                              options.pixel_factor * footprint)
-    samples = _neighbour_depths(depth_map, pixel)
-    near_surface = ((samples > 0) & ((samples - depth.unsqueeze(-1)).abs() <= tolerance.unsqueeze(-1))).any(-1)
-    return inside & facing & in_mask & near_surface, pixel
+                              options.pixel_factor * footprint).unsqueeze(-1)
+    low = torch.minimum(expected, depth.unsqueeze(-1)) - tolerance
+    high = torch.maximum(expected, depth.unsqueeze(-1)) + tolerance
+    on_surface = (rendered > 0) & (rendered >= low) & (rendered <= high)
+    near_surface = on_surface[:, :4].any(-1)
+    occluder_in_front = (rendered[:, 4] > 0) & (rendered[:, 4] < low[:, 4])
+    return inside & facing & in_mask & near_surface & ~occluder_in_front, pixel
 
 
 def observe(capture: Capture, vertices: Tensor, faces: Tensor, options: VisibilityOptions = VisibilityOptions(),
@@ -146,11 +178,15 @@ def observe(capture: Capture, vertices: Tensor, faces: Tensor, options: Visibili
     edge_length = mean_edge_length(vertices, faces)
     centres = capture.cameras.centres
     rows_vertex, rows_photo, rows_pixel, rows_radiance, rows_conf = [], [], [], [], []
-    with Rasterizer(vertices, faces, capture.cameras.width, capture.cameras.height, options.platform) as raster:
+    factor = int(options.supersample)
+    upscale = torch.diag(torch.tensor([factor, factor, 1.0], dtype=vertices.dtype, device=vertices.device))
+    with Rasterizer(vertices, faces, capture.cameras.width * factor, capture.cameras.height * factor,
+                    options.platform) as raster:
         for k in tqdm(range(len(capture)), desc="observing", disable=not progress, leave=False):
             intrinsics = capture.cameras.intrinsics[k]
             world_to_camera = capture.cameras.world_to_camera[k]
-            depth_map = torch.from_numpy(raster.depth(intrinsics, world_to_camera)).to(vertices.device, vertices.dtype)
+            depth_map = torch.from_numpy(raster.depth(upscale @ intrinsics, world_to_camera)).to(vertices.device,
+                                                                                                vertices.dtype)
             visible, pixel = visible_in_photo(vertices, normals, depth_map, capture.masks[k], intrinsics,
                                               world_to_camera, centres[k], edge_length, options)
             index = visible.nonzero().squeeze(-1)

@@ -1,0 +1,118 @@
+"""Observations from pyrender depth tests vs trimesh + embree ray casting."""
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from svflash.geometry.mesh import safe_normalize, vertex_normals
+from svflash.render.observe import VisibilityOptions, observe, project_points, sample_bilinear
+from svflash.synth import orbit_cameras, procedural_mesh
+from svflash.types import Capture, Flash
+
+
+def torus_capture(count=12, resolution=160, shape="torus"):
+    vertices, faces = procedural_mesh(shape, subdivisions=3 if shape == "torus" else 4)
+    vertices = vertices * 0.05
+    cameras = orbit_cameras(count, 0.3, resolution, 35.0, seed=5)
+    k = len(cameras)
+    capture = Capture(names=[f"v{i}" for i in range(k)], photos=torch.rand(k, 3, resolution, resolution, dtype=torch.float64),
+                      masks=torch.ones(k, resolution, resolution, dtype=torch.bool), cameras=cameras,
+                      flash=Flash(torch.tensor([[0.02, 0.0, 0.0]]).double().expand(k, 3).clone(),
+                                  torch.ones(k, 3, dtype=torch.float64)),
+                      train=torch.ones(k, dtype=torch.bool))
+    return capture, torch.as_tensor(vertices), torch.as_tensor(faces)
+
+
+def embree_visibility(capture, vertices, faces):
+    """(K, P) bool: front-facing, in the image, and the first ray hit is the vertex itself."""
+    import trimesh
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+    mesh = trimesh.Trimesh(vertices.numpy(), faces.numpy(), process=False)
+    caster = RayMeshIntersector(mesh)
+    normals = vertex_normals(vertices, faces)
+    scale = float(np.linalg.norm(mesh.extents))
+    visible = np.zeros((len(capture), len(vertices)), bool)
+    candidates = np.zeros_like(visible)
+    for k in range(len(capture)):
+        centre = capture.cameras.centres[k]
+        pixel, depth = project_points(vertices, capture.cameras.intrinsics[k], capture.cameras.world_to_camera[k])
+        width = capture.cameras.width
+        inside = ((pixel >= 0) & (pixel < width)).all(-1) & (depth > 0)
+        view = safe_normalize(centre - vertices)
+        facing = (normals * view).sum(-1) > 0
+        candidate = (inside & facing).numpy()
+        to_vertex = (vertices - centre).numpy()
+        distance = np.linalg.norm(to_vertex, axis=1)
+        directions = to_vertex / distance[:, None]
+        origins = np.repeat(centre.numpy()[None], len(vertices), 0)
+        locations, rays, _ = caster.intersects_location(origins, directions, multiple_hits=False)
+        first = np.full(len(vertices), np.inf)
+        first[rays] = np.linalg.norm(locations - origins[rays], axis=1)
+        unoccluded = first >= distance - 1e-4 * scale
+        visible[k] = candidate & unoccluded
+        candidates[k] = candidate
+    return visible, candidates
+
+
+@pytest.mark.parametrize("shape", ["torus", "twisted_box"])
+def test_visibility_agrees_with_embree_on_a_self_occluding_mesh(shape):
+    capture, vertices, faces = torus_capture(resolution=200, shape=shape)
+    observations = observe(capture, vertices, faces)
+    ours = np.zeros((len(capture), len(vertices)), bool)
+    ours[observations.photo.numpy(), observations.vertex.numpy()] = True
+    reference, candidates = embree_visibility(capture, vertices, faces)
+    occluded = candidates & ~reference
+    assert occluded.sum() > 0.03 * candidates.sum(), "the test mesh must self-occlude"
+    agreement = (ours == reference)[candidates].mean()
+    assert agreement >= 0.995, f"agreement {agreement:.4f} on {candidates.sum()} front-facing pairs"
+    assert not (ours & ~candidates).any()  # never visible when back-facing or outside
+
+
+def test_observations_are_packed_sorted_and_consistent():
+    capture, vertices, faces = torus_capture(count=4, resolution=96)
+    obs = observe(capture, vertices, faces)
+    key = obs.vertex * len(capture) + obs.photo
+    assert torch.all(key[1:] > key[:-1])
+    # radiance is the bilinear sample of the photo at the projected pixel
+    for k in range(len(capture)):
+        rows = obs.photo == k
+        pixel, _ = project_points(vertices[obs.vertex[rows]], capture.cameras.intrinsics[k],
+                                  capture.cameras.world_to_camera[k])
+        assert torch.allclose(pixel, obs.pixel[rows])
+        x, y = pixel[:, 0] - 0.5, pixel[:, 1] - 0.5
+        x0, y0 = x.floor().long(), y.floor().long()
+        fx, fy = (x - x0).unsqueeze(-1), (y - y0).unsqueeze(-1)
+        image = capture.photos[k].permute(1, 2, 0)
+        manual = (image[y0, x0] * (1 - fx) * (1 - fy) + image[y0, x0 + 1] * fx * (1 - fy)
+                  + image[y0 + 1, x0] * (1 - fx) * fy + image[y0 + 1, x0 + 1] * fx * fy)
+        assert torch.allclose(manual, obs.radiance[rows], atol=1e-10)
+    # flash geometry: irradiance = intensity / d^2, light direction points at the flash
+    centres = capture.cameras.centres
+    assert torch.allclose(obs.irradiance[:, 0], 1.0 / obs.light_distance ** 2)
+    assert torch.allclose(obs.view, safe_normalize(centres[obs.photo] - vertices[obs.vertex]))
+    normals = vertex_normals(vertices, faces)[obs.vertex]
+    assert torch.allclose(obs.cos_light, (normals * obs.light).sum(-1))
+    assert (obs.cos_view > 0).all()
+
+
+def test_mask_removes_observations():
+    capture, vertices, faces = torus_capture(count=3, resolution=96)
+    masks = capture.masks.clone()
+    masks[:, :, :48] = False
+    masked = observe(dataclasses.replace(capture, masks=masks), vertices, faces)
+    assert (masked.pixel[:, 0] >= 48).all()
+    full = observe(capture, vertices, faces)
+    assert len(masked) < len(full)
+
+
+def test_falloff_scales_irradiance():
+    capture, vertices, faces = torus_capture(count=2, resolution=64)
+    flash = dataclasses.replace(capture.flash, falloff_angles=torch.tensor([0.0, math.pi / 2], dtype=torch.float64),
+                                falloff_values=torch.tensor([1.0, 0.0], dtype=torch.float64))
+    plain = observe(capture, vertices, faces)
+    dimmed = observe(dataclasses.replace(capture, flash=flash), vertices, faces)
+    ratio = dimmed.irradiance[:, 0] / plain.irradiance[:, 0]
+    assert (ratio < 1).all() and (ratio > 0.7).all()

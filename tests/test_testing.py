@@ -1,0 +1,59 @@
+"""The conformance suite passes good stages and catches the faults it promises to catch."""
+from dataclasses import dataclass
+
+import pytest
+import torch
+
+from svflash import registry
+from svflash.stage import Stage
+from svflash.testing import check_stage
+
+
+@pytest.mark.parametrize("kind, name", [("init", "mesh"), ("observe", "pyrender")])
+def test_builtin_stages_conform(small_scene, kind, name):
+    report = check_stage(registry.get_stage(kind, name), scene=small_scene)
+    assert set(report.values()) == {"passed"}
+
+
+def stage(body, outputs=("normals",)):
+    class Faulty(Stage):
+        @dataclass
+        class Config:
+            scale: float = 1.0
+
+        def __call__(self, capture, state):
+            return body(capture, state)
+
+    Faulty.outputs = outputs
+    Faulty.kind, Faulty.name = "normals", "faulty"
+    return Faulty
+
+
+def test_catches_in_place_modification(small_scene):
+    def body(capture, state):
+        state.vertices.mul_(1.0 + 1e-3)
+        return state
+    with pytest.raises(AssertionError, match="inputs_untouched"):
+        check_stage(stage(body), scene=small_scene)
+
+
+def test_catches_undeclared_outputs(small_scene):
+    def body(capture, state):
+        return state.replace(weights=state.weights.flip(1))
+    with pytest.raises(AssertionError, match="declared_outputs.*weights"):
+        check_stage(stage(body), scene=small_scene)
+
+
+def test_catches_dtype_changes(small_scene):
+    def body(capture, state):
+        return state.replace(normals=state.geometric_normals().float())
+    with pytest.raises(AssertionError, match="device_and_dtype"):
+        check_stage(stage(body), scene=small_scene)
+
+
+def test_catches_nondeterminism(small_scene):
+    def body(capture, state):
+        noise = torch.randn(state.vertices.shape, dtype=state.dtype, generator=torch.Generator().manual_seed(torch.seed()))
+        return state.replace(normals=state.geometric_normals() + 1e-3 * noise)
+    with pytest.raises(AssertionError, match="deterministic"):
+        check_stage(stage(body), scene=small_scene)
