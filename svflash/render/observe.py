@@ -181,7 +181,7 @@ def observe(capture: Capture, vertices: Tensor, faces: Tensor, options: Visibili
     factor = int(options.supersample)
     upscale = torch.diag(torch.tensor([factor, factor, 1.0], dtype=vertices.dtype, device=vertices.device))
     with Rasterizer(vertices, faces, capture.cameras.width * factor, capture.cameras.height * factor,
-                    options.platform) as raster:
+                    options.platform, face_ids=False) as raster:
         for k in tqdm(range(len(capture)), desc="observing", disable=not progress, leave=False):
             intrinsics = capture.cameras.intrinsics[k]
             world_to_camera = capture.cameras.world_to_camera[k]
@@ -199,16 +199,42 @@ def observe(capture: Capture, vertices: Tensor, faces: Tensor, options: Visibili
                 rows_conf.append(sample_bilinear(capture.confidence[k][None], seen_pixel)[:, 0])
             else:
                 rows_conf.append(torch.ones_like(seen_pixel[:, 0]))
-    vertex = torch.cat(rows_vertex)
-    photo = torch.cat(rows_photo)
-    order = torch.argsort(vertex * len(capture) + photo)
-    vertex, photo = vertex[order], photo[order]
-    points = vertices[vertex]
-    irradiance, light, distance = flash_irradiance(capture, photo, points)
-    view = safe_normalize(centres[photo] - points)
-    normal = normals[vertex]
-    return Observations(
-        vertex=vertex, photo=photo, pixel=torch.cat(rows_pixel)[order], radiance=torch.cat(rows_radiance)[order],
-        light=light, view=view, light_distance=distance, irradiance=irradiance,
-        cos_light=(normal * light).sum(-1), cos_view=(normal * view).sum(-1),
-        confidence=torch.cat(rows_conf)[order], num_vertices=vertices.shape[0], num_photos=len(capture))
+    vertex = _concatenate(rows_vertex)
+    order = torch.argsort(vertex, stable=True)  # rows are already in photo order
+    vertex = vertex[order]
+    photo, pixel, radiance, confidence = (_concatenate(rows)[order] for rows in
+                                          (rows_photo, rows_pixel, rows_radiance, rows_conf))
+    del order
+    geometry = flash_geometry(capture, vertices, normals, vertex, photo)
+    return Observations(vertex=vertex, photo=photo, pixel=pixel, radiance=radiance, confidence=confidence,
+                        num_vertices=vertices.shape[0], num_photos=len(capture), **geometry)
+
+
+def _concatenate(parts: list) -> Tensor:
+    """Concatenate and empty ``parts`` (so the pieces can be freed at once)."""
+    whole = torch.cat(parts)
+    parts.clear()
+    return whole
+
+
+def flash_geometry(capture: Capture, vertices: Tensor, normals: Tensor, vertex: Tensor, photo: Tensor,
+                   chunk: int = 1 << 20) -> dict:
+    """Light/view directions, flash distance, irradiance and cosines of observation rows
+    (``(N,)`` vertex and photo indices), computed in chunks to bound temporary memory."""
+    count = vertex.shape[0]
+    channels = capture.flash.intensity.shape[1]
+    like = vertices.new_empty
+    out = {"light": like(count, 3), "view": like(count, 3), "light_distance": like(count),
+           "irradiance": like(count, channels), "cos_light": like(count), "cos_view": like(count)}
+    centres = capture.cameras.centres
+    for start in range(0, count, chunk):
+        rows = slice(start, start + chunk)
+        points = vertices[vertex[rows]]
+        irradiance, light, distance = flash_irradiance(capture, photo[rows], points)
+        view = safe_normalize(centres[photo[rows]] - points)
+        normal = normals[vertex[rows]]
+        out["light"][rows], out["view"][rows], out["light_distance"][rows] = light, view, distance
+        out["irradiance"][rows] = irradiance
+        out["cos_light"][rows] = (normal * light).sum(-1)
+        out["cos_view"][rows] = (normal * view).sum(-1)
+    return out

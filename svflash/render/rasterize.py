@@ -87,9 +87,11 @@ class Rasterizer:
         vertices: ``(P, 3)`` world positions; faces: ``(F, 3)`` long.
         width, height: image size.
         platform: ``auto``, ``egl`` or ``osmesa``.
+        face_ids: False for a depth-only rasterizer (shared vertices, no id colours: less
+            memory; ``face_ids()`` is then unavailable).
     """
 
-    def __init__(self, vertices, faces, width: int, height: int, platform: str = "auto"):
+    def __init__(self, vertices, faces, width: int, height: int, platform: str = "auto", face_ids: bool = True):
         self.platform = choose_platform(platform)
         import pyrender
         import trimesh
@@ -98,11 +100,14 @@ class Rasterizer:
         vertices = _as_numpy(vertices, np.float32)
         faces = _as_numpy(faces, np.int64)
         self.num_faces = len(faces)
-        # one vertex per face corner, so a flat per-face colour is exact
-        corners = vertices[faces].reshape(-1, 3)
-        corner_faces = np.arange(len(corners)).reshape(-1, 3)
-        colours = np.repeat(encode_face_colours(len(faces)), 3, axis=0)
-        mesh = trimesh.Trimesh(corners, corner_faces, vertex_colors=colours, process=False)
+        self.has_face_ids = face_ids
+        if face_ids:  # one vertex per face corner, so a flat per-face colour is exact
+            corners = vertices[faces].reshape(-1, 3)
+            corner_faces = np.arange(len(corners)).reshape(-1, 3)
+            colours = np.repeat(encode_face_colours(len(faces)), 3, axis=0)
+            mesh = trimesh.Trimesh(corners, corner_faces, vertex_colors=colours, process=False)
+        else:
+            mesh = trimesh.Trimesh(vertices, faces, process=False)
         self._scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[1.0, 1.0, 1.0])
         self._scene.add(pyrender.Mesh.from_trimesh(mesh, smooth=False))
         near, far = _depth_range(vertices)
@@ -138,6 +143,8 @@ class Rasterizer:
 
     def face_ids(self, intrinsics, world_to_camera) -> Tuple[np.ndarray, np.ndarray]:
         """``(H, W)`` int64 face index (-1 = background) and ``(H, W)`` depth."""
+        if not self.has_face_ids:
+            raise RuntimeError("this Rasterizer was made with face_ids=False")
         self._set_camera(_as_numpy(intrinsics, np.float64), _as_numpy(world_to_camera, np.float64))
         flags = self._pyrender.RenderFlags.FLAT | self._pyrender.RenderFlags.RGBA
         with _no_multisampling():

@@ -1,0 +1,2 @@
+colour_space: linear
+units: m

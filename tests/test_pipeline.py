@@ -1,0 +1,50 @@
+"""The pipeline: split, the bundled example, outputs and resume."""
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+from svflash.pipeline import split_photos
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLE = REPO / "tests" / "data" / "bumpy_sphere"
+
+
+def test_split_is_seeded_and_nine_to_one():
+    train = split_photos(72, 0.1, seed=4)
+    assert int((~train).sum()) == 7
+    assert torch.equal(train, split_photos(72, 0.1, seed=4))
+    assert not torch.equal(train, split_photos(72, 0.1, seed=5))
+    assert int((~split_photos(5, 0.1, 0)).sum()) == 1  # at least one held out
+    assert bool(split_photos(5, 0.0, 0).all())
+
+
+def svflash(*arguments):
+    return subprocess.run([sys.executable, "-m", "svflash.cli", *arguments], capture_output=True, text=True,
+                          timeout=600)
+
+
+def test_readme_main_command_on_the_bundled_example(tmp_path):
+    readme = (REPO / "README.md").read_text()
+    assert "svflash run capture=tests/data/bumpy_sphere output=outputs/example" in readme
+    result = svflash("run", f"capture={EXAMPLE}", f"output={tmp_path / 'example'}", "progress=false")
+    assert result.returncode == 0, result.stderr[-3000:]
+    metrics = json.loads((tmp_path / "example" / "metrics.json").read_text())
+    assert metrics["init"]["vertices"] == 2562
+    assert metrics["iterations"][0]["stages"]["observe"]["unobserved_vertices"] < 100
+
+
+def test_resume_continues_from_the_last_checkpoint(tmp_path, synthetic_capture):
+    out = tmp_path / "run"
+    first = svflash("run", f"capture={synthetic_capture}", f"output={out}", "progress=false",
+                    "pipeline.max_iterations=1")
+    assert first.returncode == 0, first.stderr[-3000:]
+    assert (out / "checkpoints" / "latest.pt").is_file()
+    second = svflash("run", f"capture={synthetic_capture}", f"output={out}", "progress=false",
+                     "pipeline.max_iterations=2")
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert "resuming from" in (second.stdout + second.stderr)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert [it["iteration"] for it in metrics["iterations"]] == [1, 2]
