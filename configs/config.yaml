@@ -5,9 +5,9 @@ defaults:
   - _self_
   - init: mesh
   - observe: pyrender
-  - brdf: none
-  - weights: none
-  - normals: none
+  - brdf: basis
+  - weights: qp
+  - normals: lsq
   - geometry: none
 
 capture: ???

@@ -30,7 +30,7 @@ class PyrenderObserve(Stage):
                                     self.cfg.platform, self.cfg.supersample)
         observations = observe(capture, state.vertices, state.faces, options, progress=self.cfg.progress)
         counts = observations.counts_per_vertex()
-        info = dict(state.info, observations=len(observations),
+        info = dict(observations=len(observations),
                     unobserved_vertices=int((counts == 0).sum()),
                     mean_observations_per_vertex=float(counts.float().mean()))
         return state.replace(observations=observations, info=info)

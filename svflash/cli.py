@@ -288,13 +288,12 @@ def command_render(arguments: List[str]) -> int:
     from svflash.io.result import load_result
     from svflash.pipeline import resolve_device
     from svflash.render.rasterize import Rasterizer
-    from svflash.render.shade import BrdfOptions, PointLight, render_view
+    from svflash.render.shade import PointLight, render_view
 
     options = parse_options(RenderOptions, arguments, "render")
     device = resolve_device(options.device)
     dtype = getattr(torch, options.dtype)
-    state, brdf = load_result(options.result, dtype=dtype, device=device)
-    brdf_options = BrdfOptions(**brdf)
+    state, _ = load_result(options.result, dtype=dtype, device=device)
     model_dir = Path(options.cameras)
     poses = read_model(model_dir)
     lights = _read_lights(options.lights) if options.lights else {}
@@ -327,7 +326,7 @@ def command_render(arguments: List[str]) -> int:
                 light = PointLight(torch.as_tensor(light_spec["position"], dtype=dtype, device=device),
                                    torch.as_tensor(light_spec["intensity"], dtype=dtype, device=device))
             image, _ = render_view(state, intrinsics, world_to_camera, pose.width, pose.height, light,
-                                   brdf_options, rasterizers[size])
+                                   rasterizer=rasterizers[size])
             array = image.permute(1, 2, 0).cpu().numpy()
             stem = Path(name).stem
             write_exr(out / f"{stem}.exr", array)

@@ -84,28 +84,18 @@ def _load_checkpoint(output: Path, device, dtype):
     return state, payload["metrics"], best
 
 
-def _photometric(state: State, capture: Capture, brdf_options, progress: bool) -> Dict[str, Optional[float]]:
+def _photometric(state: State, capture: Capture, progress: bool) -> Dict[str, Optional[float]]:
     from svflash.render.shade import photometric_error
 
     if state.basis is None or state.weights is None:
         return {"train_rmse": None, "test_rmse": None, "test_psnr_db": None}
-    train = photometric_error(state, capture, capture.train, brdf_options, progress)
+    train = photometric_error(state, capture, capture.train, progress=progress)
     result = {"train_rmse": train["rmse"], "test_rmse": None, "test_psnr_db": None,
               "train_psnr_db": train["psnr_db"]}
     if capture.test.any():
-        test = photometric_error(state, capture, capture.test, brdf_options, progress)
+        test = photometric_error(state, capture, capture.test, progress=progress)
         result.update(test_rmse=test["rmse"], test_psnr_db=test["psnr_db"])
     return result
-
-
-def brdf_options_of(stages: dict):
-    """The BRDF model options (Fresnel variant, cut-off) of the selected brdf stage."""
-    from svflash.render.shade import BrdfOptions
-
-    stage = stages.get("brdf")
-    cfg = getattr(stage, "cfg", None)
-    return BrdfOptions(fresnel=getattr(cfg, "fresnel", "constant"), ior=getattr(cfg, "ior", 1.5),
-                       cutoff_degrees=getattr(cfg, "cutoff_degrees", 60.0))
 
 
 def run_pipeline(cfg, output: Path) -> dict:
@@ -142,7 +132,6 @@ def run_pipeline(cfg, output: Path) -> dict:
     log.info("capture %s: %d photos (%d train, %d test), %dx%d, on %s/%s", cfg.capture, len(capture),
              int(capture.train.sum()), int(capture.test.sum()), capture.cameras.width, capture.cameras.height,
              device, cfg.dtype)
-    brdf_options = brdf_options_of(stages)
 
     resumed = _load_checkpoint(output, device, dtype) if cfg.pipeline.resume else None
     if resumed is not None:
@@ -169,16 +158,16 @@ def run_pipeline(cfg, output: Path) -> dict:
             if stage is None:
                 continue
             tick = time.perf_counter()
-            state = stage(train_capture, state)
+            state = stage(train_capture, state.replace(info={}))
             seconds = time.perf_counter() - tick
+            facts = _summarise_info(state.info)
             record["seconds"][kind] = seconds
-            record["stages"][kind] = {"name": stage.name, **_summarise_info(state.info)}
+            record["stages"][kind] = {"name": stage.name, **facts}
             log.info("iteration %d %s=%s: %.2f s %s", record["iteration"], kind, stage.name, seconds,
-                     " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
-                              for k, v in _summarise_info(state.info).items() if k not in ("init_mesh",)))
+                     " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in facts.items()))
         state = state.replace(iteration=state.iteration + 1)
         tick = time.perf_counter()
-        record.update(_photometric(state, capture, brdf_options, cfg.progress))
+        record.update(_photometric(state, capture, cfg.progress))
         record["seconds"]["evaluate"] = time.perf_counter() - tick
         metrics["iterations"].append(record)
         test_rmse = record.get("test_rmse")
@@ -199,7 +188,7 @@ def run_pipeline(cfg, output: Path) -> dict:
     final = best if best is not None else state
     metrics["best_iteration"] = final.iteration
     metrics["seconds_total"] = metrics.get("seconds_total", 0.0) + time.perf_counter() - started
-    save_result(output, final, dataclasses.asdict(brdf_options))
+    save_result(output, final)
     (output / "metrics.json").write_text(json.dumps(_json_ready(metrics), indent=1))
     log.info("wrote %s (mesh.ply%s, metrics.json, config.yaml) in %.1f s", output,
              ", basis.json" if final.basis is not None else "", metrics["seconds_total"])

@@ -336,7 +336,10 @@ class State:
         weights: ``(P, B)`` optional blending weights (on the simplex).
         observations: optional packed observations of the current mesh.
         iteration: how many alternation iterations produced this state.
-        info: free-form per-stage facts (counts, flags) for logs and metrics.
+        brdf_model: the options ``basis`` was fitted with (``fresnel``, ``ior``,
+            ``cutoff_degrees``); empty means the defaults (constant F, 60 degrees).
+        info: facts of the last stage that ran (counts, flags) for logs and metrics; the
+            pipeline empties it before each stage.
     """
     vertices: Tensor
     faces: Tensor
@@ -345,6 +348,7 @@ class State:
     weights: Optional[Tensor] = None
     observations: Optional[Observations] = None
     iteration: int = 0
+    brdf_model: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
 
     def __post_init__(self):

@@ -119,12 +119,12 @@ def load_basis(path: str | Path) -> tuple[np.ndarray, dict]:
     return basis, options
 
 
-def save_result(directory: str | Path, state: State, brdf_options: Optional[dict] = None) -> None:
-    """Write ``mesh.ply`` and (when the state has a basis) ``basis.json``."""
+def save_result(directory: str | Path, state: State) -> None:
+    """Write ``mesh.ply`` and (when the state has a basis) ``basis.json`` with its model options."""
     directory = Path(directory)
     save_mesh(directory / "mesh.ply", state.vertices, state.faces, state.normals, state.weights)
     if state.basis is not None:
-        options = brdf_options or {}
+        options = state.brdf_model
         save_basis(directory / "basis.json", state.basis, options.get("fresnel", "constant"),
                    options.get("ior", 1.5), options.get("cutoff_degrees", 60.0))
 
@@ -144,5 +144,6 @@ def load_result(directory: str | Path, dtype=torch.float32, device="cpu") -> tup
         return None if array is None else torch.as_tensor(array, dtype=dtype, device=device)
 
     state = State(vertices=tensor(mesh["vertices"]), faces=torch.as_tensor(mesh["faces"], device=device),
-                  normals=tensor(mesh.get("normals")), basis=tensor(basis), weights=tensor(mesh.get("weights")))
+                  normals=tensor(mesh.get("normals")), basis=tensor(basis), weights=tensor(mesh.get("weights")),
+                  brdf_model=options)
     return state, options

@@ -91,9 +91,10 @@ def _shade_points(state: State, faces: Tensor, bary: Tensor, points: Tensor, vie
 
 
 def render_view(state: State, intrinsics: Tensor, world_to_camera: Tensor, width: int, height: int,
-                light: PointLight, brdf: BrdfOptions = BrdfOptions(), rasterizer=None,
+                light: PointLight, brdf: Optional[BrdfOptions] = None, rasterizer=None,
                 chunk: int = 1 << 18) -> tuple[Tensor, Tensor]:
-    """Render one view of ``state`` lit by ``light``.
+    """Render one view of ``state`` lit by ``light`` (BRDF options: ``state.brdf_model``
+    unless ``brdf`` is given).
 
     Returns:
         radiance ``(C, H, W)`` (0 off the mesh) and coverage ``(H, W)`` bool.
@@ -102,6 +103,7 @@ def render_view(state: State, intrinsics: Tensor, world_to_camera: Tensor, width
 
     if state.basis is None or state.weights is None:
         raise ValueError("cannot render a state without basis BRDFs and weights; run the brdf and weights stages")
+    brdf = BrdfOptions(**state.brdf_model) if brdf is None else brdf
     own = rasterizer is None
     raster = Rasterizer(state.vertices, state.faces, width, height) if own else rasterizer
     try:
@@ -135,7 +137,7 @@ def flash_light(capture: Capture, index: int) -> PointLight:
 
 
 def render_capture_views(state: State, capture: Capture, indices: Optional[Iterable[int]] = None,
-                         brdf: BrdfOptions = BrdfOptions(), progress: bool = False):
+                         brdf: Optional[BrdfOptions] = None, progress: bool = False):
     """Yield ``(index, radiance (C, H, W), coverage (H, W))`` for photos of ``capture`` lit by their flash."""
     from tqdm.auto import tqdm
 
@@ -150,7 +152,7 @@ def render_capture_views(state: State, capture: Capture, indices: Optional[Itera
             yield k, image, covered
 
 
-def photometric_error(state: State, capture: Capture, which: Tensor, brdf: BrdfOptions = BrdfOptions(),
+def photometric_error(state: State, capture: Capture, which: Tensor, brdf: Optional[BrdfOptions] = None,
                       progress: bool = False) -> Dict[str, float]:
     """RMSE and PSNR of renders against photos where bool ``which`` ``(K,)`` is True.
 

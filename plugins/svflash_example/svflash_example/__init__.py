@@ -38,4 +38,4 @@ class SmoothNormals(Stage):
         normals = state.geometric_normals()
         for _ in range(self.cfg.iterations):
             normals = safe_normalize(average_over_neighbours(normals, state.faces))
-        return state.replace(normals=normals, info=dict(state.info, smoothing_iterations=self.cfg.iterations))
+        return state.replace(normals=normals, info={"smoothing_iterations": self.cfg.iterations})

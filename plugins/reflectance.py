@@ -1,0 +1,125 @@
+"""The reflectance stages: ``brdf=basis``, ``weights=qp``, ``normals=lsq`` (METHOD.md steps 1-4)."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import torch
+
+from svflash.config import choices, value_range
+from svflash.reflectance import (ModelOptions, fit_basis, fit_normals, fit_weights, kmeans_weights,
+                                 median_brightness_colours, reflectance_rows)
+from svflash.registry import register
+from svflash.stage import Stage
+from svflash.types import Capture, State
+
+
+def _require_observations(stage: Stage, state: State) -> None:
+    if state.observations is None or len(state.observations) == 0:
+        from svflash.errors import UserError
+        raise UserError(f"{stage.kind}={stage.name} needs observations: run an observe stage before it "
+                        "(pipeline.stages must list observe first)")
+
+
+@register("brdf", "basis")
+class BasisBrdf(Stage):
+    """Basis BRDFs (tabulated-NDF Cook-Torrance) by a per-channel QP over all observations."""
+
+    @dataclass
+    class Config:
+        num_basis: int = value_range(9, 1, 64, help="number of basis BRDFs B (the sweep key)")
+        num_bins: int = value_range(90, 8, 512, help="NDF bins M over theta_h (square-root mapping)")
+        cutoff_degrees: float = value_range(60.0, 10.0, 89.0, help="D = 0 above this half-angle")
+        fresnel: str = choices("constant", "schlick", help="constant F (the paper's) or Schlick with `ior`")
+        ior: float = value_range(1.5, 1.0, 5.0, help="index of refraction for fresnel=schlick")
+        row_weighting: str = choices("cos_sin", "cos", "uniform", help="row weights v cos(theta_i) sin(theta_h)")
+        min_sin_half: float = value_range(0.0, 0.0, 1.0, help="floor of sin(theta_h) in the row weights")
+        seed: int = 0
+        tol: float = value_range(1e-9, 1e-14, 1e-2, help="solver tolerance (relative KKT residual)")
+
+    outputs = ("basis", "weights", "brdf_model", "info")
+
+    def model(self) -> ModelOptions:
+        return ModelOptions(self.cfg.num_bins, self.cfg.cutoff_degrees, self.cfg.fresnel, self.cfg.ior)
+
+    def __call__(self, capture: Capture, state: State) -> State:
+        _require_observations(self, state)
+        observations = state.observations
+        rows = reflectance_rows(observations, state.shading_normals(), self.model(), self.cfg.row_weighting,
+                                self.cfg.min_sin_half)
+        weights = state.weights
+        info = {}
+        if weights is None or weights.shape[1] != self.cfg.num_basis:
+            colours, has = median_brightness_colours(observations.vertex, rows.target, rows.weight,
+                                                     state.num_vertices)
+            weights = kmeans_weights(colours, has, self.cfg.num_basis, self.cfg.seed)
+            info["weights_initialised_by_kmeans"] = True
+        initial = state.basis if state.basis is not None and state.basis.shape[0] == self.cfg.num_basis \
+            and state.basis.shape[2] == self.cfg.num_bins + 1 else None
+        basis, result = fit_basis(rows, observations.vertex, weights, self.model(), initial, tol=self.cfg.tol)
+        summary = result.summary()
+        info.update(basis_iterations=summary["max_iterations"], basis_residual=summary["max_residual"],
+                    basis_converged=summary["converged"] == summary["problems"])
+        model = {"cutoff_degrees": self.cfg.cutoff_degrees, "fresnel": self.cfg.fresnel, "ior": self.cfg.ior}
+        return state.replace(basis=basis.to(state.dtype), weights=weights.to(state.dtype), brdf_model=model,
+                             info=info)
+
+
+@register("weights", "qp")
+class QpWeights(Stage):
+    """Per-vertex blending weights on the simplex by a batched QP (one weight per basis)."""
+
+    @dataclass
+    class Config:
+        row_weighting: str = choices("cos_sin", "cos", "uniform", help="row weights v cos(theta_i) sin(theta_h)")
+        min_sin_half: float = value_range(0.0, 0.0, 1.0, help="floor of sin(theta_h) in the row weights")
+        tol: float = value_range(1e-10, 1e-14, 1e-2, help="solver tolerance (relative KKT residual)")
+        max_iter: int = value_range(3000, 10, 100000, help="solver iterations at most")
+
+    outputs = ("weights", "info")
+
+    def __call__(self, capture: Capture, state: State) -> State:
+        _require_observations(self, state)
+        if state.basis is None:
+            from svflash.errors import UserError
+            raise UserError("weights=qp needs basis BRDFs: put brdf (e.g. brdf=basis) before weights in pipeline.stages")
+        options = _model_of(state)
+        rows = reflectance_rows(state.observations, state.shading_normals(), options, self.cfg.row_weighting,
+                                self.cfg.min_sin_half)
+        weights, result = fit_weights(rows, state.observations.vertex, state.basis, state.num_vertices,
+                                      state.weights, tol=self.cfg.tol, max_iter=self.cfg.max_iter)
+        summary = result.summary()
+        info = dict(weights_iterations=summary["max_iterations"], weights_residual=summary["max_residual"],
+                    weights_converged_fraction=summary["converged"] / max(1, summary["problems"]),
+                    weights_without_data=int(result.no_data.sum()) if result.no_data is not None else 0)
+        return state.replace(weights=weights.to(state.dtype), info=info)
+
+
+def _model_of(state: State) -> ModelOptions:
+    """The model options the state's basis was fitted with."""
+    return ModelOptions(num_bins=state.basis.shape[2] - 1, **state.brdf_model)
+
+
+@register("normals", "lsq")
+class LsqNormals(Stage):
+    """Per-vertex shading normals by weighted least squares from the geometric normal."""
+
+    @dataclass
+    class Config:
+        row_weighting: str = choices("cos_sin", "cos", "uniform", help="row weights v cos(theta_i) sin(theta_h)")
+        min_sin_half: float = value_range(0.0, 0.0, 1.0, help="floor of sin(theta_h) in the row weights")
+        min_observations: int = value_range(5, 2, 10000, help="fewer usable rows keep the geometric normal")
+        max_angle_degrees: float = value_range(75.0, 1.0, 89.0, help="largest tilt from the geometric normal")
+        iterations: int = value_range(15, 1, 500, help="Levenberg-Marquardt iterations at most")
+
+    outputs = ("normals", "info")
+
+    def __call__(self, capture: Capture, state: State) -> State:
+        _require_observations(self, state)
+        if state.basis is None or state.weights is None:
+            from svflash.errors import UserError
+            raise UserError("normals=lsq needs basis BRDFs and weights: put brdf and weights before normals")
+        normals, facts = fit_normals(state.observations, state.geometric_normals(), state.basis, state.weights,
+                                     _model_of(state), self.cfg.row_weighting, self.cfg.min_sin_half,
+                                     self.cfg.min_observations, self.cfg.max_angle_degrees, self.cfg.iterations)
+        return state.replace(normals=normals.to(state.dtype), info=facts)

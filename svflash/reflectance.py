@@ -1,0 +1,286 @@
+"""The reflectance sub-problems of METHOD.md "Solving" steps 1-4, as pure functions.
+
+With observations of vertex p in photo k (radiance L, flash irradiance E/d², light i,
+view o) and the shading normal n:
+
+- reflectance target r = L / (E/d²) / (n·i), the BRDF value the photo implies;
+- row weight ω = v · cos θi · sin θh (v: visibility × the sample's confidence);
+- step 1: initial weights by K-means in CIELAB of each vertex's median-brightness colour;
+- step 2: basis BRDFs given weights, one QP per colour channel over all observations;
+- step 3: weights given the basis, a simplex QP per vertex (one weight per basis shared
+  by the channels);
+- step 4: shading normals given basis and weights, a per-vertex weighted least squares on
+  the radiance (Levenberg-Marquardt on two tangent-plane parameters).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+from torch import Tensor
+
+from svflash.brdf import DesignRows, apply_design, cutoff_index, design_rows, evaluate_brdf, half_vector_angles
+from svflash.geometry.mesh import safe_normalize
+from svflash.types import Observations
+
+__all__ = ["ModelOptions", "ReflectanceRows", "reflectance_rows", "row_weights", "median_brightness_colours",
+           "kmeans_weights", "fit_basis", "fit_weights", "fit_normals", "tangent_frames"]
+
+
+@dataclass(frozen=True)
+class ModelOptions:
+    """The BRDF model's options shared by the stages (an ablation may change them)."""
+    num_bins: int = 90
+    cutoff_degrees: float = 60.0
+    fresnel: str = "constant"
+    ior: float = 1.5
+
+    @property
+    def cutoff(self) -> float:
+        return math.radians(self.cutoff_degrees)
+
+    def brdf_kwargs(self) -> dict:
+        return {"cutoff": self.cutoff, "fresnel": self.fresnel, "ior": self.ior}
+
+
+@dataclass(frozen=True)
+class ReflectanceRows:
+    """Per-observation quantities for a given set of shading normals.
+
+    Attributes:
+        design: the sparse Cook-Torrance rows (``svflash.brdf.DesignRows``), fields ``(N,)``.
+        target: ``(N, C)`` reflectance target r = L / (E/d²) / (n·i) (0 where n·i <= 0).
+        weight: ``(N,)`` row weight ω.
+        cos_light: ``(N,)`` n·i with the shading normal.
+    """
+    design: DesignRows
+    target: Tensor
+    weight: Tensor
+    cos_light: Tensor
+
+
+def row_weights(cos_light: Tensor, theta_h: Tensor, confidence: Tensor, scheme: str = "cos_sin",
+                min_sin_half: float = 0.0) -> Tensor:
+    """``(N,)`` row weights: ``cos_sin`` = v·cos θi·max(sin θh, min_sin_half) (the paper's),
+    ``cos`` = v·cos θi, ``uniform`` = v; v is the confidence, 0 where n·i <= 0."""
+    front = cos_light.clamp_min(0.0)
+    visible = confidence * (front > 0).to(confidence.dtype)
+    if scheme == "uniform":
+        return visible
+    if scheme == "cos":
+        return visible * front
+    if scheme == "cos_sin":
+        return visible * front * torch.sin(theta_h).clamp_min(min_sin_half)
+    raise ValueError(f"row weighting {scheme!r} is not one of cos_sin, cos, uniform")
+
+
+def reflectance_rows(observations: Observations, normals: Tensor, options: ModelOptions,
+                     scheme: str = "cos_sin", min_sin_half: float = 0.0) -> ReflectanceRows:
+    """Design rows, targets and weights of every observation for shading ``normals`` ``(P, 3)``."""
+    normal = normals[observations.vertex]
+    angles = half_vector_angles(observations.light, observations.view, normal)
+    rows = design_rows(observations.light, observations.view, normal, num_bins=options.num_bins,
+                       **options.brdf_kwargs())
+    cos_light = angles.cos_light
+    scale = (observations.irradiance * cos_light.clamp_min(1e-6).unsqueeze(-1))
+    target = torch.where((cos_light > 0).unsqueeze(-1), observations.radiance / scale, torch.zeros_like(scale))
+    weight = row_weights(cos_light, angles.theta_h, observations.confidence, scheme, min_sin_half)
+    return ReflectanceRows(rows, target, weight, cos_light)
+
+
+def median_brightness_colours(vertex: Tensor, colour: Tensor, weight: Tensor, num_vertices: int) -> tuple[Tensor, Tensor]:
+    """Each vertex's colour at the median brightness of its usable observations.
+
+    Args:
+        vertex: ``(N,)`` long; colour: ``(N, C)``; weight: ``(N,)`` (rows with 0 are ignored).
+    Returns:
+        colours ``(P, C)`` and ``(P,)`` bool: the vertex had a usable observation.
+    """
+    usable = weight > 0
+    vertex, colour = vertex[usable], colour[usable]
+    brightness = colour.mean(-1)
+    # sort by vertex, then brightness: one stable sort on brightness, then a stable one on vertex
+    order = torch.argsort(brightness, stable=True)
+    order = order[torch.argsort(vertex[order], stable=True)]
+    counts = torch.bincount(vertex, minlength=num_vertices)
+    starts = torch.cumsum(counts, 0) - counts
+    has = counts > 0
+    median_row = order[(starts + counts // 2)[has]]
+    colours = colour.new_zeros(num_vertices, colour.shape[-1])
+    colours[has] = colour[median_row]
+    return colours, has
+
+
+def kmeans_weights(colours: Tensor, has_colour: Tensor, num_basis: int, seed: int = 0) -> Tensor:
+    """``(P, B)`` one-hot weights from K-means (scipy) of the colours in CIELAB (kornia).
+
+    Colours are linear RGB ``(P, 3)``, scaled by their 99th percentile and clipped to [0, 1]
+    before the sRGB encoding that CIELAB expects. Vertices without a colour get uniform weights.
+    """
+    import kornia
+    import numpy as np
+    from scipy.cluster.vq import kmeans2
+
+    count = colours.shape[0]
+    weights = colours.new_full((count, num_basis), 1.0 / num_basis)
+    known = colours[has_colour]
+    if known.shape[0] == 0:
+        return weights
+    if num_basis == 1:
+        return colours.new_ones(count, 1)
+    scale = torch.quantile(known.max(-1).values.float(), 0.99).clamp_min(1e-12).to(known.dtype)
+    srgb = kornia.color.linear_rgb_to_rgb((known / scale).clamp(0, 1).T.reshape(3, 1, -1).float())
+    lab = kornia.color.rgb_to_lab(srgb).reshape(3, -1).T.double().cpu().numpy()
+    clusters = min(num_basis, len(np.unique(lab.round(6), axis=0)))
+    if clusters > 1:
+        _, labels = kmeans2(lab, clusters, seed=seed, minit="++", missing="raise")
+    else:
+        labels = np.zeros(len(lab), dtype=np.int64)
+    one_hot = torch.zeros(known.shape[0], num_basis, dtype=colours.dtype, device=colours.device)
+    one_hot[torch.arange(known.shape[0]), torch.as_tensor(labels, device=colours.device)] = 1.0
+    weights[has_colour] = one_hot
+    return weights
+
+
+def _basis_columns(design: DesignRows, weights_of_rows: Tensor, num_bins: int) -> tuple[Tensor, Tensor]:
+    """Sparse rows of the basis QP: ``(N, 3B)`` column indices and values."""
+    count, num_basis = weights_of_rows.shape
+    offsets = torch.arange(num_basis, device=weights_of_rows.device) * (num_bins + 1)
+    low = design.index_low.unsqueeze(-1)
+    columns = torch.stack([offsets.expand(count, -1), offsets + 1 + low, offsets + 2 + low], dim=-1)
+    values = torch.stack([design.diffuse.unsqueeze(-1) * weights_of_rows, design.weight_low.unsqueeze(-1) * weights_of_rows,
+                          design.weight_high.unsqueeze(-1) * weights_of_rows], dim=-1)
+    return columns.reshape(count, -1), values.reshape(count, -1)
+
+
+def fit_basis(rows: ReflectanceRows, vertex: Tensor, weights: Tensor, options: ModelOptions,
+              initial: Optional[Tensor] = None, tol: float = 1e-9, max_iter: int = 20000):
+    """Step 2: the basis BRDFs ``(B, C, M + 1)`` given per-vertex ``weights`` ``(P, B)``.
+
+    Returns the basis and the solver's ``QuadraticProgramResult`` (one problem per channel).
+    """
+    from svflash.solvers import accumulate_normal_equations, basis_least_squares
+
+    num_basis, bins = weights.shape[1], options.num_bins
+    columns, values = _basis_columns(rows.design, weights[vertex], bins)
+    equations = accumulate_normal_equations(columns, values, rows.target, rows.weight, num_basis * (bins + 1))
+    start = None if initial is None else initial.permute(1, 0, 2).reshape(initial.shape[1], -1).to(torch.float64)
+    result = basis_least_squares(equations.gram, equations.rhs, cutoff_index(bins, options.cutoff),
+                                 num_bases=num_basis, constant=equations.constant, initial=start, tol=tol,
+                                 max_iter=max_iter)
+    channels = rows.target.shape[1]
+    basis = result.solution.reshape(channels, num_basis, bins + 1).permute(1, 0, 2).contiguous()
+    return basis.to(weights.dtype), result
+
+
+def fit_weights(rows: ReflectanceRows, vertex: Tensor, basis: Tensor, num_vertices: int,
+                initial: Optional[Tensor] = None, tol: float = 1e-10, max_iter: int = 3000):
+    """Step 3: per-vertex simplex weights ``(P, B)`` given the basis (channels share a weight).
+
+    Returns the weights and the solver result (``no_data`` flags vertices without rows).
+    """
+    from svflash.solvers import ragged_simplex_least_squares
+
+    values = apply_design(rows.design, basis)  # (N, B, C)
+    count, num_basis, channels = values.shape
+    design = values.permute(0, 2, 1).reshape(count * channels, num_basis)
+    target = rows.target.reshape(count * channels)
+    weight = rows.weight.repeat_interleave(channels)
+    group = vertex.repeat_interleave(channels)
+    result = ragged_simplex_least_squares(design.to(torch.float64), target.to(torch.float64),
+                                          weight.to(torch.float64), group, num_vertices,
+                                          initial=None if initial is None else initial.to(torch.float64),
+                                          tol=tol, max_iter=max_iter)
+    return result.solution.to(basis.dtype), result
+
+
+def tangent_frames(normals: Tensor) -> tuple[Tensor, Tensor]:
+    """Two unit tangents ``(P, 3)`` orthogonal to each unit normal and to each other."""
+    helper = torch.where((normals[:, 0].abs() < 0.9).unsqueeze(-1),
+                         normals.new_tensor([1.0, 0.0, 0.0]).expand_as(normals),
+                         normals.new_tensor([0.0, 1.0, 0.0]).expand_as(normals))
+    first = safe_normalize(torch.linalg.cross(normals, helper, dim=-1))
+    second = torch.linalg.cross(normals, first, dim=-1)
+    return first, second
+
+
+def _per_vertex_sum(values: Tensor, vertex: Tensor, num_vertices: int) -> Tensor:
+    out = values.new_zeros((num_vertices,) + values.shape[1:])
+    return out.index_add_(0, vertex, values)
+
+
+def fit_normals(observations: Observations, start: Tensor, basis: Tensor, weights: Tensor, options: ModelOptions,
+                scheme: str = "cos_sin", min_sin_half: float = 0.0, min_observations: int = 5,
+                max_angle_degrees: float = 75.0, iterations: int = 20,
+                relative_tol: float = 1e-6) -> tuple[Tensor, dict]:
+    """Step 4: shading normals ``(P, 3)`` by per-vertex weighted least squares on the radiance.
+
+    Minimises Σ_k ω_k ‖f(i, o; n)·(n·i) − L/(E/d²)‖² per vertex over unit n, starting from
+    ``start`` (the geometric normals), with ω from the start normal, by batched
+    Levenberg-Marquardt in two tangent-plane parameters (Jacobians by forward-mode AD).
+    Vertices with fewer than ``min_observations`` usable rows keep their start normal.
+    Stops after ``iterations`` steps or when a step lowers the total cost by less than
+    ``relative_tol`` (relative). Returns the normals and facts for the log.
+    """
+    vertex, count = observations.vertex, start.shape[0]
+    rows = reflectance_rows(observations, start, options, scheme, min_sin_half)
+    root_weight = rows.weight.sqrt().unsqueeze(-1)
+    measured = observations.radiance / observations.irradiance.clamp_min(1e-30)
+    usable_rows = _per_vertex_sum((rows.weight > 0).to(start.dtype), vertex, count)
+    active = usable_rows >= min_observations
+    first, second = tangent_frames(start)
+    row_weights_of = weights[vertex]
+    limit = math.tan(math.radians(max_angle_degrees))
+
+    def normals_of(params: Tensor) -> Tensor:
+        return safe_normalize(start + params[:, :1] * first + params[:, 1:] * second)
+
+    def residual(params: Tensor) -> Tensor:
+        normal = normals_of(params)[vertex]
+        value = evaluate_brdf(basis, row_weights_of, observations.light, observations.view, normal,
+                              **options.brdf_kwargs())
+        cosine = (normal * observations.light).sum(-1, keepdim=True).clamp_min(0.0)
+        return (value * cosine - measured) * root_weight
+
+    def cost(params: Tensor) -> Tensor:
+        return _per_vertex_sum(residual(params).square().sum(-1), vertex, count)
+
+    params = start.new_zeros(count, 2)
+    damping = start.new_full((count,), 1e-3)
+    current = cost(params)
+    initial_cost = current.clone()
+    steps = 0
+    for _ in range(iterations):
+        r, jac_a = torch.func.jvp(residual, (params,), (torch.cat([torch.ones_like(params[:, :1]),
+                                                                   torch.zeros_like(params[:, :1])], 1),))
+        _, jac_b = torch.func.jvp(residual, (params,), (torch.cat([torch.zeros_like(params[:, :1]),
+                                                                   torch.ones_like(params[:, :1])], 1),))
+        jacobian = torch.stack([jac_a, jac_b], dim=-1)  # (N, C, 2)
+        hessian = _per_vertex_sum(torch.einsum("nci,ncj->nij", jacobian, jacobian), vertex, count)
+        gradient = _per_vertex_sum(torch.einsum("nci,nc->ni", jacobian, r), vertex, count)
+        eye = torch.eye(2, dtype=start.dtype, device=start.device)
+        scale = hessian.diagonal(dim1=1, dim2=2).mean(-1).clamp_min(1e-30)
+        system = hessian + (damping * scale).view(-1, 1, 1) * eye
+        step = -torch.linalg.solve(system, gradient.unsqueeze(-1)).squeeze(-1)
+        proposal = params + torch.where(active.unsqueeze(-1), step, torch.zeros_like(step))
+        norm = proposal.norm(dim=-1, keepdim=True)
+        proposal = torch.where(norm > limit, proposal * (limit / norm), proposal)
+        trial = cost(proposal)
+        better = trial < current
+        gain = float(((current - trial).clamp_min(0) * active).sum() / current[active].sum().clamp_min(1e-30)) \
+            if active.any() else 0.0
+        params = torch.where(better.unsqueeze(-1), proposal, params)
+        current = torch.where(better, trial, current)
+        damping = torch.where(better, damping * 0.3, damping * 10.0).clamp(1e-9, 1e9)
+        steps += 1
+        if gain < relative_tol:
+            break
+    normals = torch.where(active.unsqueeze(-1), normals_of(params), start)
+    angle = torch.rad2deg(torch.arccos((normals * start).sum(-1).clamp(-1, 1)))
+    info = {"normals_kept_geometric": int((~active).sum()), "normals_steps": steps,
+            "normals_mean_change_deg": float(angle[active].mean()) if active.any() else 0.0,
+            "normals_cost_ratio": float(current[active].sum() / initial_cost[active].sum().clamp_min(1e-30))
+            if active.any() else 1.0}
+    return normals, info

@@ -1,0 +1,340 @@
+"""Batched least-squares QPs against per-problem reference solvers (proxsuite, scipy nnls)."""
+import math
+
+import numpy as np
+import pytest
+import scipy.optimize
+import torch
+
+from svflash.solvers import (NormalEquations, accelerated_projected_gradient, accumulate_normal_equations,
+                             basis_least_squares, least_squares_objective, nonnegative_least_squares,
+                             project_basis_coefficients, project_simplex, ragged_simplex_least_squares,
+                             simplex_least_squares, weighted_normal_equations)
+
+proxsuite = pytest.importorskip("proxsuite")
+
+
+# ---------------------------------------------------------------- references
+
+def proxsuite_qp(hessian, gradient, equality, equality_rhs, inequality, lower):
+    """min 1/2 x'Hx + g'x, E x = e, C x >= lower; dense PROXQP, eps_abs 1e-10 on a scaled copy."""
+    scale = max(float(np.abs(np.diag(hessian)).max()), 1e-300)
+    size = hessian.shape[0]
+    problem = proxsuite.proxqp.dense.QP(size, equality.shape[0], inequality.shape[0])
+    problem.settings.eps_abs = 1e-10
+    problem.settings.eps_rel = 0.0
+    problem.settings.max_iter = 100000
+    problem.settings.verbose = False
+    problem.init(hessian / scale, gradient / scale, equality if equality.shape[0] else None,
+                 equality_rhs if equality.shape[0] else None, inequality, lower,
+                 np.full(inequality.shape[0], 1e30))
+    problem.solve()
+    return np.array(problem.results.x)
+
+
+def reference_simplex(design, target, weights):
+    bases = design.shape[1]
+    weighted = design * weights[:, None]
+    return proxsuite_qp(weighted.T @ design, -(weighted.T @ target), np.ones((1, bases)), np.ones(1),
+                        np.eye(bases), np.zeros(bases))
+
+
+def random_simplex_problems(problems, rows, bases, seed, conditioning=None, dtype=torch.float64):
+    """Positive designs like BRDF values; optionally nearly collinear columns (ill-conditioned)."""
+    generator = torch.Generator().manual_seed(seed)
+    design = torch.rand(problems, rows, bases, generator=generator, dtype=torch.float64)
+    if conditioning is not None:
+        common = torch.rand(problems, rows, 1, generator=generator, dtype=torch.float64)
+        design = common + conditioning * design
+    design = design * torch.rand(problems, 1, bases, generator=generator, dtype=torch.float64) * 3
+    truth = torch.distributions.Dirichlet(torch.full((bases,), 0.4, dtype=torch.float64)).sample((problems,))
+    target = torch.einsum("pkb,pb->pk", design, truth)
+    target = target + 0.05 * target.abs().mean() * torch.randn(problems, rows, generator=generator, dtype=torch.float64)
+    weights = torch.rand(problems, rows, generator=generator, dtype=torch.float64)
+    weights = weights * (torch.rand(problems, rows, generator=generator) < 0.8)
+    return design.to(dtype), target.to(dtype), weights.to(dtype)
+
+
+def relative_gap(ours, reference):
+    return (ours - reference) / np.maximum(np.abs(reference), 1e-300)
+
+
+def check_simplex_feasible(solution, atol=1e-7):
+    assert torch.all(solution >= 0)
+    assert torch.allclose(solution.sum(-1), torch.ones(solution.shape[0], dtype=solution.dtype), atol=atol)
+
+
+def check_against_reference(design, target, weights, result, tolerance=1e-6):
+    references = np.stack([reference_simplex(d, t, w) for d, t, w in
+                           zip(design.numpy(), target.numpy(), weights.numpy())])
+    ours = least_squares_objective(design, target, weights, result.solution).numpy()
+    theirs = least_squares_objective(design, target, weights, torch.from_numpy(references)).numpy()
+    assert relative_gap(ours, theirs).max() < tolerance
+    return references
+
+
+# ---------------------------------------------------------------- simplex least squares
+
+@pytest.mark.parametrize("conditioning", [None, 1e-3])
+def test_simplex_least_squares_matches_proxsuite(conditioning):
+    design, target, weights = random_simplex_problems(60, 30, 9, seed=1, conditioning=conditioning)
+    result = simplex_least_squares(design, target, weights)
+    check_simplex_feasible(result.solution)
+    check_against_reference(design, target, weights, result)
+    assert torch.all(result.converged)
+    assert torch.all(result.iterations > 0)
+    assert float(result.residual.max()) < 1e-8
+    np.testing.assert_allclose(result.objective.numpy(),
+                               least_squares_objective(design, target, weights, result.solution).numpy(),
+                               rtol=1e-9, atol=1e-12)
+
+
+def test_fista_alone_without_polish_matches_proxsuite():
+    """The projected-gradient core by itself (no active-set polish), Jacobi and plain metric."""
+    design, target, weights = random_simplex_problems(40, 40, 6, seed=2)
+    for metric in ("jacobi", None):
+        result = simplex_least_squares(design, target, weights, polish=False, metric=metric, max_iter=20000)
+        check_simplex_feasible(result.solution)
+        check_against_reference(design, target, weights, result)
+        assert torch.all(result.converged)
+        assert float(result.iterations.float().mean()) > 10  # it really iterated
+
+
+def test_underestimated_lipschitz_is_caught_by_curvature_test():
+    design, target, weights = random_simplex_problems(30, 40, 6, seed=3)
+    gram, linear, constant = weighted_normal_equations(design, target, weights)
+    tiny = torch.full((30,), 1e-3, dtype=torch.float64)
+    result = accelerated_projected_gradient(gram, linear, project_simplex, constant=constant, lipschitz=tiny,
+                                            metric=None, max_iter=20000)
+    true_largest = torch.linalg.eigvalsh(gram)[:, -1]
+    assert torch.all(result.lipschitz >= true_largest * 0.5)  # L was raised towards lambda_max
+    check_simplex_feasible(result.solution)
+    check_against_reference(design, target, weights, result)
+
+
+def test_ill_conditioned_extreme():
+    design, target, weights = random_simplex_problems(40, 25, 9, seed=4, conditioning=1e-5)
+    result = simplex_least_squares(design, target, weights)
+    check_simplex_feasible(result.solution)
+    check_against_reference(design, target, weights, result)
+
+
+def test_warm_start_and_float32():
+    design, target, weights = random_simplex_problems(50, 30, 7, seed=5)
+    exact = simplex_least_squares(design, target, weights)
+    warm = simplex_least_squares(design, target, weights, initial=exact.solution)
+    assert torch.all(warm.iterations <= exact.iterations)
+    single = simplex_least_squares(design.float(), target.float(), weights.float())
+    assert single.solution.dtype == torch.float32
+    check_simplex_feasible(single.solution, atol=1e-5)
+    ours = least_squares_objective(design, target, weights, single.solution.double())
+    assert float(relative_gap(ours.numpy(), exact.objective.numpy()).max()) < 1e-4
+
+
+def test_ragged_equals_padded_and_flags_empty_groups():
+    design, target, weights = random_simplex_problems(30, 20, 5, seed=6)
+    weights[7] = 0  # a vertex that is never seen
+    padded = simplex_least_squares(design, target, weights)
+    generator = torch.Generator().manual_seed(0)
+    keep = weights.reshape(-1) > 0
+    rows = design.reshape(-1, 5)[keep]
+    values = target.reshape(-1)[keep]
+    row_weights = weights.reshape(-1)[keep]
+    group = torch.arange(30).repeat_interleave(20)[keep]
+    order = torch.randperm(rows.shape[0], generator=generator)  # unsorted groups
+    ragged = ragged_simplex_least_squares(rows[order], values[order], row_weights[order], group[order], 30)
+    assert ragged.solution.shape == (30, 5)
+    torch.testing.assert_close(ragged.solution, padded.solution, atol=1e-9, rtol=0)
+    torch.testing.assert_close(ragged.objective, padded.objective, atol=1e-10, rtol=1e-9)
+    assert bool(ragged.no_data[7]) and int(ragged.no_data.sum()) == 1
+    assert torch.allclose(ragged.solution[7], torch.full((5,), 0.2, dtype=torch.float64))
+    assert bool(padded.no_data[7])
+
+
+# ---------------------------------------------------------------- non-negative least squares
+
+@pytest.mark.parametrize("conditioning", [None, 1e-3])
+def test_nonnegative_least_squares_matches_scipy_nnls(conditioning):
+    design, target, weights = random_simplex_problems(40, 30, 8, seed=7, conditioning=conditioning)
+    target = target - 0.3 * target.mean()  # some coordinates at zero
+    result = nonnegative_least_squares(design, target, weights)
+    assert torch.all(result.solution >= 0)
+    root = weights.sqrt()
+    for p in range(40):
+        reference, _ = scipy.optimize.nnls((design[p] * root[p, :, None]).numpy(), (target[p] * root[p]).numpy())
+        ours = float(least_squares_objective(design[p:p + 1], target[p:p + 1], weights[p:p + 1],
+                                             result.solution[p:p + 1]))
+        theirs = float(least_squares_objective(design[p:p + 1], target[p:p + 1], weights[p:p + 1],
+                                               torch.from_numpy(reference).unsqueeze(0)))
+        assert (ours - theirs) / theirs < 1e-6
+
+
+def test_nonnegative_fista_alone():
+    design, target, weights = random_simplex_problems(20, 40, 5, seed=8)
+    result = nonnegative_least_squares(design, target - 0.2 * target.mean(), weights, polish=False, max_iter=20000)
+    root = weights.sqrt()
+    for p in range(20):
+        reference, _ = scipy.optimize.nnls((design[p] * root[p, :, None]).numpy(),
+                                           ((target[p] - 0.2 * target.mean()) * root[p]).numpy())
+        theirs = 0.5 * np.sum(weights[p].numpy() * ((design[p].numpy() @ reference) - (target[p] - 0.2 * target.mean()).numpy()) ** 2)
+        assert (float(result.objective[p]) - theirs) / theirs < 1e-6
+
+
+# ---------------------------------------------------------------- normal equations
+
+def dense_rows(indices, values, columns):
+    dense = np.zeros((indices.shape[0], columns))
+    for i in range(indices.shape[0]):
+        for s in range(indices.shape[1]):
+            dense[i, indices[i, s]] += values[i, s]
+    return dense
+
+
+@pytest.mark.parametrize("min_group_rows", [1, 10 ** 9])
+def test_accumulate_normal_equations_matches_dense(min_group_rows):
+    """Grouped (matrix product per pattern) and scatter paths, repeated columns, chunks."""
+    generator = torch.Generator().manual_seed(9)
+    rows, columns = 3000, 25
+    patterns = torch.randint(0, columns, (12, 4), generator=generator)
+    patterns[0, 1] = patterns[0, 0]  # a repeated column inside a row
+    indices = patterns[torch.randint(0, 12, (rows,), generator=generator)]
+    indices[:300] = torch.randint(0, columns, (300, 4), generator=generator)  # unique patterns too
+    values = torch.rand(rows, 4, generator=generator, dtype=torch.float64)
+    targets = torch.rand(rows, 3, generator=generator, dtype=torch.float64)
+    weights = torch.rand(rows, generator=generator, dtype=torch.float64)
+    equations = accumulate_normal_equations(indices, values, targets, weights, columns, chunk_size=700,
+                                            min_group_rows=min_group_rows)
+    dense = dense_rows(indices.numpy(), values.numpy(), columns)
+    w = weights.numpy()
+    np.testing.assert_allclose(equations.gram.numpy(), (dense * w[:, None]).T @ dense, rtol=1e-12, atol=1e-10)
+    np.testing.assert_allclose(equations.rhs.numpy(), ((dense * w[:, None]).T @ targets.numpy()).T, rtol=1e-12, atol=1e-10)
+    np.testing.assert_allclose(equations.constant.numpy(), 0.5 * (w[:, None] * targets.numpy() ** 2).sum(0), rtol=1e-12)
+    assert equations.rows == rows
+    # Streaming: two calls into the same accumulators equal one call.
+    half = NormalEquations.zeros(columns, 3)
+    accumulate_normal_equations(indices[:1500], values[:1500], targets[:1500], weights[:1500], columns, out=half)
+    accumulate_normal_equations(indices[1500:], values[1500:], targets[1500:], weights[1500:], columns, out=half)
+    np.testing.assert_allclose(half.gram.numpy(), equations.gram.numpy(), rtol=1e-12, atol=1e-10)
+
+
+def test_accumulate_per_channel_weights_and_vector_targets():
+    generator = torch.Generator().manual_seed(10)
+    indices = torch.randint(0, 10, (500, 3), generator=generator)
+    values = torch.rand(500, 3, generator=generator, dtype=torch.float64)
+    targets = torch.rand(500, 2, generator=generator, dtype=torch.float64)
+    weights = torch.rand(500, 2, generator=generator, dtype=torch.float64)
+    equations = accumulate_normal_equations(indices, values, targets, weights, 10)
+    dense = dense_rows(indices.numpy(), values.numpy(), 10)
+    assert equations.gram.shape == (2, 10, 10)
+    for c in range(2):
+        w = weights[:, c].numpy()
+        np.testing.assert_allclose(equations.gram[c].numpy(), (dense * w[:, None]).T @ dense, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(equations.rhs[c].numpy(), (dense * w[:, None]).T @ targets[:, c].numpy(), rtol=1e-12)
+    single = accumulate_normal_equations(indices, values, targets[:, 0], weights[:, 0], 10)
+    assert single.rhs.shape == (10,) and single.constant.shape == ()
+    np.testing.assert_allclose(single.gram.numpy(), equations.gram[0].numpy(), rtol=1e-12)
+
+
+# ---------------------------------------------------------------- basis least squares
+
+def basis_reference(gram, rhs, num_bases, bins, cutoff):
+    size = num_bases * (bins + 1)
+    equalities, inequalities = [], []
+    for b in range(num_bases):
+        offset = b * (bins + 1)
+        row = np.zeros(size); row[offset] = 1; inequalities.append(row)
+        for j in range(min(cutoff, bins)):
+            row = np.zeros(size); row[offset + 1 + j] = 1
+            if j + 1 < min(cutoff, bins):
+                row[offset + 2 + j] = -1
+            inequalities.append(row)
+        for j in range(cutoff, bins):
+            row = np.zeros(size); row[offset + 1 + j] = 1; equalities.append(row)
+    equality = np.array(equalities).reshape(-1, size)
+    return proxsuite_qp(gram, -rhs, equality, np.zeros(equality.shape[0]), np.array(inequalities),
+                        np.zeros(len(inequalities)))
+
+
+def cook_torrance_rows(count, num_bases, bins, seed):
+    """Sparse rows w_b [1/pi, g(1-a), g a] at (diffuse, node j, node j+1) of every basis."""
+    generator = torch.Generator().manual_seed(seed)
+    position = torch.sqrt(torch.rand(count, generator=generator, dtype=torch.float64) * 0.95) * (bins - 1)
+    lower = position.floor().clamp(0, bins - 2)
+    upper = position - lower
+    lower = lower.long()
+    g = 0.25 / torch.cos(position / (bins - 1) * 1.2) ** 2
+    mix = torch.distributions.Dirichlet(torch.full((num_bases,), 0.5, dtype=torch.float64)).sample((count,))
+    local = torch.stack([torch.full_like(g, 1 / math.pi), g * (1 - upper), g * upper], -1)
+    values = (mix.unsqueeze(-1) * local.unsqueeze(1)).reshape(count, -1)
+    offsets = torch.arange(num_bases).unsqueeze(0) * (bins + 1)
+    columns = torch.stack([offsets.expand(count, -1), offsets + 1 + lower.unsqueeze(-1),
+                           offsets + 2 + lower.unsqueeze(-1)], -1).reshape(count, -1)
+    nodes = torch.arange(bins, dtype=torch.float64)
+    true = torch.stack([torch.cat([torch.tensor([0.3 + 0.2 * b]), 2.0 * torch.exp(-nodes / (2 + 3 * b))])
+                        for b in range(num_bases)])  # (B, M + 1), smooth decreasing lobes
+    dense = torch.zeros(count, num_bases * (bins + 1), dtype=torch.float64)
+    dense.scatter_add_(1, columns, values)
+    clean = dense @ true.reshape(-1)
+    targets = torch.stack([clean * (1 + 0.1 * torch.randn(count, generator=generator, dtype=torch.float64))
+                           for _ in range(3)], -1)
+    weights = torch.rand(count, generator=generator, dtype=torch.float64)
+    return columns, values, targets, weights
+
+
+@pytest.mark.parametrize("cutoff", [9, 14])
+def test_basis_least_squares_matches_proxsuite(cutoff):
+    num_bases, bins = 3, 14
+    columns, values, targets, weights = cook_torrance_rows(20000, num_bases, bins, seed=11)
+    size = num_bases * (bins + 1)
+    equations = accumulate_normal_equations(columns, values, targets, weights, size)
+    result = basis_least_squares(equations.gram, equations.rhs, cutoff, num_bases=num_bases,
+                                 constant=equations.constant)
+    assert result.solution.shape == (3, size)
+    blocks = result.solution.reshape(3, num_bases, bins + 1)
+    assert torch.all(blocks[..., 0] >= 0)
+    lobe = blocks[..., 1:]
+    assert torch.all(lobe[..., 1:] <= lobe[..., :-1])  # exactly monotone
+    assert torch.all(lobe >= 0)
+    assert torch.all(lobe[..., cutoff:] == 0)          # exactly zero past the cut-off
+    gram = equations.gram.numpy()
+    for c in range(3):
+        reference = basis_reference(gram, equations.rhs[c].numpy(), num_bases, bins, cutoff)
+        objective = lambda x: 0.5 * x @ gram @ x - equations.rhs[c].numpy() @ x + float(equations.constant[c])
+        assert relative_gap(objective(result.solution[c].numpy()), objective(reference)) < 1e-6
+    assert torch.all(result.converged)
+    assert float(result.residual.max()) < 1e-6
+
+
+def test_basis_fista_alone_and_projection_is_feasible():
+    num_bases, bins, cutoff = 2, 10, 7
+    columns, values, targets, weights = cook_torrance_rows(5000, num_bases, bins, seed=12)
+    size = num_bases * (bins + 1)
+    equations = accumulate_normal_equations(columns, values, targets, weights, size)
+    result = basis_least_squares(equations.gram, equations.rhs, cutoff, num_bases=num_bases,
+                                 constant=equations.constant, polish=False, max_iter=50000)
+    blocks = result.solution.reshape(3, num_bases, bins + 1)
+    torch.testing.assert_close(project_basis_coefficients(blocks, cutoff), blocks, atol=0, rtol=0)
+    gram = equations.gram.numpy()
+    for c in range(3):
+        reference = basis_reference(gram, equations.rhs[c].numpy(), num_bases, bins, cutoff)
+        objective = lambda x: 0.5 * x @ gram @ x - equations.rhs[c].numpy() @ x + float(equations.constant[c])
+        assert relative_gap(objective(result.solution[c].numpy()), objective(reference)) < 1e-6
+
+
+# ---------------------------------------------------------------- devices
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA is not available on this machine")
+def test_cuda_path_runs_and_agrees_with_cpu():
+    design, target, weights = random_simplex_problems(200, 30, 9, seed=13)
+    cpu = simplex_least_squares(design, target, weights)
+    for dtype in (torch.float64, torch.float32):
+        gpu = simplex_least_squares(design.cuda().to(dtype), target.cuda().to(dtype), weights.cuda().to(dtype))
+        assert gpu.solution.is_cuda and gpu.solution.dtype == dtype
+        atol = 1e-7 if dtype == torch.float64 else 1e-3
+        torch.testing.assert_close(gpu.solution.double().cpu(), cpu.solution, atol=atol, rtol=0)
+    num_bases, bins = 2, 10
+    columns, values, targets, row_weights = cook_torrance_rows(3000, num_bases, bins, seed=14)
+    equations = accumulate_normal_equations(columns.cuda(), values.cuda(), targets.cuda(), row_weights.cuda(),
+                                            num_bases * (bins + 1))
+    result = basis_least_squares(equations.gram, equations.rhs, 7, num_bases=num_bases, constant=equations.constant)
+    assert result.solution.is_cuda and torch.all(result.converged)
