@@ -15,7 +15,6 @@ import os
 import resource
 import time
 
-import numpy as np
 import torch
 
 
@@ -52,7 +51,6 @@ def main() -> None:
     parser.add_argument("--json", default="")
     args = parser.parse_args()
 
-    from svflash.render import observe as observe_module
     from svflash.render.observe import VisibilityOptions, observe
     from svflash.synth import orbit_cameras
     from svflash.types import Capture, Flash

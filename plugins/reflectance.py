@@ -1,10 +1,8 @@
 """The reflectance stages: ``brdf=basis``, ``weights=qp``, ``normals=lsq`` (METHOD.md steps 1-4)."""
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
-import torch
 
 from svflash.config import choices, value_range
 from svflash.reflectance import (ModelOptions, fit_basis, fit_normals, fit_weights, kmeans_weights,
@@ -36,6 +34,7 @@ class BasisBrdf(Stage):
         min_sin_half: float = value_range(0.0, 0.0, 1.0, help="floor of sin(theta_h) in the row weights")
         seed: int = 0
         tol: float = value_range(1e-9, 1e-14, 1e-2, help="solver tolerance (relative KKT residual)")
+        ridge: float = value_range(1e-8, 0.0, 1e-2, help="minimum-norm tie-break for unobserved NDF bins")
 
     outputs = ("basis", "weights", "brdf_model", "info")
 
@@ -56,7 +55,8 @@ class BasisBrdf(Stage):
             info["weights_initialised_by_kmeans"] = True
         initial = state.basis if state.basis is not None and state.basis.shape[0] == self.cfg.num_basis \
             and state.basis.shape[2] == self.cfg.num_bins + 1 else None
-        basis, result = fit_basis(rows, observations.vertex, weights, self.model(), initial, tol=self.cfg.tol)
+        basis, result = fit_basis(rows, observations.vertex, weights, self.model(), initial, tol=self.cfg.tol,
+                                  ridge=self.cfg.ridge)
         summary = result.summary()
         info.update(basis_iterations=summary["max_iterations"], basis_residual=summary["max_residual"],
                     basis_converged=summary["converged"] == summary["problems"])

@@ -279,7 +279,7 @@ def _light_for(lights: dict, name: str):
 
 def command_render(arguments: List[str]) -> int:
     import torch
-    from tqdm.auto import tqdm
+    from svflash.progress import progress_bar
 
     from svflash.config import ConfigError
     from svflash.io.capture import read_flash
@@ -310,7 +310,7 @@ def command_render(arguments: List[str]) -> int:
     sizes = {(p.width, p.height) for p in poses.values()}
     rasterizers = {}
     try:
-        for name, pose in tqdm(sorted(poses.items()), desc="rendering", leave=False):
+        for name, pose in progress_bar(sorted(poses.items()), "rendering"):
             size = (pose.width, pose.height)
             if size not in rasterizers:
                 rasterizers[size] = Rasterizer(state.vertices, state.faces, *size)

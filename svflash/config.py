@@ -12,7 +12,6 @@ from __future__ import annotations
 from svflash.errors import UserError
 
 import dataclasses
-import enum
 import typing
 from dataclasses import dataclass, field
 from typing import Any, List, Optional
@@ -152,6 +151,3 @@ def stage_from_config(kind: str, node) -> Optional[object]:
     validate_fields(config, kind)
     return cls(config)
 
-
-def enum_values(enum_cls: type[enum.Enum]) -> list:
-    return [member.name for member in enum_cls]

@@ -113,8 +113,11 @@ def run_pipeline(cfg, output: Path) -> dict:
     from svflash.io.result import save_result
     from svflash.registry import KINDS
 
+    from svflash.progress import set_enabled
+
     output = Path(output)
     output.mkdir(parents=True, exist_ok=True)
+    set_enabled(cfg.progress)
     torch.manual_seed(cfg.seed)
     device = resolve_device(cfg.device)
     dtype = getattr(torch, cfg.dtype)

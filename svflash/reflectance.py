@@ -156,18 +156,27 @@ def _basis_columns(design: DesignRows, weights_of_rows: Tensor, num_bins: int) -
 
 
 def fit_basis(rows: ReflectanceRows, vertex: Tensor, weights: Tensor, options: ModelOptions,
-              initial: Optional[Tensor] = None, tol: float = 1e-9, max_iter: int = 20000):
+              initial: Optional[Tensor] = None, tol: float = 1e-9, max_iter: int = 20000, ridge: float = 1e-8):
     """Step 2: the basis BRDFs ``(B, C, M + 1)`` given per-vertex ``weights`` ``(P, B)``.
 
+    ``ridge`` (relative to the mean diagonal of each channel's Gram matrix) adds
+    ``ridge · mean(diag) · ||f||²``: a minimum-norm tie-break for coefficients the data do not
+    determine (NDF bins no observation reaches, e.g. θh below the smallest observed
+    half-angle, which would otherwise take any value the monotonicity allows); at 1e-8 it
+    changes observed coefficients by far less than the noise. Not a smoothness term.
     Returns the basis and the solver's ``QuadraticProgramResult`` (one problem per channel).
     """
     from svflash.solvers import accumulate_normal_equations, basis_least_squares
 
     num_basis, bins = weights.shape[1], options.num_bins
     columns, values = _basis_columns(rows.design, weights[vertex], bins)
-    equations = accumulate_normal_equations(columns, values, rows.target, rows.weight, num_basis * (bins + 1))
+    size = num_basis * (bins + 1)
+    equations = accumulate_normal_equations(columns, values, rows.target, rows.weight, size)
+    gram = equations.channel_gram()
+    scale = gram.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1e-300)
+    gram = gram + ridge * scale.view(-1, 1, 1) * torch.eye(size, dtype=gram.dtype, device=gram.device)
     start = None if initial is None else initial.permute(1, 0, 2).reshape(initial.shape[1], -1).to(torch.float64)
-    result = basis_least_squares(equations.gram, equations.rhs, cutoff_index(bins, options.cutoff),
+    result = basis_least_squares(gram, equations.rhs, cutoff_index(bins, options.cutoff),
                                  num_bases=num_basis, constant=equations.constant, initial=start, tol=tol,
                                  max_iter=max_iter)
     channels = rows.target.shape[1]

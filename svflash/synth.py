@@ -10,13 +10,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Optional
+from typing import List
 
 import numpy as np
 import torch
 import yaml
 
-from svflash.geometry.mesh import safe_normalize, vertex_normals
+from svflash.geometry.mesh import vertex_normals
 from svflash.types import Cameras, Capture, Flash, State
 
 __all__ = ["SynthOptions", "procedural_mesh", "load_synth_mesh", "ground_truth_state", "orbit_cameras",
@@ -158,7 +158,7 @@ def _names(count: int) -> List[str]:
 
 def make_capture(options: SynthOptions, progress: bool = True) -> dict:
     """Write a synthetic capture to ``options.out``; returns a summary dict."""
-    from tqdm.auto import tqdm
+    from svflash.progress import progress_bar
 
     from svflash.io.colmap import write_model
     from svflash.io.images import write_exr, write_png
@@ -186,7 +186,7 @@ def make_capture(options: SynthOptions, progress: bool = True) -> dict:
     file_names, exposure_of, brackets = [], {}, {}
     clipped = 0.0
     with Rasterizer(state.vertices, state.faces, options.resolution, options.resolution) as raster:
-        for k in tqdm(range(count), desc="rendering synthetic photos", disable=not progress):
+        for k in progress_bar(range(count), "rendering synthetic photos", progress, leave=True):
             image, covered = render_view(state, cameras.intrinsics[k], cameras.world_to_camera[k],
                                          options.resolution, options.resolution, flash_light(capture, k),
                                          rasterizer=raster)

@@ -19,6 +19,8 @@ def run_cli(*arguments):
     ("observe.edge_factor=-1", "observe.edge_factor=-1.0 is out of range; it must be between 0.0 and 10.0"),
     ("observe.platform=vulkan", "choose one of: auto, egl, osmesa"),
     ("geometry=no_such_stage", "geometry=no_such_stage: no such option; available for geometry: none"),
+    ("brdf.num_basis=0", "brdf.num_basis=0 is out of range; it must be between 1 and 64"),
+    ("brdf.fresnel=fixed", "brdf.fresnel='fixed' is not allowed; choose one of: constant, schlick"),
     ("dtype=float16", "dtype='float16' is not allowed; choose one of: float32, float64"),
     ("foo=1", "unknown config key 'foo'; allowed keys there: capture, output"),
     ("+bar=1", "unknown config key 'bar'"),
@@ -72,10 +74,13 @@ def test_user_error_during_run_is_one_line(tmp_path, synthetic_capture):
 def test_multirun_sweep(tmp_path, synthetic_capture, launcher):
     out = tmp_path / "sweep"
     result = run_cli("run", "-m", f"capture={synthetic_capture}", f"output={out}", "progress=false",
-                     "observe.edge_factor=0.25,1.0", f"hydra/launcher={launcher}")
+                     "brdf.num_basis=1,2", f"hydra/launcher={launcher}")
     assert result.returncode == 0, result.stderr[-3000:]
     jobs = sorted(p for p in out.iterdir() if p.is_dir() and (p / "metrics.json").is_file())
     assert len(jobs) == 2, list(out.iterdir())
-    factors = sorted(float(next(line.split(":")[1] for line in (job / "config.yaml").read_text().splitlines()
-                                if line.strip().startswith("edge_factor"))) for job in jobs)
-    assert factors == [0.25, 1.0]
+    import yaml
+    counts = sorted(yaml.safe_load((job / "config.yaml").read_text())["brdf"]["num_basis"] for job in jobs)
+    assert counts == [1, 2]
+    for job in jobs:
+        basis = json.loads((job / "basis.json").read_text())
+        assert basis["num_basis"] == yaml.safe_load((job / "config.yaml").read_text())["brdf"]["num_basis"]

@@ -1,7 +1,6 @@
 """The reflectance sub-problems against ground truth and slow references."""
 import math
 
-import numpy as np
 import pytest
 import torch
 
@@ -80,7 +79,7 @@ def test_basis_fit_reproduces_exact_observations_given_true_weights(exact):
     rows = reflectance_rows(truth.observations, truth.normals, options)
     vertex = truth.observations.vertex
     assert weighted_relative_residual(rows, truth.basis, truth.weights, vertex) < 1e-12
-    basis, result = fit_basis(rows, vertex, truth.weights, options, tol=1e-12)
+    basis, result = fit_basis(rows, vertex, truth.weights, options, tol=1e-12, ridge=0.0)
     assert bool(result.converged.all())
     assert weighted_relative_residual(rows, basis, truth.weights, vertex) < 1e-5
     assert torch.allclose(basis[:, :, 0], truth.basis[:, :, 0], rtol=1e-3)  # diffuse albedo
@@ -88,6 +87,21 @@ def test_basis_fit_reproduces_exact_observations_given_true_weights(exact):
     assert torch.all(ndf[..., 1:] <= ndf[..., :-1]) and torch.all(ndf >= 0)
     from svflash.brdf import cutoff_index
     assert torch.all(ndf[..., cutoff_index(90):] == 0)
+
+
+def test_ridge_fills_unobserved_bins_without_moving_the_fit(exact):
+    truth = exact
+    options = ModelOptions()
+    rows = reflectance_rows(truth.observations, truth.normals, options)
+    vertex = truth.observations.vertex
+    tied, _ = fit_basis(rows, vertex, truth.weights, options, tol=1e-12, ridge=1e-8)
+    assert weighted_relative_residual(rows, tied, truth.weights, vertex) < 1e-4
+    # bins below the smallest observed half-angle: the ridge makes them equal the first observed bin
+    from svflash.brdf import half_vector_angles, interpolation_indices
+    theta = half_vector_angles(truth.observations.light, truth.observations.view, truth.normals[vertex]).theta_h
+    first = int(interpolation_indices(theta[rows.weight > 0], 90)[0].min())
+    ndf = tied[:, :, 1:]
+    assert torch.allclose(ndf[..., :first + 1], ndf[..., first:first + 1].expand_as(ndf[..., :first + 1]))
 
 
 def test_weight_fit_recovers_true_weights(exact):

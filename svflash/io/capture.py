@@ -168,7 +168,7 @@ def _falloff_tensors(flash: dict, dtype):
 def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device="cpu",
                  progress: bool = False) -> Capture:
     """Read a capture directory into a ``Capture`` (all photos in the training split)."""
-    from tqdm.auto import tqdm
+    from svflash.progress import progress_bar
 
     root = Path(root)
     if not root.is_dir():
@@ -188,7 +188,7 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
 
     names, photos, masks, confidences, intrinsics, extrinsics = [], [], [], [], [], []
     size = None
-    for name, members in tqdm(groups.items(), desc="reading photos", disable=not progress, leave=False):
+    for name, members in progress_bar(groups.items(), "reading photos", progress, total=len(groups)):
         pose = next((poses[m.name] for m in members if m.name in poses), None)
         if pose is None:
             raise CaptureError(f"{members[0]}: has no pose in {model_dir}; remove the photo or re-run SfM with it")

@@ -14,7 +14,6 @@ from __future__ import annotations
 from svflash.errors import UserError
 
 import json
-import math
 from pathlib import Path
 from typing import Optional
 

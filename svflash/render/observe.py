@@ -12,9 +12,7 @@ tolerance = max(edge_factor · mean edge length, pixel_factor · pixel footprint
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -170,7 +168,7 @@ def visible_in_photo(vertices: Tensor, normals: Tensor, depth_map: Tensor, mask:
 def observe(capture: Capture, vertices: Tensor, faces: Tensor, options: VisibilityOptions = VisibilityOptions(),
             progress: bool = False) -> Observations:
     """Observations of every vertex in every photo of ``capture``, packed by vertex."""
-    from tqdm.auto import tqdm
+    from svflash.progress import progress_bar
 
     from svflash.render.rasterize import Rasterizer
 
@@ -182,7 +180,7 @@ def observe(capture: Capture, vertices: Tensor, faces: Tensor, options: Visibili
     upscale = torch.diag(torch.tensor([factor, factor, 1.0], dtype=vertices.dtype, device=vertices.device))
     with Rasterizer(vertices, faces, capture.cameras.width * factor, capture.cameras.height * factor,
                     options.platform, face_ids=False) as raster:
-        for k in tqdm(range(len(capture)), desc="observing", disable=not progress, leave=False):
+        for k in progress_bar(range(len(capture)), "observing", progress):
             intrinsics = capture.cameras.intrinsics[k]
             world_to_camera = capture.cameras.world_to_camera[k]
             depth_map = torch.from_numpy(raster.depth(upscale @ intrinsics, world_to_camera)).to(vertices.device,

@@ -14,7 +14,6 @@ import os
 from typing import Optional, Tuple
 
 import numpy as np
-import torch
 from torch import Tensor
 
 __all__ = ["choose_platform", "Rasterizer", "opencv_to_opengl_pose", "decode_face_ids"]

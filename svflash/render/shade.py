@@ -7,7 +7,7 @@ uses: the same renderer compared with the photos inside the masks.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict, Iterable, Optional, Sequence
+from typing import Dict, Iterable, Optional
 
 import torch
 from torch import Tensor
@@ -139,14 +139,14 @@ def flash_light(capture: Capture, index: int) -> PointLight:
 def render_capture_views(state: State, capture: Capture, indices: Optional[Iterable[int]] = None,
                          brdf: Optional[BrdfOptions] = None, progress: bool = False):
     """Yield ``(index, radiance (C, H, W), coverage (H, W))`` for photos of ``capture`` lit by their flash."""
-    from tqdm.auto import tqdm
+    from svflash.progress import progress_bar
 
     from svflash.render.rasterize import Rasterizer
 
     indices = list(range(len(capture))) if indices is None else list(indices)
     width, height = capture.cameras.width, capture.cameras.height
     with Rasterizer(state.vertices, state.faces, width, height) as raster:
-        for k in tqdm(indices, desc="rendering", disable=not progress, leave=False):
+        for k in progress_bar(indices, "rendering", progress):
             image, covered = render_view(state, capture.cameras.intrinsics[k], capture.cameras.world_to_camera[k],
                                          width, height, flash_light(capture, k), brdf, raster)
             yield k, image, covered

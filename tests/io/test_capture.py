@@ -121,7 +121,6 @@ def test_bad_input_names_the_file_and_the_fix(tmp_path, synthetic_capture, how, 
 
 
 def test_bad_capture_through_the_cli_is_one_line(tmp_path, synthetic_capture, capsys):
-    from svflash.cli import main
 
     capture = break_capture(synthetic_capture, tmp_path, "mask_size")
     import subprocess, sys

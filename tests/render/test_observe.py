@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from svflash.geometry.mesh import safe_normalize, vertex_normals
-from svflash.render.observe import VisibilityOptions, observe, project_points, sample_bilinear
+from svflash.render.observe import observe, project_points
 from svflash.synth import orbit_cameras, procedural_mesh
 from svflash.types import Capture, Flash
 

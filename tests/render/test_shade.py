@@ -5,14 +5,12 @@ import subprocess
 import sys
 
 import numpy as np
-import pytest
 import torch
 
 from svflash.brdf import shade
 from svflash.geometry.mesh import safe_normalize
 from svflash.io.images import read_image
 from svflash.render.shade import PointLight, pixel_rays, render_view
-from svflash.testing import small_scene
 
 
 def embree_render(state, intrinsics, world_to_camera, width, height, light):

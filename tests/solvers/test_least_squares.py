@@ -8,7 +8,8 @@ import torch
 
 from svflash.solvers import (NormalEquations, accelerated_projected_gradient, accumulate_normal_equations,
                              basis_least_squares, least_squares_objective, nonnegative_least_squares,
-                             project_basis_coefficients, project_simplex, ragged_simplex_least_squares,
+                             polish_simplex_face, project_basis_coefficients, project_simplex,
+                             quadratic_objective, ragged_simplex_least_squares, refine_basis_active_set,
                              simplex_least_squares, weighted_normal_equations)
 
 proxsuite = pytest.importorskip("proxsuite")
@@ -100,16 +101,49 @@ def test_fista_alone_without_polish_matches_proxsuite():
         assert float(result.iterations.float().mean()) > 10  # it really iterated
 
 
+def test_momentum_accelerates():
+    """Plain projected gradient needs ~77k iterations here; FISTA with restart ~1.4k."""
+    design, target, weights = random_simplex_problems(20, 40, 6, seed=2, conditioning=0.05)
+    result = simplex_least_squares(design, target, weights, polish=False, max_iter=6000)
+    assert torch.all(result.converged)
+    assert float(result.iterations.float().mean()) < 4000
+    check_against_reference(design, target, weights, result)
+
+
 def test_underestimated_lipschitz_is_caught_by_curvature_test():
     design, target, weights = random_simplex_problems(30, 40, 6, seed=3)
     gram, linear, constant = weighted_normal_equations(design, target, weights)
     tiny = torch.full((30,), 1e-3, dtype=torch.float64)
     result = accelerated_projected_gradient(gram, linear, project_simplex, constant=constant, lipschitz=tiny,
                                             metric=None, max_iter=20000)
-    true_largest = torch.linalg.eigvalsh(gram)[:, -1]
-    assert torch.all(result.lipschitz >= true_largest * 0.5)  # L was raised towards lambda_max
+    # L was raised by orders of magnitude (on the simplex only the curvature along feasible
+    # steps, sum d = 0, matters, so it may stay below lambda_max(A)).
+    assert torch.all(result.lipschitz > 1000 * tiny)
     check_simplex_feasible(result.solution)
     check_against_reference(design, target, weights, result)
+
+
+def test_reports_unconverged_problems_honestly():
+    design, target, weights = random_simplex_problems(20, 30, 9, seed=15, conditioning=1e-4)
+    result = simplex_least_squares(design, target, weights, polish=False, max_iter=7, check_every=5)
+    assert torch.all(result.iterations == 7)
+    assert not bool(result.converged.any())
+    assert float(result.residual.min()) > 1e-10
+    check_simplex_feasible(result.solution)
+
+
+def test_simplex_active_set_alone_from_uniform():
+    """The polish by itself (no gradient steps) reaches the optimum from the uniform point."""
+    design, target, weights = random_simplex_problems(50, 30, 9, seed=16, conditioning=1e-3)
+    gram, linear, constant = weighted_normal_equations(design, target, weights)
+    uniform = torch.full((50, 9), 1 / 9, dtype=torch.float64)
+    refined = polish_simplex_face(gram, linear, uniform, rounds=40)
+    check_simplex_feasible(refined, atol=1e-12)
+    ours = quadratic_objective(gram, linear, refined, constant).numpy()
+    references = np.stack([reference_simplex(d, t, w) for d, t, w in
+                           zip(design.numpy(), target.numpy(), weights.numpy())])
+    theirs = least_squares_objective(design, target, weights, torch.from_numpy(references)).numpy()
+    assert relative_gap(ours, theirs).max() < 1e-9
 
 
 def test_ill_conditioned_extreme():
@@ -255,8 +289,12 @@ def basis_reference(gram, rhs, num_bases, bins, cutoff):
                         np.zeros(len(inequalities)))
 
 
-def cook_torrance_rows(count, num_bases, bins, seed):
-    """Sparse rows w_b [1/pi, g(1-a), g a] at (diffuse, node j, node j+1) of every basis."""
+def cook_torrance_rows(count, num_bases, bins, seed, bump=False):
+    """Sparse rows w_b [1/pi, g(1-a), g a] at (diffuse, node j, node j+1) of every basis.
+
+    ``bump``: the true lobes rise again mid-way (not monotone), so the fit pools bins in the
+    middle, between free pools: the active set then has interior pools.
+    """
     generator = torch.Generator().manual_seed(seed)
     position = torch.sqrt(torch.rand(count, generator=generator, dtype=torch.float64) * 0.95) * (bins - 1)
     lower = position.floor().clamp(0, bins - 2)
@@ -270,8 +308,11 @@ def cook_torrance_rows(count, num_bases, bins, seed):
     columns = torch.stack([offsets.expand(count, -1), offsets + 1 + lower.unsqueeze(-1),
                            offsets + 2 + lower.unsqueeze(-1)], -1).reshape(count, -1)
     nodes = torch.arange(bins, dtype=torch.float64)
-    true = torch.stack([torch.cat([torch.tensor([0.3 + 0.2 * b]), 2.0 * torch.exp(-nodes / (2 + 3 * b))])
-                        for b in range(num_bases)])  # (B, M + 1), smooth decreasing lobes
+    lobes = [2.0 * torch.exp(-nodes / (2 + 3 * b)) for b in range(num_bases)]
+    if bump:
+        lobes = [lobe + 0.8 * torch.exp(-0.5 * ((nodes - bins / 2) / 1.2) ** 2) for lobe in lobes]
+    true = torch.stack([torch.cat([torch.tensor([0.3 + 0.2 * b]), lobe])
+                        for b, lobe in enumerate(lobes)])  # (B, M + 1)
     dense = torch.zeros(count, num_bases * (bins + 1), dtype=torch.float64)
     dense.scatter_add_(1, columns, values)
     clean = dense @ true.reshape(-1)
@@ -319,6 +360,34 @@ def test_basis_fista_alone_and_projection_is_feasible():
         reference = basis_reference(gram, equations.rhs[c].numpy(), num_bases, bins, cutoff)
         objective = lambda x: 0.5 * x @ gram @ x - equations.rhs[c].numpy() @ x + float(equations.constant[c])
         assert relative_gap(objective(result.solution[c].numpy()), objective(reference)) < 1e-6
+
+
+def test_basis_active_set_alone_from_zero_and_float32():
+    num_bases, bins, cutoff = 2, 12, 9
+    columns, values, targets, weights = cook_torrance_rows(8000, num_bases, bins, seed=17, bump=True)
+    size = num_bases * (bins + 1)
+    equations = accumulate_normal_equations(columns, values, targets, weights, size)
+    gram = equations.channel_gram().contiguous()
+    refined = refine_basis_active_set(gram, equations.rhs, torch.zeros(3, size, dtype=torch.float64), num_bases,
+                                      cutoff, rounds=400)
+    blocks = refined.reshape(3, num_bases, bins + 1)
+    lobe = blocks[..., 1:1 + cutoff]
+    pools = (lobe[..., 1:] == lobe[..., :-1]) & (lobe[..., 1:] > 0)
+    assert bool(pools.any()) and bool((~pools).any())  # interior pools and free bins
+    torch.testing.assert_close(project_basis_coefficients(blocks, cutoff), blocks, atol=1e-14, rtol=0)
+    ours = quadratic_objective(gram, equations.rhs, refined, equations.constant).numpy()
+    for c in range(3):
+        reference = basis_reference(gram[c].numpy(), equations.rhs[c].numpy(), num_bases, bins, cutoff)
+        theirs = float(quadratic_objective(gram[c:c + 1], equations.rhs[c:c + 1], torch.from_numpy(reference)[None],
+                                           equations.constant[c:c + 1]))
+        assert relative_gap(ours[c], theirs) < 1e-9
+    single = basis_least_squares(equations.gram.float(), equations.rhs.float(), cutoff, num_bases=num_bases,
+                                 constant=equations.constant.float())
+    assert single.solution.dtype == torch.float32
+    lobe = single.solution.reshape(3, num_bases, bins + 1)[..., 1:]
+    assert torch.all(lobe[..., 1:] <= lobe[..., :-1]) and torch.all(lobe[..., cutoff:] == 0)
+    exact = quadratic_objective(gram, equations.rhs, single.solution.double(), equations.constant).numpy()
+    assert relative_gap(exact, ours).max() < 1e-4
 
 
 # ---------------------------------------------------------------- devices

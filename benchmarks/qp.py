@@ -1,0 +1,479 @@
+"""Speed and accuracy of the batched QP solvers against per-problem reference solvers.
+
+Two problems of the method (METHOD.md, "Solving"), generated at random but shaped like the
+real ones (Cook-Torrance basis BRDFs with tabulated NDFs, flash at a 5 degree half-angle
+from the camera, cosine x sine row weights, partial visibility):
+
+- ``weights``: per vertex, ``min 1/2 sum_k r_k (Q_k . w - t_k)^2`` on the simplex, ``B``
+  bases, ``observations x 3`` colour rows; all vertices in one batched solve (Gram
+  matrices included in the time);
+- ``basis``: per colour channel, the basis-BRDF QP over ``B * (M + 1)`` coefficients from
+  ``--basis-observations`` sparse rows (1 diffuse + 2 NDF-interpolation entries per basis);
+  the time includes accumulating the Gram matrix from the sparse rows (generating the rows
+  is not timed).
+
+The reference solves a random sample of the same problems one at a time with proxsuite
+(dense PROXQP) and with OSQP (eps 1e-10, polished); ``speedup`` uses the faster of the two:
+(reference seconds per problem x number of problems) / our seconds. ``objective_gap`` is the
+largest relative gap ``(ours - reference) / reference`` of the weighted least-squares
+objective over the sample, both evaluated the same way (positive: ours is worse).
+
+Usage:
+    python benchmarks/qp.py --json results.json [--vertices 200000 --bases 9
+        --observations 40 --basis-observations 10000000 --reference-sample 200]
+
+Peak memory is the growth of the process's resident-set high-water mark (``VmHWM`` from
+/proc/self/status, or ``ru_maxrss``) across each timed section: it includes every
+allocation torch makes on the CPU, but not memory freed and reused below an earlier peak
+(so a section that stays under the previous peak reports about 0).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import resource
+import sys
+import time
+from typing import Dict, Tuple
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from svflash.solvers import (NormalEquations, accumulate_normal_equations, basis_least_squares,  # noqa: E402
+                             least_squares_objective, project_basis_coefficients, simplex_least_squares)
+
+FLASH_HALF_ANGLE = math.radians(5.0)
+NDF_BINS = 90
+CUTOFF_DEGREES = 60.0
+
+
+# ----------------------------------------------------------------------------------------
+# Memory
+# ----------------------------------------------------------------------------------------
+
+def resident_peak_mb() -> float:
+    """High-water mark of the resident set size in MiB (VmHWM, else ru_maxrss)."""
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("VmHWM:"):
+                    return float(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def reset_resident_peak() -> bool:
+    """Reset VmHWM to the current RSS (Linux: write 5 to /proc/self/clear_refs)."""
+    try:
+        with open("/proc/self/clear_refs", "w") as handle:
+            handle.write("5")
+        return True
+    except OSError:
+        return False
+
+
+# ----------------------------------------------------------------------------------------
+# Synthetic but realistic problems
+# ----------------------------------------------------------------------------------------
+
+def ndf_node_angles(bins: int = NDF_BINS) -> torch.Tensor:
+    """Half-angles (radians) of the NDF nodes: Matusik's square-root mapping over [0, 90]."""
+    u = torch.arange(bins, dtype=torch.float64) / (bins - 1)
+    return u * u * (math.pi / 2)
+
+
+def cutoff_bin(bins: int = NDF_BINS, degrees: float = CUTOFF_DEGREES) -> int:
+    """First node index whose half-angle exceeds the cut-off."""
+    angles = ndf_node_angles(bins)
+    return int(torch.nonzero(angles > math.radians(degrees))[0])
+
+
+def random_bases(bases: int, generator: torch.Generator, bins: int = NDF_BINS) -> Dict[str, torch.Tensor]:
+    """Random basis BRDFs: diffuse and specular colours (B, 3), tabulated GGX-like NDFs (B, M)."""
+    diffuse = torch.rand(bases, 3, generator=generator, dtype=torch.float64) * 0.8 + 0.02
+    specular = torch.rand(bases, 1, generator=generator, dtype=torch.float64) * 0.6 + 0.02
+    specular = specular * (0.7 + 0.3 * torch.rand(bases, 3, generator=generator, dtype=torch.float64))
+    roughness = 0.05 + 0.5 * torch.rand(bases, 1, generator=generator, dtype=torch.float64)
+    angles = ndf_node_angles(bins)
+    cos2 = torch.cos(angles) ** 2
+    alpha2 = roughness ** 2
+    ndf = alpha2 / (math.pi * (cos2 * (alpha2 - 1) + 1) ** 2)
+    ndf = torch.where(angles > math.radians(CUTOFF_DEGREES), torch.zeros_like(ndf), ndf)
+    return {"diffuse": diffuse, "specular": specular, "ndf": ndf}
+
+
+def flash_geometry(count: int, generator: torch.Generator) -> Dict[str, torch.Tensor]:
+    """Random flash observations in the local frame of the normal (0, 0, 1).
+
+    Views over the upper hemisphere up to 80 degrees (uniform in solid angle), the light a
+    5 degree half-angle away in a random direction. Returns cosines, the half-angle, the
+    V-groove shadowing-masking term G and the geometric factor G / (4 cos_i cos_o).
+    """
+    cos_o = torch.cos(torch.tensor(math.radians(80.0), dtype=torch.float64)) + \
+        (1 - math.cos(math.radians(80.0))) * torch.rand(count, generator=generator, dtype=torch.float64)
+    phi = 2 * math.pi * torch.rand(count, generator=generator, dtype=torch.float64)
+    sin_o = torch.sqrt((1 - cos_o * cos_o).clamp_min(0))
+    view = torch.stack([sin_o * torch.cos(phi), sin_o * torch.sin(phi), cos_o], dim=-1)
+    tangent = torch.linalg.cross(view, torch.randn(count, 3, generator=generator, dtype=torch.float64))
+    tangent = tangent / tangent.norm(dim=-1, keepdim=True)
+    light = view * math.cos(2 * FLASH_HALF_ANGLE) + tangent * math.sin(2 * FLASH_HALF_ANGLE)
+    half = view + light
+    half = half / half.norm(dim=-1, keepdim=True)
+    cos_i = light[:, 2].clamp(min=0.05)
+    cos_h = half[:, 2].clamp(-1, 1)
+    theta_h = torch.acos(cos_h)
+    cos_d = (view * half).sum(-1)
+    shadowing = torch.minimum(torch.ones_like(cos_h),
+                              torch.minimum(2 * cos_h * cos_o / cos_d, 2 * cos_h * cos_i / cos_d))
+    return {"cos_i": cos_i, "cos_o": cos_o, "theta_h": theta_h, "sin_h": torch.sin(theta_h),
+            "geometric": shadowing / (4 * cos_i * cos_o)}
+
+
+def ndf_interpolation(theta_h: torch.Tensor, bins: int = NDF_BINS) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Lower node index ``j`` (long) and the weight of node ``j + 1`` for each half-angle."""
+    position = torch.sqrt((theta_h / (math.pi / 2)).clamp(0, 1)) * (bins - 1)
+    lower = position.floor().clamp(0, bins - 2)
+    return lower.to(torch.long), position - lower
+
+
+def basis_values(bases: Dict[str, torch.Tensor], geometry: Dict[str, torch.Tensor]) -> torch.Tensor:
+    """Basis BRDF values ``f_b,c(i, o)``: ``(N, B, 3)``."""
+    lower, upper_weight = ndf_interpolation(geometry["theta_h"], bases["ndf"].shape[1])
+    ndf = bases["ndf"][:, lower] * (1 - upper_weight) + bases["ndf"][:, lower + 1] * upper_weight  # (B, N)
+    specular = bases["specular"].unsqueeze(0) * (ndf.T * geometry["geometric"].unsqueeze(-1)).unsqueeze(-1)
+    return bases["diffuse"].unsqueeze(0) / math.pi + specular
+
+
+def random_vertex_weights(count: int, bases: int, generator: torch.Generator) -> torch.Tensor:
+    """Sparse simplex weights: each vertex mixes 1-3 bases (Dirichlet), like segmented materials."""
+    scores = torch.rand(count, bases, generator=generator, dtype=torch.float64)
+    used = torch.randint(1, 4, (count, 1), generator=generator)
+    rank = torch.argsort(torch.argsort(scores, dim=-1, descending=True), dim=-1)
+    gamma = -torch.log(torch.rand(count, bases, generator=generator, dtype=torch.float64).clamp_min(1e-300))
+    weights = torch.where(rank < used, gamma, torch.zeros_like(gamma))
+    return weights / weights.sum(-1, keepdim=True)
+
+
+def weights_problem(vertices: int, bases: int, observations: int, seed: int, noise: float = 0.05,
+                    visibility: float = 0.8, dtype=torch.float64):
+    """Padded basis-weight problems: design (P, 3K, B), target (P, 3K), row weights (P, 3K)."""
+    generator = torch.Generator().manual_seed(seed)
+    basis = random_bases(bases, generator)
+    design = torch.empty(vertices, observations * 3, bases, dtype=dtype)
+    target = torch.empty(vertices, observations * 3, dtype=dtype)
+    row_weights = torch.empty(vertices, observations * 3, dtype=dtype)
+    chunk = max(1, (1 << 20) // observations)
+    for start in range(0, vertices, chunk):
+        stop = min(vertices, start + chunk)
+        count = (stop - start) * observations
+        geometry = flash_geometry(count, generator)
+        values = basis_values(basis, geometry)                             # (N, B, 3)
+        truth = random_vertex_weights(stop - start, bases, generator)       # (P, B)
+        values = values.reshape(stop - start, observations, bases, 3).permute(0, 1, 3, 2)
+        values = values.reshape(stop - start, observations * 3, bases)
+        clean = torch.einsum("pkb,pb->pk", values, truth)
+        noisy = clean * (1 + noise * torch.randn(clean.shape, generator=generator, dtype=torch.float64))
+        seen = (torch.rand(stop - start, observations, generator=generator) < visibility).to(torch.float64)
+        weight = seen * geometry["cos_i"].reshape(stop - start, observations) * \
+            geometry["sin_h"].reshape(stop - start, observations)
+        design[start:stop] = values.to(dtype)
+        target[start:stop] = noisy.to(dtype)
+        row_weights[start:stop] = weight.repeat_interleave(3, dim=1).to(dtype)
+    return design, target, row_weights
+
+
+def basis_rows(count: int, bases: Dict[str, torch.Tensor], generator: torch.Generator, noise: float = 0.05):
+    """Sparse Cook-Torrance design rows for the basis QP.
+
+    Each observation has, for each basis b, the entries ``w_b * [1/pi, g (1 - a), g a]`` at
+    columns ``b (M+1)``, ``b (M+1) + 1 + j`` and ``b (M+1) + 2 + j`` (``j`` the NDF node below
+    the half-angle, ``a`` the interpolation weight, ``g = G / (4 cos_i cos_o)``).
+    Returns ``(indices (N, 3B), values (N, 3B), targets (N, 3), row_weights (N,))``.
+    """
+    number, bins = bases["ndf"].shape
+    geometry = flash_geometry(count, generator)
+    lower, upper_weight = ndf_interpolation(geometry["theta_h"], bins)
+    mix = random_vertex_weights(count, number, generator)
+    g = geometry["geometric"]
+    local = torch.stack([torch.full_like(g, 1 / math.pi), g * (1 - upper_weight), g * upper_weight], dim=-1)
+    values = (mix.unsqueeze(-1) * local.unsqueeze(1)).reshape(count, number * 3)
+    offsets = torch.arange(number).unsqueeze(0) * (bins + 1)
+    columns = torch.stack([offsets.expand(count, number), offsets + 1 + lower.unsqueeze(-1),
+                           offsets + 2 + lower.unsqueeze(-1)], dim=-1).reshape(count, number * 3)
+    clean = torch.einsum("nb,nbc->nc", mix, basis_values(bases, geometry))
+    targets = clean * (1 + noise * torch.randn(clean.shape, generator=generator, dtype=torch.float64))
+    weights = geometry["cos_i"] * geometry["sin_h"] * \
+        (torch.rand(count, generator=generator) < 0.9).to(torch.float64)
+    return columns, values, targets, weights
+
+
+# ----------------------------------------------------------------------------------------
+# Reference solvers
+# ----------------------------------------------------------------------------------------
+
+def proxsuite_qp(hessian: np.ndarray, gradient: np.ndarray, equality: np.ndarray, equality_rhs: np.ndarray,
+                 inequality: np.ndarray, lower: np.ndarray) -> np.ndarray:
+    """``min 1/2 x'Hx + g'x, E x = e, C x >= lower`` with dense PROXQP at eps_abs 1e-10."""
+    import proxsuite
+    size = hessian.shape[0]
+    problem = proxsuite.proxqp.dense.QP(size, equality.shape[0], inequality.shape[0])
+    problem.settings.eps_abs = 1e-10
+    problem.settings.eps_rel = 0.0
+    problem.settings.max_iter = 100000
+    problem.settings.verbose = False
+    problem.init(hessian, gradient, equality if equality.shape[0] else None,
+                 equality_rhs if equality.shape[0] else None, inequality, lower,
+                 np.full(inequality.shape[0], 1e30))
+    problem.solve()
+    return np.array(problem.results.x)
+
+
+def osqp_qp(hessian: np.ndarray, gradient: np.ndarray, equality: np.ndarray, equality_rhs: np.ndarray,
+            inequality: np.ndarray, lower: np.ndarray) -> np.ndarray:
+    """The same QP with OSQP (eps_abs = eps_rel = 1e-10, polished)."""
+    import osqp
+    import scipy.sparse as sparse
+    constraints = sparse.csc_matrix(np.vstack([equality, inequality]))
+    low = np.concatenate([equality_rhs, lower])
+    high = np.concatenate([equality_rhs, np.full(inequality.shape[0], np.inf)])
+    solver = osqp.OSQP()
+    solver.setup(sparse.csc_matrix(np.triu(hessian)), gradient, constraints, low, high, eps_abs=1e-10,
+                 eps_rel=1e-10, polishing=True, verbose=False, max_iter=200000)
+    return np.array(solver.solve(raise_error=False).x)
+
+
+def reference_weights(design: np.ndarray, target: np.ndarray, row_weights: np.ndarray, solver) -> np.ndarray:
+    """One vertex's simplex least squares with a reference solver (Gram formed in numpy)."""
+    bases = design.shape[1]
+    weighted = design * row_weights[:, None]
+    hessian = weighted.T @ design
+    gradient = -(weighted.T @ target)
+    return solver(hessian, gradient, np.ones((1, bases)), np.ones(1), np.eye(bases), np.zeros(bases))
+
+
+def basis_constraints(num_bases: int, bins: int, cutoff: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Linear constraints of the basis QP: equalities (zeros past the cut) and ``C x >= 0``."""
+    size = num_bases * (bins + 1)
+    equalities, inequalities = [], []
+    for b in range(num_bases):
+        offset = b * (bins + 1)
+        row = np.zeros(size); row[offset] = 1; inequalities.append(row)              # rho_d >= 0
+        for j in range(min(cutoff, bins)):
+            row = np.zeros(size)
+            row[offset + 1 + j] = 1
+            if j + 1 < min(cutoff, bins):
+                row[offset + 2 + j] = -1                                              # D_j >= D_j+1
+            inequalities.append(row)                                                  # last: D >= 0
+        for j in range(cutoff, bins):
+            row = np.zeros(size); row[offset + 1 + j] = 1; equalities.append(row)    # D_j = 0
+    equality = np.array(equalities).reshape(-1, size)
+    return equality, np.zeros(equality.shape[0]), np.array(inequalities)
+
+
+# ----------------------------------------------------------------------------------------
+# Benchmarks
+# ----------------------------------------------------------------------------------------
+
+def relative_gap(ours: np.ndarray, reference: np.ndarray) -> np.ndarray:
+    scale = np.maximum(np.abs(reference), 1e-300)
+    return (ours - reference) / scale
+
+
+def load_average() -> float:
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return float("nan")
+
+
+def benchmark_weights(args) -> dict:
+    design, target, row_weights = weights_problem(args.vertices, args.bases, args.observations, args.seed)
+    timings = []
+    for _ in range(max(1, args.repeat)):
+        reset_resident_peak()
+        before = resident_peak_mb()
+        start = time.perf_counter()
+        result = simplex_least_squares(design, target, row_weights, tol=args.tol)
+        timings.append(time.perf_counter() - start)
+        peak = resident_peak_mb() - before
+    seconds = float(np.median(timings))
+
+    rng = np.random.default_rng(args.seed)
+    sample = rng.choice(args.vertices, size=min(args.reference_sample, args.vertices), replace=False)
+    design_np, target_np, weights_np = design[sample].numpy(), target[sample].numpy(), row_weights[sample].numpy()
+    ours_timings = timings
+    timings, solutions = {}, {}
+    for name, solver in (("proxsuite", proxsuite_qp), ("osqp", osqp_qp)):
+        begin = time.perf_counter()
+        solutions[name] = np.stack([reference_weights(d, t, w, solver) for d, t, w in
+                                    zip(design_np, target_np, weights_np)])
+        timings[name] = (time.perf_counter() - begin) / len(sample)
+    ours = result.solution[sample]
+    objective_ours = least_squares_objective(design[sample], target[sample], row_weights[sample], ours).numpy()
+    gaps, violations = {}, {}
+    for name, solution in solutions.items():
+        reference = torch.from_numpy(solution)
+        objective_ref = least_squares_objective(design[sample], target[sample], row_weights[sample],
+                                                reference).numpy()
+        gaps[name] = float(relative_gap(objective_ours, objective_ref).max())
+        violations[name] = float(max(np.abs(solution.sum(-1) - 1).max(), (-solution).max(initial=0)))
+    fastest = min(timings, key=timings.get)
+    return {
+        "problems": args.vertices, "unknowns": args.bases, "rows_per_problem": args.observations * 3,
+        "seconds": seconds, "seconds_all_repeats": ours_timings, "reference": fastest,
+        "reference_seconds_per_problem": timings[fastest],
+        "speedup": timings[fastest] * args.vertices / seconds,
+        "objective_gap": gaps[fastest],
+        "speedup_vs": {name: timings[name] * args.vertices / seconds for name in timings},
+        "reference_seconds_per_problem_by_solver": timings,
+        "objective_gap_vs": gaps,
+        "reference_constraint_violation": violations,
+        "iterations": {"mean": float(result.iterations.double().mean()),
+                       "median": float(result.iterations.double().median()),
+                       "max": int(result.iterations.max())},
+        "residual": float(result.residual.max()),
+        "converged": int(result.converged.sum()),
+        "objective_stalled": int(result.objective_stalled.sum()),
+        "constraint_violation": float(max((result.solution.sum(-1) - 1).abs().max(), (-result.solution).max().clamp_min(0))),
+        "peak_memory_mb": peak,
+        "input_memory_mb": (design.numel() + target.numel() + row_weights.numel()) * design.element_size() / 2 ** 20,
+    }
+
+
+def benchmark_basis(args) -> dict:
+    generator = torch.Generator().manual_seed(args.seed + 1)
+    bins = NDF_BINS
+    cutoff = cutoff_bin(bins)
+    truth = random_bases(args.bases, generator, bins)
+    size = args.bases * (bins + 1)
+    chunk = 1 << 20
+    accumulate_runs, solve_runs = [], []
+    for repeat in range(max(1, args.repeat)):
+        generator = torch.Generator().manual_seed(args.seed + 2)   # the same rows in every repeat
+        reset_resident_peak()
+        before = resident_peak_mb()
+        accumulate_seconds = 0.0
+        equations = NormalEquations.zeros(size, 3, dtype=torch.float64)
+        for start in range(0, args.basis_observations, chunk):
+            count = min(chunk, args.basis_observations - start)
+            columns, values, targets, weights = basis_rows(count, truth, generator)   # not timed
+            begin = time.perf_counter()
+            accumulate_normal_equations(columns, values, targets, weights, size, out=equations)
+            accumulate_seconds += time.perf_counter() - begin
+            del columns, values, targets, weights
+        begin = time.perf_counter()
+        result = basis_least_squares(equations.gram, equations.rhs, cutoff, num_bases=args.bases,
+                                     constant=equations.constant, tol=args.tol)
+        solve_seconds = time.perf_counter() - begin
+        peak = resident_peak_mb() - before
+        accumulate_runs.append(accumulate_seconds)
+        solve_runs.append(solve_seconds)
+    totals = [a + b for a, b in zip(accumulate_runs, solve_runs)]
+    middle = int(np.argsort(totals)[len(totals) // 2])
+    accumulate_seconds, solve_seconds = accumulate_runs[middle], solve_runs[middle]
+
+    # Reference: each colour channel's QP with proxsuite and OSQP (same Gram, scaled to O(1)).
+    gram = equations.gram.numpy()
+    scale = float(np.abs(np.diag(gram)).max())
+    equality, equality_rhs, inequality = basis_constraints(args.bases, bins, cutoff)
+    timings, objectives = {}, {}
+    ours = result.solution.numpy()
+
+    def objective(x: np.ndarray, channel: int) -> float:
+        return float(0.5 * x @ gram @ x - equations.rhs[channel].numpy() @ x + equations.constant[channel].item())
+
+    for name, solver in (("proxsuite", proxsuite_qp), ("osqp", osqp_qp)):
+        begin = time.perf_counter()
+        solutions = [solver(gram / scale, -equations.rhs[c].numpy() / scale, equality, equality_rhs, inequality,
+                            np.zeros(inequality.shape[0])) for c in range(3)]
+        timings[name] = (time.perf_counter() - begin) / 3
+        objectives[name] = [objective(x, c) for c, x in enumerate(solutions)]
+    ours_objective = [objective(ours[c], c) for c in range(3)]
+    gaps = {name: float(max(relative_gap(np.array(ours_objective), np.array(values))))
+            for name, values in objectives.items()}
+    fastest = min(timings, key=timings.get)
+    seconds = accumulate_seconds + solve_seconds
+    blocks = result.solution.reshape(3, args.bases, bins + 1)
+    lobe = blocks[..., 1:]
+    return {
+        "problems": 3, "unknowns": size, "rows": args.basis_observations, "cutoff_bin": cutoff,
+        "seconds": seconds, "accumulate_seconds": accumulate_seconds, "solve_seconds": solve_seconds,
+        "seconds_all_repeats": totals,
+        "reference": fastest, "reference_seconds_per_problem": timings[fastest],
+        "speedup": timings[fastest] * 3 / seconds,
+        "speedup_solve_only": timings[fastest] * 3 / solve_seconds,
+        "objective_gap": gaps[fastest],
+        "speedup_vs": {name: timings[name] * 3 / seconds for name in timings},
+        "reference_seconds_per_problem_by_solver": timings,
+        "objective_gap_vs": gaps,
+        "iterations": {"mean": float(result.iterations.double().mean()),
+                       "max": int(result.iterations.max())},
+        "residual": float(result.residual.max()),
+        "converged": int(result.converged.sum()),
+        "objective_stalled": int(result.objective_stalled.sum()),
+        "monotone_violation": float((lobe[..., 1:] - lobe[..., :-1]).clamp_min(0).max()),
+        "nonzero_past_cutoff": int((lobe[..., cutoff:] != 0).sum()),
+        "peak_memory_mb": peak,
+    }
+
+
+def print_table(results: dict) -> None:
+    header = f"{'problem':8} {'seconds':>8} {'ref s/prob':>11} {'ref':>9} {'speedup':>9} {'obj gap':>10} " \
+             f"{'iters(mean/max)':>16} {'residual':>9} {'peak MB':>8}"
+    print(header)
+    print("-" * len(header))
+    for name, row in results.items():
+        if not isinstance(row, dict) or "seconds" not in row:
+            continue
+        iterations = row["iterations"]
+        print(f"{name:8} {row['seconds']:8.3f} {row['reference_seconds_per_problem']:11.2e} {row['reference']:>9} "
+              f"{row['speedup']:9.1f} {row['objective_gap']:10.2e} "
+              f"{iterations['mean']:8.1f}/{iterations['max']:<7d} {row['residual']:9.1e} {row['peak_memory_mb']:8.0f}")
+    machine = results.get("machine", {})
+    print(f"torch {machine.get('torch')}, {machine.get('threads')} threads, {machine.get('cpus')} CPUs, "
+          f"load average {machine.get('load_average_before', float('nan')):.2f} before, "
+          f"{machine.get('load_average_after', float('nan')):.2f} after")
+    for name, row in results.items():
+        if isinstance(row, dict) and "speedup_vs" in row:
+            others = ", ".join(f"{k}: {v:.1f}x (gap {row['objective_gap_vs'][k]:.1e})" for k, v in row["speedup_vs"].items())
+            print(f"{name}: speedup by reference -> {others}")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--json", required=True, help="file to write the results to")
+    parser.add_argument("--vertices", type=int, default=200000)
+    parser.add_argument("--bases", type=int, default=9)
+    parser.add_argument("--observations", type=int, default=40, help="observations per vertex (x3 colour rows)")
+    parser.add_argument("--basis-observations", type=int, default=10000000)
+    parser.add_argument("--reference-sample", type=int, default=200)
+    parser.add_argument("--tol", type=float, default=1e-10)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    parser.add_argument("--skip", choices=["weights", "basis"], action="append", default=[])
+    parser.add_argument("--repeat", type=int, default=1, help="time our solver this many times, report the median")
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    results = {"machine": {"torch": torch.__version__, "threads": torch.get_num_threads(),
+                           "cpus": os.cpu_count(), "device": "cpu", "dtype": "float64"},
+               "arguments": vars(args)}
+    results["machine"]["load_average_before"] = load_average()
+    if "weights" not in args.skip:
+        results["weights"] = benchmark_weights(args)
+    if "basis" not in args.skip:
+        results["basis"] = benchmark_basis(args)
+    results["machine"]["load_average_after"] = load_average()
+    print_table(results)
+    with open(args.json, "w") as handle:
+        json.dump(results, handle, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

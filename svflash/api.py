@@ -1,0 +1,28 @@
+"""The Python entry points behind ``svflash run``, for notebooks and benchmarks.
+
+    from svflash.api import run
+    metrics = run("tests/data/bumpy_sphere", "outputs/example", ["brdf.num_basis=3"])
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import List, Optional, Sequence
+
+__all__ = ["compose", "run"]
+
+
+def compose(overrides: Sequence[str] = ()):
+    """The run config for ``overrides`` (checked like the CLI: errors name the key)."""
+    from svflash.cli import _compose, validate_run_overrides
+
+    overrides = list(overrides)
+    validate_run_overrides(overrides)
+    return _compose(overrides)
+
+
+def run(capture: str | Path, output: str | Path, overrides: Optional[List[str]] = None) -> dict:
+    """Run the pipeline on ``capture`` into ``output``; returns the metrics dict."""
+    from svflash.pipeline import run_pipeline
+
+    cfg = compose([f"capture={capture}", f"output={output}", *(overrides or [])])
+    return run_pipeline(cfg, Path(output))
