@@ -70,6 +70,17 @@ Tone mapping and score (protocol ``srgb_p99``, the headline)
     multiplied in afterwards, without refitting: one reading of the paper's "fixed IOR"
     (the IOR imposed on ρs) under which the fit cannot absorb F(5°) ≈ F0 = 0.04.
 
+Measured (seed 0, defaults; about 2.5 min for MERL on one core)
+    MERL, 100 materials: headline 33.90 dB constant F / 33.53 dB fixed IOR (medians 34.55 /
+    34.01); directional lights only 36.10 / 36.10; env only 27.31 / 25.85; linear_max
+    44.38 / 43.98; F imposed on the constant-F fit 22.70. RGL, 51 materials: 28.08 / 27.79
+    (directional 29.29 / 29.29, env 24.47 / 23.28). The env score is converged in the
+    quadrature (K = 1024 or 4096 directions move it by < 0.5 dB): it is low because the map's
+    lamps and floor light the sphere at θd up to ~60-90°, which a θd = 5° slice does not
+    observe. A fixed IOR does not collapse here: the fit absorbs Schlick's F(5°) ≈ 0.04
+    into ρs·D, and F(θd)/F(5°) stays within 1 % up to θd ≈ 35° (1.05 at 45°, 1.75 at 60°),
+    so the two variants differ only under grazing θd (env, 120° light).
+
 Usage::
 
     python benchmarks/merl_fit.py --set merl --json merl.json --plot merl.png
@@ -630,9 +641,9 @@ def plot(result: dict, path: str) -> None:
     axes.scatter([r["psnr_fixed_ior"] for r in records], positions, s=14, color="tab:orange", marker="x",
                  label=f"fixed IOR 1.5 (mean {result['mean_psnr_db']['fixed_ior']:.2f} dB)", zorder=3)
     axes.axvline(PAPER["constant_f"], color="tab:blue", linestyle="--", linewidth=0.8,
-                 label=f"paper, constant F ({PAPER['constant_f']} dB)")
+                 label=f"paper, MERL, constant F ({PAPER['constant_f']} dB)")
     axes.axvline(PAPER["fixed_ior"], color="tab:orange", linestyle="--", linewidth=0.8,
-                 label=f"paper, fixed IOR ({PAPER['fixed_ior']} dB)")
+                 label=f"paper, MERL, fixed IOR ({PAPER['fixed_ior']} dB)")
     axes.set_yticks(positions)
     axes.set_yticklabels([r["name"] for r in records], fontsize=6.5)
     axes.set_ylim(-1, count)

@@ -80,7 +80,7 @@ def _check_type(key: str, value, hint) -> None:
 class PipelineConfig:
     """How the stages are run."""
     stages: List[str] = field(default_factory=lambda: ["observe", "brdf", "weights", "normals", "geometry"])
-    max_iterations: int = value_range(1, 1, 1000, help="alternation iterations at most")
+    max_iterations: int = value_range(3, 1, 1000, help="alternation iterations at most")
     test_fraction: float = value_range(0.1, 0.0, 0.9, help="fraction of photos held out")
     split_seed: int = 0
     stop_when_test_rises: bool = True

@@ -51,7 +51,8 @@ def test_other_commands_refuse_unknown_keys(capsys):
 
 def test_run_writes_outputs(tmp_path, synthetic_capture):
     out = tmp_path / "out"
-    result = run_cli("run", f"capture={synthetic_capture}", f"output={out}", "progress=false")
+    result = run_cli("run", f"capture={synthetic_capture}", f"output={out}", "progress=false",
+                     "pipeline.max_iterations=1")
     assert result.returncode == 0, result.stderr[-3000:]
     for name in ("mesh.ply", "metrics.json", "config.yaml"):
         assert (out / name).is_file(), name
@@ -74,7 +75,7 @@ def test_user_error_during_run_is_one_line(tmp_path, synthetic_capture):
 def test_multirun_sweep(tmp_path, synthetic_capture, launcher):
     out = tmp_path / "sweep"
     result = run_cli("run", "-m", f"capture={synthetic_capture}", f"output={out}", "progress=false",
-                     "brdf.num_basis=1,2", f"hydra/launcher={launcher}")
+                     "brdf.num_basis=1,2", "pipeline.max_iterations=1", f"hydra/launcher={launcher}")
     assert result.returncode == 0, result.stderr[-3000:]
     jobs = sorted(p for p in out.iterdir() if p.is_dir() and (p / "metrics.json").is_file())
     assert len(jobs) == 2, list(out.iterdir())

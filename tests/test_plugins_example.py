@@ -38,7 +38,8 @@ def test_example_plugin_is_listed_and_used_by_config(tmp_path, synthetic_capture
 
     out = tmp_path / "run"
     run = subprocess.run([sys.executable, "-m", "svflash.cli", "run", f"capture={synthetic_capture}",
-                          f"output={out}", "normals=smooth", "normals.iterations=3", "progress=false"],
+                          f"output={out}", "normals=smooth", "normals.iterations=3", "progress=false",
+                          "pipeline.max_iterations=1"],
                          capture_output=True, text=True, env=env, timeout=300)
     assert run.returncode == 0, run.stderr[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())

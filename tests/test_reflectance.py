@@ -134,3 +134,63 @@ def test_reflectance_stages_conform(scene, kind, name):
     cls = registry.get_stage(kind, name)
     config = cls.Config(num_basis=2) if kind == "brdf" else None
     assert set(check_stage(cls, config=config, scene=scene).values()) == {"passed"}
+
+
+def _solver_references():
+    """The proxsuite references of the solver tests (tests/solvers/test_least_squares.py)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent / "solvers" / "test_least_squares.py"
+    spec = importlib.util.spec_from_file_location("solver_references", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_real_weight_problems_match_proxsuite(scene):
+    """Weights QP on observations of a rendered capture (pixel sampling noise included)."""
+    references = _solver_references()
+    capture, truth = scene
+    rows = reflectance_rows(truth.observations, truth.normals, ModelOptions())
+    vertex = truth.observations.vertex
+    weights, result = fit_weights(rows, vertex, truth.basis, truth.num_vertices)
+    from svflash.brdf import apply_design
+    values = apply_design(rows.design, truth.basis)  # (N, B, C)
+    gaps = []
+    for p in torch.nonzero(truth.observations.counts_per_vertex() >= 4).squeeze(-1)[:40].tolist():
+        mine = vertex == p
+        design = values[mine].permute(0, 2, 1).reshape(-1, values.shape[1]).numpy()
+        target = rows.target[mine].reshape(-1).numpy()
+        row_weight = rows.weight[mine].repeat_interleave(3).numpy()
+        reference = references.reference_simplex(design, target, row_weight)
+        objective = lambda w: 0.5 * float((row_weight * (design @ w - target) ** 2).sum())
+        ours = weights[p].numpy()
+        assert abs(ours.sum() - 1) < 1e-7 and (ours >= -1e-12).all()
+        gaps.append((objective(ours) - objective(reference)) / max(objective(reference), 1e-30))
+    assert max(gaps) < 1e-6, max(gaps)
+
+
+def test_real_basis_problem_matches_proxsuite(scene):
+    """Basis QP (2 bases x 91 coefficients per channel) on a rendered capture's observations."""
+    references = _solver_references()
+    capture, truth = scene
+    options = ModelOptions()
+    rows = reflectance_rows(truth.observations, truth.normals, options)
+    vertex = truth.observations.vertex
+    from svflash.brdf import cutoff_index
+    from svflash.reflectance import _basis_columns
+    from svflash.solvers import accumulate_normal_equations
+    basis, result = fit_basis(rows, vertex, truth.weights, options, tol=1e-12, ridge=0.0)
+    columns, values = _basis_columns(rows.design, truth.weights[vertex], options.num_bins)
+    equations = accumulate_normal_equations(columns, values, rows.target, rows.weight, 2 * 91)
+    cut = cutoff_index(90, options.cutoff)
+    for channel in range(3):
+        gram, rhs = equations.gram.numpy(), equations.rhs[channel].numpy()
+        reference = references.basis_reference(gram, rhs, 2, 90, cut)
+        ours = basis[:, channel].reshape(-1).numpy()
+        objective = lambda x: 0.5 * x @ gram @ x - rhs @ x + float(equations.constant[channel])
+        gap = (objective(ours) - objective(reference)) / abs(objective(reference))
+        assert gap < 1e-6, gap
+        ndf = basis[:, channel, 1:]
+        assert torch.all(ndf[:, 1:] <= ndf[:, :-1]) and torch.all(ndf[:, cut:] == 0) and torch.all(basis >= 0)
