@@ -84,6 +84,25 @@ def _load_checkpoint(output: Path, device, dtype):
     return state, payload["metrics"], best
 
 
+def mean_normal_angle(state: State) -> float:
+    """Mean angle (degrees) between the geometric and the shading normals."""
+    cosine = (state.geometric_normals() * state.shading_normals()).sum(-1).clamp(-1.0, 1.0)
+    return float(torch.rad2deg(torch.arccos(cosine)).mean())
+
+
+def mesh_change(previous: tuple, state: State) -> Dict[str, Optional[float]]:
+    """Hausdorff distance (mean, max) from the new mesh to the previous one; 0 if unchanged."""
+    vertices, faces = previous
+    if vertices.shape == state.vertices.shape and faces.shape == state.faces.shape and \
+            torch.equal(vertices, state.vertices) and torch.equal(faces, state.faces):
+        return {"hausdorff_mean": 0.0, "hausdorff_max": 0.0}
+    from svflash.geometry.surface import hausdorff
+
+    distance = hausdorff(state.vertices.cpu().numpy(), state.faces.cpu().numpy(), vertices.cpu().numpy(),
+                         faces.cpu().numpy())
+    return {"hausdorff_mean": distance["mean"], "hausdorff_max": distance["max"]}
+
+
 def _photometric(state: State, capture: Capture, progress: bool) -> Dict[str, Optional[float]]:
     from svflash.render.shade import photometric_error
 
@@ -156,10 +175,13 @@ def run_pipeline(cfg, output: Path) -> dict:
     stopped = metrics.get("stopped")
     while stopped is None and state.iteration < cfg.pipeline.max_iterations:
         record = {"iteration": state.iteration + 1, "seconds": {}, "stages": {}}
+        previous_mesh = (state.vertices, state.faces)
         for kind in cfg.pipeline.stages:
             stage = stages[kind]
             if stage is None:
                 continue
+            if kind == "geometry" and state.normals is not None:
+                record["normal_angle_deg"] = mean_normal_angle(state)
             tick = time.perf_counter()
             state = stage(train_capture, state.replace(info={}))
             seconds = time.perf_counter() - tick
@@ -169,6 +191,9 @@ def run_pipeline(cfg, output: Path) -> dict:
             log.info("iteration %d %s=%s: %.2f s %s", record["iteration"], kind, stage.name, seconds,
                      " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in facts.items()))
         state = state.replace(iteration=state.iteration + 1)
+        if "normal_angle_deg" not in record and state.normals is not None:
+            record["normal_angle_deg"] = mean_normal_angle(state)
+        record.update(mesh_change(previous_mesh, state))
         tick = time.perf_counter()
         record.update(_photometric(state, capture, cfg.progress))
         record["seconds"]["evaluate"] = time.perf_counter() - tick
@@ -193,6 +218,8 @@ def run_pipeline(cfg, output: Path) -> dict:
     metrics["seconds_total"] = metrics.get("seconds_total", 0.0) + time.perf_counter() - started
     save_result(output, final)
     (output / "metrics.json").write_text(json.dumps(_json_ready(metrics), indent=1))
+    from svflash.plots import plot_iterations
+    plot_iterations(metrics, output / "iterations.png")
     log.info("wrote %s (mesh.ply%s, metrics.json, config.yaml) in %.1f s", output,
              ", basis.json" if final.basis is not None else "", metrics["seconds_total"])
     return metrics

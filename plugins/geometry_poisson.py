@@ -1,0 +1,56 @@
+"""``geometry=poisson``: screened Poisson from the current vertices and their shading normals."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from svflash.config import value_range
+from svflash.geometry.mesh import safe_normalize
+from svflash.geometry.surface import closest_point_transfer, screened_poisson, trim_low_density
+from svflash.registry import register
+from svflash.stage import Stage
+from svflash.types import Capture, State
+
+
+@register("geometry", "poisson")
+class PoissonGeometry(Stage):
+    """New mesh by screened Poisson with the shading normals; fields carried by closest point."""
+
+    @dataclass
+    class Config:
+        depth: int = value_range(9, 6, 12, help="octree depth (the paper: 9-10)")
+        screening: float = value_range(1.0, 0.1, 4.0, help="screening weight alpha: trust in the current positions")
+        samples_per_node: float = value_range(1.5, 1.0, 20.0, help="minimum points per octree node")
+        trim_density: float = value_range(0.1, 0.0, 1.0, help="drop surface below this x median density")
+        threads: int = value_range(2, 1, 64, help="pymeshlab threads")
+
+    outputs = ("vertices", "faces", "normals", "weights", "observations", "info")
+
+    def __call__(self, capture: Capture, state: State) -> State:
+        points = state.vertices.detach().cpu().numpy().astype(np.float64)
+        normals = state.shading_normals().detach().cpu().numpy().astype(np.float64)
+        vertices, faces, density = screened_poisson(points, normals, self.cfg.depth, self.cfg.screening,
+                                                    self.cfg.samples_per_node, self.cfg.threads)
+        count = len(vertices)
+        vertices, faces = trim_low_density(vertices, faces, density, self.cfg.trim_density)
+        fields = {}
+        if state.normals is not None:
+            fields["normals"] = normals
+        if state.weights is not None:
+            fields["weights"] = state.weights.detach().cpu().numpy().astype(np.float64)
+        carried = closest_point_transfer(points, state.faces.cpu().numpy(), fields, vertices) if fields else {}
+
+        def tensor(array):
+            return torch.as_tensor(array, dtype=state.dtype, device=state.device)
+
+        new_normals = safe_normalize(tensor(carried["normals"])) if "normals" in carried else None
+        new_weights = None
+        if "weights" in carried:
+            new_weights = tensor(carried["weights"]).clamp_min(0)
+            new_weights = new_weights / new_weights.sum(-1, keepdim=True).clamp_min(1e-12)
+        info = {"poisson_vertices": int(len(vertices)), "poisson_faces": int(len(faces)),
+                "trimmed_vertices": int(count - len(vertices))}
+        return state.replace(vertices=tensor(vertices), faces=torch.as_tensor(faces, device=state.device),
+                             normals=new_normals, weights=new_weights, observations=None, info=info)

@@ -1,0 +1,230 @@
+"""``geometry=nehab``: vertex positions refined towards the shading normals (Nehab et al. 2005).
+
+Nehab, Rusinkiewicz, Davis, Ramamoorthi, "Efficiently combining positions and normals for
+precise 3D geometry", SIGGRAPH 2005: keep the mesh's connectivity and find new positions X
+that stay close to the measured positions P while every tangent vector of the surface is
+perpendicular to the target normal. On a general triangle mesh the tangent vectors are the
+mesh edges (i, j), each counted once, and the edge's target normal is
+n_ij = normalise(N_i + N_j). The objective, with both terms normalised to be
+dimensionless means,
+
+    E(X) = lam / P * sum_p |X_p - P_p|^2 / h^2
+         + (1 - lam) / E * sum_(i,j) ((X_j - X_i) . n_ij / l_ij)^2
+
+is one sparse linear least-squares problem over the 3P unknowns:
+
+* ``h`` is the mean edge length of the input mesh: displacements are measured in edge
+  lengths, so ``lam`` means the same on a coarse and a fine mesh of the same shape and in
+  any scene units (``X -> sX`` leaves the minimiser's shape unchanged).
+* ``l_ij`` is the edge's current length (of P in the first pass, clamped to at least
+  0.1 h), so an edge's residual is the cosine between the unit edge and the target
+  normal, i.e. roughly the angle between the surface and the normals in radians.
+* Both sums are means (over P vertices and over E edges), so ``lam`` is the share of the
+  position term regardless of the mesh's size or valence.
+
+With ``iterations > 1`` the problem is re-linearised: the lengths ``l_ij`` are taken from
+the previous solution and the problem is solved again (the anchor stays P). The normal
+equations (lam/P I + (1 - lam)/E G^T W G) d = -(1 - lam)/E G^T W c, for the displacement
+d = X - P, are symmetric positive definite; they are solved with SuperLU
+(``scipy.sparse.linalg.spsolve``, ``solver="direct"``) or Jacobi-preconditioned conjugate
+gradients (``solver="cg"``). A per-vertex clamp (``max_displacement``, in mean edge lengths)
+guards against bad normals.
+
+As the paper notes, positions fix the low spatial frequencies and normals the high ones:
+a small ``lam`` lets the normals bend the surface over long distances, ``lam`` near 1
+keeps the positions.
+"""
+from __future__ import annotations
+
+import inspect
+from dataclasses import dataclass
+from typing import Optional, Tuple
+
+import numpy as np
+import torch
+
+from svflash.config import choices, value_range
+from svflash.registry import register
+from svflash.stage import Stage
+from svflash.types import Capture, State
+
+__all__ = ["mesh_edges", "edge_normals", "nehab_solve", "nehab_positions", "NehabGeometry", "MIN_EDGE_FRACTION"]
+
+MIN_EDGE_FRACTION = 0.1  # edge lengths l_ij are clamped to at least this x h
+
+
+def _numpy(array, dtype=np.float64) -> np.ndarray:
+    if isinstance(array, torch.Tensor):
+        array = array.detach().cpu().numpy()
+    return np.asarray(array, dtype=dtype)
+
+
+def _unit(vectors: np.ndarray) -> np.ndarray:
+    """Unit vectors along ``vectors`` (..., 3); zero vectors stay zero."""
+    norms = np.linalg.norm(vectors, axis=-1, keepdims=True)
+    return np.divide(vectors, norms, out=np.zeros_like(vectors), where=norms > 1e-12)
+
+
+def mesh_edges(faces) -> np.ndarray:
+    """``(E, 2)`` the undirected edges of triangles ``faces`` ``(F, 3)``, each once, ``i < j``."""
+    faces = _numpy(faces, np.int64).reshape(-1, 3)
+    pairs = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    pairs = np.sort(pairs, axis=1)
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    return np.unique(pairs, axis=0) if len(pairs) else pairs.reshape(0, 2)
+
+
+def edge_normals(edges: np.ndarray, target_normals: np.ndarray) -> np.ndarray:
+    """``(E, 3)`` n_ij = normalise(N_i + N_j) of unit target normals (zero where they cancel)."""
+    normals = _unit(_numpy(target_normals))
+    return _unit(normals[edges[:, 0]] + normals[edges[:, 1]])
+
+
+def _normal_equations(anchor: np.ndarray, current: np.ndarray, edges: np.ndarray, normals_e: np.ndarray,
+                      position_weight: float, scale: float):
+    """The SPD system ``M d = rhs`` for the displacement d = X - P (all rows multiplied by h)."""
+    import scipy.sparse as sp
+
+    count, num_edges = len(anchor), len(edges)
+    lengths = np.maximum(np.linalg.norm(current[edges[:, 1]] - current[edges[:, 0]], axis=1),
+                         MIN_EDGE_FRACTION * scale)
+    edge_weight = (1.0 - position_weight) / num_edges * (scale / lengths) ** 2      # (E,), squared row scales
+    # G: (E, 3P), row e = n_e at the columns of j, -n_e at those of i
+    rows = np.repeat(np.arange(num_edges), 6)
+    columns = np.concatenate([3 * edges[:, 1:2] + np.arange(3), 3 * edges[:, 0:1] + np.arange(3)], axis=1).ravel()
+    values = np.concatenate([normals_e, -normals_e], axis=1).ravel()
+    gradient = sp.csr_matrix((values, (rows, columns)), shape=(num_edges, 3 * count))
+    offsets = np.einsum("ij,ij->i", anchor[edges[:, 1]] - anchor[edges[:, 0]], normals_e)   # c = G vec(P)
+    weighted = sp.diags(edge_weight) @ gradient
+    system = (gradient.T @ weighted + sp.identity(3 * count, format="csr") * (position_weight / count)).tocsc()
+    rhs = -(weighted.T @ offsets)
+    return system, rhs, lengths, edge_weight, gradient, offsets
+
+
+def _solve(system, rhs, solver: str, start: np.ndarray, tolerance: float) -> Tuple[np.ndarray, int]:
+    import scipy.sparse.linalg as spla
+
+    if solver == "direct":
+        return spla.spsolve(system, rhs, permc_spec="MMD_AT_PLUS_A"), 1
+    if solver != "cg":
+        raise ValueError(f"solver={solver!r}; choose direct or cg")
+    diagonal = system.diagonal()
+    preconditioner = spla.LinearOperator(system.shape, matvec=lambda v: v / diagonal, dtype=np.float64)
+    steps = [0]
+
+    def count(_):
+        steps[0] += 1
+
+    tol_key = "rtol" if "rtol" in inspect.signature(spla.cg).parameters else "tol"
+    solution, status = spla.cg(system, rhs, x0=start, M=preconditioner, maxiter=20 * system.shape[0],
+                               callback=count, **{tol_key: tolerance})
+    if status != 0:
+        raise RuntimeError(f"nehab: conjugate gradients did not converge ({status} iterations)")
+    return solution, steps[0]
+
+
+def _edge_cosine_rms(positions: np.ndarray, edges: np.ndarray, normals_e: np.ndarray) -> float:
+    if not len(edges):
+        return 0.0
+    cosines = np.einsum("ij,ij->i", _unit(positions[edges[:, 1]] - positions[edges[:, 0]]), normals_e)
+    return float(np.sqrt(np.mean(cosines ** 2)))
+
+
+def nehab_solve(vertices, faces, target_normals, position_weight: float = 0.1, iterations: int = 2,
+                max_displacement: Optional[float] = None, solver: str = "direct",
+                tolerance: float = 1e-10) -> Tuple[np.ndarray, dict]:
+    """New positions ``(P, 3)`` (float64 numpy) and facts about the solve.
+
+    Args:
+        vertices: ``(P, 3)`` the measured positions P (also the anchor of every pass).
+        faces: ``(F, 3)`` triangles; the connectivity is kept.
+        target_normals: ``(P, 3)`` the normals the surface should follow (normalised here).
+        position_weight: lam in (0, 1]: share of the position term (see the module docstring).
+        iterations: linear solves; each after the first re-linearises the edge lengths.
+        max_displacement: clamp of each vertex's displacement from P, in mean edge lengths
+            (None: no clamp).
+        solver: ``"direct"`` (SuperLU) or ``"cg"`` (Jacobi-preconditioned CG to ``tolerance``).
+    Returns:
+        ``(positions, info)``; info holds ``mean_edge_length``, ``mean_displacement``,
+        ``max_displacement`` (scene units), ``solver_iterations`` (CG steps, or one per direct
+        solve), ``linear_solves``, ``clamped`` (vertices), ``objective`` (E(X) of the last
+        linearisation), ``edge_cosine_rms_before`` / ``_after`` (RMS cosine between the unit
+        edges and n_ij) and ``edges``.
+    """
+    anchor = _numpy(vertices)
+    if anchor.ndim != 2 or anchor.shape[1] != 3:
+        raise ValueError(f"vertices must have shape (P, 3), got {anchor.shape}")
+    normals = _numpy(target_normals)
+    if normals.shape != anchor.shape:
+        raise ValueError(f"target_normals must have shape {anchor.shape}, got {normals.shape}")
+    if not 0.0 < position_weight <= 1.0:
+        raise ValueError(f"position_weight must be in (0, 1], got {position_weight}")
+    if iterations < 1:
+        raise ValueError(f"iterations must be >= 1, got {iterations}")
+    edges = mesh_edges(faces)
+    if len(edges) and int(edges.max()) >= len(anchor):
+        raise ValueError("faces index vertices outside the vertex array")
+    normals_e = edge_normals(edges, normals)
+    scale = float(np.linalg.norm(anchor[edges[:, 1]] - anchor[edges[:, 0]], axis=1).mean()) if len(edges) else 0.0
+    info = {"edges": int(len(edges)), "mean_edge_length": scale, "linear_solves": 0, "solver_iterations": 0,
+            "clamped": 0, "objective": 0.0, "edge_cosine_rms_before": _edge_cosine_rms(anchor, edges, normals_e)}
+    positions = anchor.copy()
+    if not len(edges) or scale <= 0.0:
+        info.update(mean_displacement=0.0, max_displacement=0.0, edge_cosine_rms_after=info["edge_cosine_rms_before"])
+        return positions, info
+    displacement = np.zeros_like(anchor)
+    for _ in range(iterations):
+        system, rhs, lengths, edge_weight, gradient, offsets = _normal_equations(
+            anchor, positions, edges, normals_e, position_weight, scale)
+        solution, steps = _solve(system, rhs, solver, displacement.ravel(), tolerance)
+        info["linear_solves"] += 1
+        info["solver_iterations"] += int(steps)
+        displacement = np.asarray(solution, dtype=np.float64).reshape(-1, 3)
+        residual = gradient @ displacement.ravel() + offsets
+        info["objective"] = float(position_weight / len(anchor) * np.sum(displacement ** 2) / scale ** 2
+                                  + np.sum(edge_weight * residual ** 2) / scale ** 2)
+        if max_displacement is not None:
+            limit = max_displacement * scale
+            length = np.linalg.norm(displacement, axis=1)
+            over = length > limit
+            if over.any():
+                displacement[over] *= (limit / length[over])[:, None]
+            info["clamped"] = int(over.sum())
+        positions = anchor + displacement
+    moved = np.linalg.norm(displacement, axis=1)
+    info.update(mean_displacement=float(moved.mean()), max_displacement=float(moved.max()),
+                edge_cosine_rms_after=_edge_cosine_rms(positions, edges, normals_e))
+    return positions, info
+
+
+def nehab_positions(vertices, faces, target_normals, position_weight: float = 0.1, iterations: int = 2,
+                    max_displacement: Optional[float] = None, solver: str = "direct") -> np.ndarray:
+    """``(P, 3)`` positions combining ``vertices`` and ``target_normals`` (see ``nehab_solve``)."""
+    return nehab_solve(vertices, faces, target_normals, position_weight, iterations, max_displacement, solver)[0]
+
+
+@register("geometry", "nehab")
+class NehabGeometry(Stage):
+    """Vertices moved to follow the shading normals (Nehab et al. 2005): one sparse least squares, same faces."""
+
+    @dataclass
+    class Config:
+        position_weight: float = value_range(0.1, 1e-6, 1.0,
+                                             help="lam: share of the position term (displacements in mean edge "
+                                                  "lengths vs edge-normal cosines, both as means)")
+        iterations: int = value_range(2, 1, 10, help="linear solves; each after the first re-linearises edge lengths")
+        max_displacement: float = value_range(3.0, 0.0, 1000.0,
+                                              help="clamp of each vertex's move, in mean edge lengths")
+        solver: str = choices("direct", "cg", help="SuperLU on the normal equations, or preconditioned CG")
+
+    # the connectivity is fixed, so faces, normals and weights carry over unchanged; the
+    # observations belong to the old positions and are dropped (the next observe remakes them)
+    outputs = ("vertices", "observations", "info")
+
+    def __call__(self, capture: Capture, state: State) -> State:
+        positions, facts = nehab_solve(state.vertices, state.faces, state.shading_normals(),
+                                       self.cfg.position_weight, self.cfg.iterations, self.cfg.max_displacement,
+                                       self.cfg.solver)
+        vertices = torch.as_tensor(positions, dtype=state.dtype, device=state.device)
+        info = {f"nehab_{key}": value for key, value in facts.items()}
+        return state.replace(vertices=vertices, observations=None, info=info)

@@ -1,0 +1,100 @@
+"""Surface reconstruction and comparison with pymeshlab; per-vertex field transfer.
+
+- ``screened_poisson``: oriented points (positions + normals) -> watertight mesh
+  (Kazhdan & Hoppe 2013, pymeshlab), with the reconstruction density per vertex;
+- ``trim_low_density``: drop surface that no input point supports;
+- ``closest_point_transfer``: carry per-vertex fields of one mesh onto another's vertices by
+  barycentric interpolation at the closest surface point;
+- ``hausdorff``: mean / max / RMS distance from one mesh's vertices to another's surface.
+"""
+from __future__ import annotations
+
+from typing import Dict, Sequence
+
+import numpy as np
+
+__all__ = ["screened_poisson", "trim_low_density", "closest_point_transfer", "hausdorff"]
+
+
+def screened_poisson(points: np.ndarray, normals: np.ndarray, depth: int = 9, screening: float = 1.0,
+                     samples_per_node: float = 1.5, threads: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Screened Poisson surface of oriented points.
+
+    Args:
+        points, normals: ``(P, 3)``; normals need not be unit (they are normalised).
+        depth: octree depth (9-10 for a working mesh, 7 for a coarse start).
+        screening: the screening weight α (pymeshlab ``pointweight``): how strongly the
+            surface is held to the input positions against the normals' gradient field.
+    Returns:
+        vertices ``(V, 3)``, faces ``(F, 3)`` and per-vertex density ``(V,)``.
+    """
+    import pymeshlab
+
+    unit = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    mesh_set = pymeshlab.MeshSet()
+    mesh_set.add_mesh(pymeshlab.Mesh(vertex_matrix=np.asarray(points, np.float64),
+                                     v_normals_matrix=np.asarray(unit, np.float64)))
+    mesh_set.generate_surface_reconstruction_screened_poisson(depth=depth, pointweight=screening,
+                                                              samplespernode=samples_per_node, preclean=True,
+                                                              threads=threads)
+    result = mesh_set.current_mesh()
+    vertices = np.asarray(result.vertex_matrix(), np.float64)
+    faces = np.asarray(result.face_matrix(), np.int64)
+    density = np.asarray(result.vertex_scalar_array(), np.float64) if result.has_vertex_scalar() \
+        else np.ones(len(vertices))
+    return vertices, faces, density
+
+
+def trim_low_density(vertices: np.ndarray, faces: np.ndarray, density: np.ndarray,
+                     relative_threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """Remove faces with a vertex of density below ``relative_threshold`` × median density,
+    then unused vertices. Returns the trimmed ``(vertices, faces)``."""
+    if relative_threshold <= 0:
+        return vertices, faces
+    keep_vertex = density >= relative_threshold * np.median(density)
+    kept_faces = faces[keep_vertex[faces].all(axis=1)]
+    used = np.unique(kept_faces)
+    remap = -np.ones(len(vertices), np.int64)
+    remap[used] = np.arange(len(used))
+    return vertices[used], remap[kept_faces]
+
+
+def closest_point_transfer(source_vertices: np.ndarray, source_faces: np.ndarray,
+                           fields: Dict[str, np.ndarray], targets: np.ndarray) -> Dict[str, np.ndarray]:
+    """Per-vertex fields of the source mesh, at the closest source surface point of each target.
+
+    Args:
+        source_vertices ``(P, 3)``, source_faces ``(F, 3)``, fields name -> ``(P, D)``,
+        targets ``(Q, 3)``.
+    Returns:
+        name -> ``(Q, D)`` barycentric interpolation of the field on the closest triangle.
+    """
+    import trimesh
+
+    mesh = trimesh.Trimesh(source_vertices, source_faces, process=False)
+    closest, _, triangle = trimesh.proximity.closest_point(mesh, targets)
+    corners = mesh.triangles[triangle]
+    bary = trimesh.triangles.points_to_barycentric(corners, closest)
+    bary = np.clip(bary, 0.0, None)
+    bary /= np.maximum(bary.sum(axis=1, keepdims=True), 1e-12)
+    out = {}
+    for name, values in fields.items():
+        corner_values = values[source_faces[triangle]]  # (Q, 3, D)
+        out[name] = (corner_values * bary[:, :, None]).sum(axis=1)
+    return out
+
+
+def hausdorff(sampled_vertices: np.ndarray, sampled_faces: np.ndarray, target_vertices: np.ndarray,
+              target_faces: np.ndarray) -> Dict[str, float]:
+    """Distances from the first mesh's vertices to the second mesh's surface (pymeshlab
+    ``get_hausdorff_distance``): ``mean``, ``max``, ``rms``, ``min``."""
+    import pymeshlab
+
+    mesh_set = pymeshlab.MeshSet()
+    mesh_set.add_mesh(pymeshlab.Mesh(np.asarray(sampled_vertices, np.float64), np.asarray(sampled_faces, np.int32)))
+    mesh_set.add_mesh(pymeshlab.Mesh(np.asarray(target_vertices, np.float64), np.asarray(target_faces, np.int32)))
+    extent = float(np.linalg.norm(np.ptp(np.concatenate([sampled_vertices, target_vertices]), axis=0)))
+    result = mesh_set.get_hausdorff_distance(sampledmesh=0, targetmesh=1, samplevert=True, sampleface=False,
+                                             samplenum=len(sampled_vertices),
+                                             maxdist=pymeshlab.PureValue(extent))
+    return {key: float(result[key]) for key in ("mean", "max", "RMS", "min")}
