@@ -24,7 +24,7 @@ class PoissonGeometry(Stage):
         screening: float = value_range(1.0, 0.1, 4.0, help="screening weight alpha: trust in the current positions")
         samples_per_node: float = value_range(1.5, 1.0, 20.0, help="minimum points per octree node")
         trim_density: float = value_range(0.1, 0.0, 1.0, help="drop surface below this x median density")
-        threads: int = value_range(2, 1, 64, help="pymeshlab threads")
+        threads: int = value_range(1, 1, 64, help="pymeshlab threads (more than 1 is not deterministic)")
 
     outputs = ("vertices", "faces", "normals", "weights", "observations", "info")
 

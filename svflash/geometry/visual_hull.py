@@ -40,8 +40,9 @@ __all__ = ["VisualHullError", "HullGrid", "mask_distance_maps", "estimate_bounds
            "REFINE_METHODS"]
 
 REFINE_METHODS = ("isotropic", "loop", "midpoint", "none")
-_BAND_VOXELS = 4.0          # the field is clamped to +-4 voxels (enough for the smoothing)
+_BAND_VOXELS = 3.0          # the field is clamped to +-3 voxels (enough for the smoothing)
 _MAX_PAIRS = 1 << 22        # voxel x photo pairs evaluated at once (~4M: ~200 MB of temporaries)
+_STATS = []
 _FAR = 1e6                  # the signed pixel distance of a mask with no boundary (all True / all False)
 
 
@@ -55,7 +56,7 @@ class HullGrid(NamedTuple):
     Attributes:
         occupancy: ``(X, Y, Z)`` bool, True inside the hull.
         field: ``(X, Y, Z)`` float32 signed distance estimate to the hull surface in world
-            units (negative inside), clamped to +-4 voxels.
+            units (negative inside), clamped to +-3 voxels.
         views: ``(X, Y, Z)`` int16 number of photos whose image the voxel centre projects
             into (exact in the narrow band around the surface; elsewhere that of the coarse
             voxel it lies in).
@@ -93,47 +94,77 @@ def _check_inputs(masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor) ->
                          f"{tuple(intrinsics.shape)} and {tuple(world_to_camera.shape)}")
 
 
+def _signed_pixel_distance(mask: np.ndarray) -> np.ndarray:
+    from scipy.ndimage import distance_transform_edt
+
+    if mask.all():
+        return np.full(mask.shape, -_FAR, np.float32)
+    if not mask.any():
+        return np.full(mask.shape, _FAR, np.float32)
+    outside = distance_transform_edt(~mask)          # background pixels: distance to the object
+    rows, cols = np.nonzero(mask.any(1))[0], np.nonzero(mask.any(0))[0]
+    top, bottom = max(rows[0] - 1, 0), min(rows[-1] + 2, mask.shape[0])
+    left, right = max(cols[0] - 1, 0), min(cols[-1] + 2, mask.shape[1])
+    crop = mask[top:bottom, left:right]
+    # object pixels: distance to the background (within the mask's box, padded by a background
+    # pixel unless the mask runs into the image's edge, where the edge does not count)
+    inside = np.zeros(mask.shape, np.float64)
+    inside[top:bottom, left:right] = distance_transform_edt(crop) if not crop.all() else _FAR
+    return np.where(mask, 0.5 - inside, outside - 0.5).astype(np.float32)
+
+
 def mask_distance_maps(masks: Tensor) -> Tensor:
     """``(K, H, W)`` float32 signed distance in pixels to each mask's boundary (negative inside).
 
     The boundary lies half-way between an object pixel's centre and a background pixel's
     centre; a mask with no boundary (all True or all False) gets -+1e6 everywhere.
     """
-    from scipy.ndimage import distance_transform_edt
+    from concurrent.futures import ThreadPoolExecutor
 
     array = masks.detach().cpu().numpy().astype(bool)
-    out = np.empty(array.shape, np.float32)
-    for k, mask in enumerate(array):
-        if mask.all():
-            out[k] = -_FAR
-        elif not mask.any():
-            out[k] = _FAR
-        else:
-            inside = distance_transform_edt(mask)        # object pixels: distance to the background
-            outside = distance_transform_edt(~mask)      # background pixels: distance to the object
-            out[k] = np.where(mask, 0.5 - inside, outside - 0.5)
-    return torch.from_numpy(out).to(masks.device)
+    with ThreadPoolExecutor(max_workers=min(4, max(1, len(array)))) as pool:     # scipy releases the GIL
+        maps = list(pool.map(_signed_pixel_distance, array))
+    return torch.from_numpy(np.stack(maps)).to(masks.device)
 
 
 class _Projector:
-    """Evaluates the hull's field and view counts at arbitrary points, chunked."""
+    """Evaluates the hull's field and view counts at arbitrary points, chunked.
+
+    The projection is folded into one ``(K, 3, 4)`` float32 matrix per photo, relative to a
+    centre near the points (so float32 keeps its precision in any world frame), whose rows
+    give the normalised grid_sample coordinates times depth and the depth itself.
+    """
 
     def __init__(self, masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor, min_views: int,
-                 distance_maps: Optional[Tensor] = None):
+                 centre: Optional[Tensor] = None):
         _check_inputs(masks, intrinsics, world_to_camera)
         self.device = masks.device
         self.count, self.height, self.width = masks.shape
         self.min_views = int(min_views)
-        maps = mask_distance_maps(masks) if distance_maps is None else distance_maps
-        self.maps = maps.to(self.device, torch.float32).unsqueeze(1)                 # (K, 1, H, W)
-        self.rotation = world_to_camera[:, :3, :3].to(self.device, torch.float64)
-        self.translation = world_to_camera[:, :3, 3].to(self.device, torch.float64)
-        self.intrinsics = intrinsics.to(self.device, torch.float64)
-        self.focal = 0.5 * (self.intrinsics[:, 0, 0] + self.intrinsics[:, 1, 1])
-        self.chunk = max(4096, _MAX_PAIRS // max(1, self.count))
+        self.maps = mask_distance_maps(masks).to(self.device, torch.float32).unsqueeze(1)   # (K, 1, H, W)
+        self._intrinsics = intrinsics.detach().to(self.device, torch.float64)
+        self._pose = world_to_camera.detach().to(self.device, torch.float64)
+        self.chunk = max(1024, _MAX_PAIRS // max(1, self.count))
+        self.recentre(torch.zeros(3, dtype=torch.float64) if centre is None else centre)
+
+    def recentre(self, centre: Tensor) -> None:
+        """Points passed to ``evaluate`` are taken relative to ``centre`` (world frame)."""
+        self.centre = torch.as_tensor(centre, dtype=torch.float64).reshape(3).to(self.device)
+        projection = self._intrinsics @ self._pose[:, :3, :]                                  # (K, 3, 4)
+        projection = torch.cat([projection[:, :, :3], (projection[:, :, :3] @ self.centre + projection[:, :, 3])
+                                .unsqueeze(-1)], dim=-1)
+        depth_row = projection[:, 2]
+        folded = torch.stack([projection[:, 0] * (2.0 / self.width) - depth_row,
+                              projection[:, 1] * (2.0 / self.height) - depth_row,
+                              depth_row], dim=1)
+        # divided by the focal length: then the depth row gives depth / focal, the lateral
+        # size of a pixel, and the other two rows the grid_sample coordinates times it
+        focal = 0.5 * (self._intrinsics[:, 0, 0] + self._intrinsics[:, 1, 1])
+        self._rows = (folded / focal[:, None, None]).reshape(-1, 4).to(torch.float32)          # (3K, 4)
 
     def evaluate(self, points: Tensor, band: float) -> Tuple[Tensor, Tensor]:
-        """Field (float32, clamped to +-band) and view counts (int16) at ``points`` ``(N, 3)``."""
+        """Field (float32, clamped to +-band) and view counts (int16) at ``points`` ``(N, 3)``
+        given relative to ``self.centre``."""
         field = torch.empty(points.shape[0], dtype=torch.float32, device=self.device)
         views = torch.empty(points.shape[0], dtype=torch.int16, device=self.device)
         for start in range(0, points.shape[0], self.chunk):
@@ -142,25 +173,19 @@ class _Projector:
         return field, views
 
     def _evaluate(self, points: Tensor, band: float) -> Tuple[Tensor, Tensor]:
-        # work relative to each camera in float64 for the pose, float32 afterwards
-        local = (torch.einsum("kij,nj->kni", self.rotation, points.to(torch.float64))
-                 + self.translation[:, None, :])                                     # (K, N, 3)
-        pixels = torch.einsum("kij,knj->kni", self.intrinsics, local)
-        depth = local[..., 2]
-        safe = torch.where(depth > 1e-12, depth, torch.ones_like(depth))
-        u = (pixels[..., 0] / safe).to(torch.float32)
-        v = (pixels[..., 1] / safe).to(torch.float32)
-        inside_frame = (depth > 1e-12) & (u >= 0) & (u < self.width) & (v >= 0) & (v < self.height)
-        grid = torch.stack([2.0 * u / self.width - 1.0, 2.0 * v / self.height - 1.0], dim=-1)
-        grid = torch.where(inside_frame[..., None], grid, torch.zeros_like(grid))
-        sampled = F.grid_sample(self.maps, grid.unsqueeze(1), mode="bilinear", padding_mode="border",
-                                align_corners=False)[:, 0, 0]                        # (K, N) pixels
-        lateral = sampled * (depth / self.focal[:, None]).to(torch.float32)         # world units
-        lateral = torch.where(inside_frame, lateral, torch.full_like(lateral, -math.inf))
+        count = self.count
+        rows = torch.addmm(self._rows[:, 3:4], self._rows[:, :3], points.to(torch.float32).T)   # (3K, N)
+        rows = rows.view(count, 3, -1)              # per photo: x * z/f, y * z/f, z/f (x, y in [-1, 1])
+        scaled_depth = rows[:, 2]
+        inside_frame = (rows[:, 0].abs() < scaled_depth) & (rows[:, 1].abs() < scaled_depth)   # implies z > 0
+        grid = rows[:, :2] / scaled_depth.clamp_min(1e-30).unsqueeze(1)                       # (K, 2, N)
+        sampled = F.grid_sample(self.maps, grid.transpose(1, 2).unsqueeze(1), mode="bilinear",
+                                padding_mode="border", align_corners=False)[:, 0, 0]          # (K, N) pixels
+        lateral = (sampled * scaled_depth).masked_fill_(~inside_frame, -math.inf)             # world units
         field = lateral.max(dim=0).values
-        views = inside_frame.sum(dim=0)
-        field = torch.where(views >= self.min_views, field, torch.full_like(field, band))
-        return field.clamp(-band, band), views.to(torch.int16)
+        views = inside_frame.sum(dim=0, dtype=torch.int16)
+        field = field.masked_fill_(views < self.min_views, band)
+        return field.clamp_(-band, band), views
 
 
 def _grid_points(origin: Tensor, voxel_size: float, index: Tensor, dims: Tuple[int, int, int]) -> Tensor:
@@ -185,58 +210,60 @@ def _grid_layout(bounds: Tensor, resolution: int) -> Tuple[Tensor, float, Tuple[
     return origin, voxel, dims
 
 
-def _carve_dense(projector: _Projector, bounds: Tensor, resolution: int) -> HullGrid:
-    origin, voxel, dims = _grid_layout(bounds, resolution)
-    band = _BAND_VOXELS * voxel
-    total = dims[0] * dims[1] * dims[2]
-    field = torch.empty(total, dtype=torch.float32, device=projector.device)
-    views = torch.empty(total, dtype=torch.int16, device=projector.device)
-    origin_d = origin.to(projector.device)
-    step = projector.chunk
-    for start in range(0, total, step):
-        stop = min(start + step, total)
-        index = torch.arange(start, stop, device=projector.device)
-        field[start:stop], views[start:stop] = projector._evaluate(_grid_points(origin_d, voxel, index, dims), band)
-    field, views = field.reshape(dims), views.reshape(dims)
-    return HullGrid(field < 0, field, views, origin, voxel, bounds.to(torch.float64).cpu())
+def _upsample(tensor: Tensor, dims: Tuple[int, int, int]) -> Tensor:
+    """Each cell of a coarse grid repeated 2x2x2, cropped to ``dims``."""
+    for axis in range(3):
+        tensor = tensor.repeat_interleave(2, dim=axis)
+    return tensor[:dims[0], :dims[1], :dims[2]].contiguous()
 
 
-def _carve_band(projector: _Projector, bounds: Tensor, resolution: int, factor: int) -> HullGrid:
-    """Carve at ``resolution`` evaluating only the voxels near the surface of a coarse carve
-    at ``resolution / factor`` (the field is ~1-Lipschitz, so a coarse voxel whose |field|
-    exceeds its half-diagonal, and whose neighbours agree in sign, lies wholly on one side)."""
+def _neighbourhood_differs(values: Tensor) -> Tensor:
+    """True where a cell's 3x3x3 neighbourhood holds more than one value."""
+    volume = values.to(torch.float32)[None, None]
+    return (F.max_pool3d(volume, 3, 1, 1) != -F.max_pool3d(-volume, 3, 1, 1))[0, 0]
+
+
+def _carve_grid(projector: _Projector, bounds: Tensor, resolution: int, hierarchical: bool = True,
+                coarsest: int = 16) -> HullGrid:
+    """Carve the box at ``resolution``. Hierarchically: evaluate a coarse grid, then at each
+    finer level only the children of cells the surface may pass near (the field is about
+    1-Lipschitz, so a cell whose |field| exceeds its half-diagonal plus the clamping band,
+    with no sign or view-count change around it, lies wholly on one side), which leaves a
+    narrow band around the surface to evaluate at full resolution."""
     origin, voxel, dims = _grid_layout(bounds, resolution)
-    band = _BAND_VOXELS * voxel
+    centre = 0.5 * (bounds[0] + bounds[1]).to(torch.float64)
+    projector.recentre(centre)
     device = projector.device
-    coarse_dims = tuple(int(math.ceil(d / factor)) for d in dims)
-    coarse_voxel = voxel * factor
-    coarse_origin = origin + 0.5 * (factor - 1) * voxel
-    coarse_total = coarse_dims[0] * coarse_dims[1] * coarse_dims[2]
-    index = torch.arange(coarse_total, device=device)
-    coarse_field, coarse_views = projector.evaluate(
-        _grid_points(coarse_origin.to(device), coarse_voxel, index, coarse_dims), math.inf)
-    coarse_field = coarse_field.reshape(coarse_dims)
-    coarse_views = coarse_views.reshape(coarse_dims)
-    # a coarse cell needs refining when the surface may pass within the band of its fine voxels
-    margin = 1.25 * (0.5 * math.sqrt(3.0) * coarse_voxel) + band
-    near = coarse_field.abs() <= margin
-    sign = (coarse_field < 0).to(torch.float32)[None, None]
-    mixed = (F.max_pool3d(sign, 3, 1, 1) != -F.max_pool3d(-sign, 3, 1, 1))[0, 0]    # a sign change nearby
-    view_change = F.max_pool3d(coarse_views.to(torch.float32)[None, None], 3, 1, 1)[0, 0] != \
-        -F.max_pool3d(-coarse_views.to(torch.float32)[None, None], 3, 1, 1)[0, 0]
-    refine = near | mixed | view_change
-    refine = F.max_pool3d(refine.to(torch.float32)[None, None], 3, 1, 1)[0, 0] > 0  # one cell of slack
-    # fine field: the coarse value (clamped) everywhere, exact values in the refined cells
-    expand = lambda t: t.repeat_interleave(factor, 0).repeat_interleave(factor, 1).repeat_interleave(factor, 2)[
-        :dims[0], :dims[1], :dims[2]]
-    field = expand(coarse_field.clamp(-band, band)).contiguous()
-    views = expand(coarse_views).contiguous()
-    todo = expand(refine).reshape(-1).nonzero().squeeze(-1)
-    if todo.numel():
-        flat_field, flat_views = field.view(-1), views.view(-1)
-        values, counts = projector.evaluate(_grid_points(origin.to(device), voxel, todo, dims), band)
-        flat_field[todo] = values
-        flat_views[todo] = counts
+    band = _BAND_VOXELS * voxel
+    levels = 0
+    while hierarchical and max(dims) / 2 ** (levels + 1) >= coarsest:
+        levels += 1
+    field = views = unsettled = None
+    for level in range(levels, -1, -1):
+        scale = 2 ** level
+        level_dims = tuple(int(math.ceil(n / scale)) for n in dims)
+        cell = voxel * scale
+        level_origin = (origin + 0.5 * (scale - 1) * voxel - centre).to(device)
+        if field is None:
+            field = torch.empty(level_dims, dtype=torch.float32, device=device)
+            views = torch.empty(level_dims, dtype=torch.int16, device=device)
+            todo = torch.arange(field.numel(), device=device)
+        else:
+            field, views = _upsample(field, level_dims), _upsample(views, level_dims)
+            todo = _upsample(unsettled, level_dims).reshape(-1).nonzero().squeeze(-1)
+        if todo.numel():
+            _STATS.append((level, int(todo.numel()), field.numel()))
+            values, counts = projector.evaluate(_grid_points(level_origin, cell, todo, level_dims),
+                                                band if level == 0 else math.inf)
+            field.view(-1)[todo] = values
+            views.view(-1)[todo] = counts
+        if level > 0:
+            evaluated = torch.zeros(field.numel(), dtype=torch.bool, device=device)
+            evaluated[todo] = True
+            margin = 1.25 * 0.5 * math.sqrt(3.0) * cell + band
+            unsettled = evaluated.view(level_dims) & ((field.abs() <= margin) | _neighbourhood_differs(field < 0)
+                                                      | _neighbourhood_differs(views))
+    field = field.clamp_(-band, band)
     return HullGrid(field < 0, field, views, origin, voxel, bounds.to(torch.float64).cpu())
 
 
@@ -254,8 +281,9 @@ def carve(masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor, bounds: Op
         resolution: voxels along the longest side of the box.
         min_views: a voxel seen by fewer photos than this is outside.
         coarse_resolution: grid of the bounds estimate.
-        narrow_band: settle voxels far from the surface on a 4x coarser grid (same result up
-            to the clamping of the field; much faster at 256^3).
+        narrow_band: settle the voxels far from the surface on coarser grids (octree-like,
+            from ~16^3 up) and evaluate only a narrow band around the surface at full
+            resolution: the same grid up to the field's clamping, much faster at 256^3.
     Returns:
         a ``HullGrid`` (occupancy, signed field, view counts, origin, voxel size, bounds).
     """
@@ -264,11 +292,9 @@ def carve(masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor, bounds: Op
         raise ValueError(f"resolution must be at least 2, got {resolution}")
     projector = _Projector(masks, intrinsics, world_to_camera, min_views)
     if bounds is None:
-        bounds = _estimate_bounds(projector, masks, intrinsics, world_to_camera, coarse_resolution)
+        bounds = _estimate_bounds(projector, masks, intrinsics, world_to_camera, coarse_resolution, resolution)
     bounds = torch.as_tensor(bounds, dtype=torch.float64).reshape(2, 3).cpu()
-    if narrow_band and resolution >= 64:
-        return _carve_band(projector, bounds, resolution, 4)
-    return _carve_dense(projector, bounds, resolution)
+    return _carve_grid(projector, bounds, resolution, hierarchical=narrow_band)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -335,42 +361,51 @@ def _initial_box(masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor) -> 
 
 
 def _estimate_bounds(projector: _Projector, masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor,
-                     coarse_resolution: int, expansions: int = 4) -> Tensor:
+                     coarse_resolution: int, resolution: int, passes: int = 6) -> Tensor:
     box = _initial_box(masks, intrinsics, world_to_camera)
-    for attempt in range(expansions + 1):
-        grid = _carve_dense(projector, box, coarse_resolution)
-        # conservative: a coarse voxel may hold hull wherever the field is below its half-diagonal
+    for attempt in range(passes):
+        grid = _carve_grid(projector, box, coarse_resolution, hierarchical=False)
+        # every point of the hull is within half a voxel (per axis) of a voxel centre whose
+        # field is below the half-diagonal (the field is ~1-Lipschitz)
         maybe = grid.field < 0.5 * math.sqrt(3.0) * grid.voxel_size
         if not bool(maybe.any()):
             return box
         touches = [bool(maybe[0].any()), bool(maybe[-1].any()), bool(maybe[:, 0].any()),
                    bool(maybe[:, -1].any()), bool(maybe[:, :, 0].any()), bool(maybe[:, :, -1].any())]
-        occupied = maybe.nonzero()
-        low = grid.origin + grid.voxel_size * (occupied.min(0).values.cpu().to(torch.float64) - 2.5)
-        high = grid.origin + grid.voxel_size * (occupied.max(0).values.cpu().to(torch.float64) + 2.5)
-        if not any(touches) or attempt == expansions:
-            return torch.stack([low, high])
-        extent = box[1] - box[0]
-        new_box = box.clone()
-        for axis in range(3):       # grow the sides the hull runs into, keep the others
-            if touches[2 * axis]:
-                new_box[0, axis] -= 0.5 * extent[axis]
-            if touches[2 * axis + 1]:
-                new_box[1, axis] += 0.5 * extent[axis]
-        box = new_box
+        occupied = maybe.nonzero().cpu().to(torch.float64)
+        low = grid.origin + grid.voxel_size * occupied.min(0).values
+        high = grid.origin + grid.voxel_size * occupied.max(0).values
+        pad = 0.5 * grid.voxel_size + 2.0 * float((high - low).max()) / max(resolution - 4, 1)
+        tight = torch.stack([low - pad, high + pad])
+        if any(touches) and attempt < passes - 1:
+            extent = box[1] - box[0]
+            new_box = tight.clone()
+            for axis in range(3):       # grow the sides the hull runs into
+                if touches[2 * axis]:
+                    new_box[0, axis] = box[0, axis] - 0.5 * extent[axis]
+                if touches[2 * axis + 1]:
+                    new_box[1, axis] = box[1, axis] + 0.5 * extent[axis]
+            box = new_box
+            continue
+        converged = bool(((tight - box).abs() <= 0.05 * float((tight[1] - tight[0]).max())).all())
+        box = tight
+        if converged:
+            break
     return box
 
 
 def estimate_bounds(masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor, coarse_resolution: int = 32,
-                    min_views: int = 1) -> Tensor:
-    """``(2, 3)`` float64 box around the visual hull, padded by 2 coarse voxels.
+                    resolution: int = 128, min_views: int = 1) -> Tensor:
+    """``(2, 3)`` float64 box around the visual hull, padded by 2 voxels of a ``resolution`` grid.
 
     The rays through the mask centroids meet (least squares) near the object; the masks'
-    extents times depth / focal give its size. A coarse carve in that box gives the hull's
-    bounding box; where the hull runs into the box, the box grows that way (up to 4 times).
+    extents times depth / focal give its size. A coarse carve (``coarse_resolution``) in
+    that box gives the hull's bounding box; where the hull runs into the box the box grows
+    that way, else it shrinks to the hull and is carved again, until it settles (6 passes
+    at most).
     """
     projector = _Projector(masks, intrinsics, world_to_camera, min_views)
-    return _estimate_bounds(projector, masks, intrinsics, world_to_camera, coarse_resolution)
+    return _estimate_bounds(projector, masks, intrinsics, world_to_camera, coarse_resolution, resolution)
 
 
 # ----------------------------------------------------------------------------------------------

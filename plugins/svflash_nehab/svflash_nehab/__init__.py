@@ -24,11 +24,16 @@ is one sparse linear least-squares problem over the 3P unknowns:
 
 With ``iterations > 1`` the problem is re-linearised: the lengths ``l_ij`` are taken from
 the previous solution and the problem is solved again (the anchor stays P). The normal
-equations (lam/P I + (1 - lam)/E G^T W G) d = -(1 - lam)/E G^T W c, for the displacement
-d = X - P, are symmetric positive definite; they are solved with SuperLU
-(``scipy.sparse.linalg.spsolve``, ``solver="direct"``) or Jacobi-preconditioned conjugate
-gradients (``solver="cg"``). A per-vertex clamp (``max_displacement``, in mean edge lengths)
-guards against bad normals.
+equations for the displacement d = X - P (3P unknowns; G is the E x 3P matrix whose row
+(i, j) holds n_ij at X_j's columns and -n_ij at X_i's, W = diag(1 / l_ij^2), c = G vec(P)),
+
+    (lam / (P h^2) I + (1 - lam) / E G^T W G) d = -(1 - lam) / E G^T W c,
+
+are symmetric positive definite; they are solved with SuperLU (``scipy.sparse.linalg.spsolve``,
+COLAMD ordering, ``solver="direct"``: about 1-2 s for 10k vertices) or Jacobi-preconditioned
+conjugate gradients (``solver="cg"``: for large meshes; it needs more steps as ``lam``
+shrinks). A per-vertex clamp (``max_displacement``, in mean edge lengths) guards against bad
+normals.
 
 As the paper notes, positions fix the low spatial frequencies and normals the high ones:
 a small ``lam`` lets the normals bend the surface over long distances, ``lam`` near 1
@@ -48,7 +53,8 @@ from svflash.registry import register
 from svflash.stage import Stage
 from svflash.types import Capture, State
 
-__all__ = ["mesh_edges", "edge_normals", "nehab_solve", "nehab_positions", "NehabGeometry", "MIN_EDGE_FRACTION"]
+__all__ = ["mesh_edges", "edge_normals", "vertex_normals", "motion_basis", "nehab_solve", "nehab_positions",
+           "NehabGeometry", "MIN_EDGE_FRACTION"]
 
 MIN_EDGE_FRACTION = 0.1  # edge lengths l_ij are clamped to at least this x h
 
@@ -80,6 +86,26 @@ def edge_normals(edges: np.ndarray, target_normals: np.ndarray) -> np.ndarray:
     return _unit(normals[edges[:, 0]] + normals[edges[:, 1]])
 
 
+def vertex_normals(vertices, faces) -> np.ndarray:
+    """``(P, 3)`` area-weighted unit vertex normals (zero for vertices in no face)."""
+    vertices, faces = _numpy(vertices), _numpy(faces, np.int64).reshape(-1, 3)
+    corners = vertices[faces]
+    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    summed = np.zeros_like(vertices)
+    for corner in range(3):
+        np.add.at(summed, faces[:, corner], cross)
+    return _unit(summed)
+
+
+def motion_basis(directions: np.ndarray):
+    """``(3P, P)`` sparse U with vec(d) = U t: vertex p moves by t_p along ``directions[p]``."""
+    import scipy.sparse as sp
+
+    count = len(directions)
+    rows = (3 * np.arange(count)[:, None] + np.arange(3)).ravel()
+    return sp.csr_matrix((directions.ravel(), (rows, np.repeat(np.arange(count), 3))), shape=(3 * count, count))
+
+
 def _normal_equations(anchor: np.ndarray, current: np.ndarray, edges: np.ndarray, normals_e: np.ndarray,
                       position_weight: float, scale: float):
     """The SPD system ``M d = rhs`` for the displacement d = X - P (all rows multiplied by h)."""
@@ -101,11 +127,24 @@ def _normal_equations(anchor: np.ndarray, current: np.ndarray, edges: np.ndarray
     return system, rhs, lengths, edge_weight, gradient, offsets
 
 
+def _reduce(system, rhs, basis, position_weight: float):
+    """The normal equations restricted to vec(d) = U t (``basis`` None: unchanged). A vertex
+    without a direction (in no face) keeps t_p = 0 through the position term's diagonal."""
+    import scipy.sparse as sp
+
+    if basis is None:
+        return system, rhs
+    count = basis.shape[1]
+    idle = 1.0 - np.asarray(basis.multiply(basis).sum(axis=0)).ravel()
+    reduced = basis.T @ system @ basis + sp.diags(np.clip(idle, 0.0, 1.0) * (position_weight / count))
+    return reduced.tocsc(), basis.T @ rhs
+
+
 def _solve(system, rhs, solver: str, start: np.ndarray, tolerance: float) -> Tuple[np.ndarray, int]:
     import scipy.sparse.linalg as spla
 
     if solver == "direct":
-        return spla.spsolve(system, rhs, permc_spec="MMD_AT_PLUS_A"), 1
+        return spla.spsolve(system, rhs, permc_spec="COLAMD"), 1
     if solver != "cg":
         raise ValueError(f"solver={solver!r}; choose direct or cg")
     diagonal = system.diagonal()
@@ -116,7 +155,7 @@ def _solve(system, rhs, solver: str, start: np.ndarray, tolerance: float) -> Tup
         steps[0] += 1
 
     tol_key = "rtol" if "rtol" in inspect.signature(spla.cg).parameters else "tol"
-    solution, status = spla.cg(system, rhs, x0=start, M=preconditioner, maxiter=20 * system.shape[0],
+    solution, status = spla.cg(system.tocsr(), rhs, x0=start, M=preconditioner, maxiter=20 * system.shape[0],
                                callback=count, **{tol_key: tolerance})
     if status != 0:
         raise RuntimeError(f"nehab: conjugate gradients did not converge ({status} iterations)")
@@ -132,7 +171,7 @@ def _edge_cosine_rms(positions: np.ndarray, edges: np.ndarray, normals_e: np.nda
 
 def nehab_solve(vertices, faces, target_normals, position_weight: float = 0.1, iterations: int = 2,
                 max_displacement: Optional[float] = None, solver: str = "direct",
-                tolerance: float = 1e-10) -> Tuple[np.ndarray, dict]:
+                motion: str = "free", tolerance: float = 1e-10) -> Tuple[np.ndarray, dict]:
     """New positions ``(P, 3)`` (float64 numpy) and facts about the solve.
 
     Args:
@@ -144,6 +183,10 @@ def nehab_solve(vertices, faces, target_normals, position_weight: float = 0.1, i
         max_displacement: clamp of each vertex's displacement from P, in mean edge lengths
             (None: no clamp).
         solver: ``"direct"`` (SuperLU) or ``"cg"`` (Jacobi-preconditioned CG to ``tolerance``).
+        motion: ``"free"``: 3P unknowns, each vertex moves in 3D; ``"normal"``: P unknowns,
+            each vertex moves only along the input mesh's area-weighted vertex normal (the
+            mesh analogue of Nehab's depth-only unknowns along the camera rays; no
+            tangential drift, so per-vertex fields stay where they were on the surface).
     Returns:
         ``(positions, info)``; info holds ``mean_edge_length``, ``mean_displacement``,
         ``max_displacement`` (scene units), ``solver_iterations`` (CG steps, or one per direct
@@ -161,25 +204,34 @@ def nehab_solve(vertices, faces, target_normals, position_weight: float = 0.1, i
         raise ValueError(f"position_weight must be in (0, 1], got {position_weight}")
     if iterations < 1:
         raise ValueError(f"iterations must be >= 1, got {iterations}")
+    if motion not in ("free", "normal"):
+        raise ValueError(f"motion={motion!r}; choose free or normal")
+    if solver not in ("direct", "cg"):
+        raise ValueError(f"solver={solver!r}; choose direct or cg")
     edges = mesh_edges(faces)
-    if len(edges) and int(edges.max()) >= len(anchor):
+    if len(edges) and (int(edges.min()) < 0 or int(edges.max()) >= len(anchor)):
         raise ValueError("faces index vertices outside the vertex array")
     normals_e = edge_normals(edges, normals)
     scale = float(np.linalg.norm(anchor[edges[:, 1]] - anchor[edges[:, 0]], axis=1).mean()) if len(edges) else 0.0
-    info = {"edges": int(len(edges)), "mean_edge_length": scale, "linear_solves": 0, "solver_iterations": 0,
-            "clamped": 0, "objective": 0.0, "edge_cosine_rms_before": _edge_cosine_rms(anchor, edges, normals_e)}
+    info = {"unknowns": 3 * len(anchor) if motion == "free" else len(anchor), "edges": int(len(edges)),
+            "mean_edge_length": scale, "linear_solves": 0, "solver_iterations": 0, "clamped": 0, "objective": 0.0,
+            "edge_cosine_rms_before": _edge_cosine_rms(anchor, edges, normals_e)}
     positions = anchor.copy()
     if not len(edges) or scale <= 0.0:
         info.update(mean_displacement=0.0, max_displacement=0.0, edge_cosine_rms_after=info["edge_cosine_rms_before"])
         return positions, info
+    basis = motion_basis(vertex_normals(anchor, faces)) if motion == "normal" else None
+    unknowns = np.zeros(3 * len(anchor) if basis is None else len(anchor))
     displacement = np.zeros_like(anchor)
     for _ in range(iterations):
         system, rhs, lengths, edge_weight, gradient, offsets = _normal_equations(
             anchor, positions, edges, normals_e, position_weight, scale)
-        solution, steps = _solve(system, rhs, solver, displacement.ravel(), tolerance)
+        system, rhs = _reduce(system, rhs, basis, position_weight)
+        unknowns, steps = _solve(system, rhs, solver, unknowns, tolerance)
         info["linear_solves"] += 1
         info["solver_iterations"] += int(steps)
-        displacement = np.asarray(solution, dtype=np.float64).reshape(-1, 3)
+        full = unknowns if basis is None else basis @ unknowns
+        displacement = np.asarray(full, dtype=np.float64).reshape(-1, 3)
         residual = gradient @ displacement.ravel() + offsets
         info["objective"] = float(position_weight / len(anchor) * np.sum(displacement ** 2) / scale ** 2
                                   + np.sum(edge_weight * residual ** 2) / scale ** 2)
@@ -198,9 +250,11 @@ def nehab_solve(vertices, faces, target_normals, position_weight: float = 0.1, i
 
 
 def nehab_positions(vertices, faces, target_normals, position_weight: float = 0.1, iterations: int = 2,
-                    max_displacement: Optional[float] = None, solver: str = "direct") -> np.ndarray:
+                    max_displacement: Optional[float] = None, solver: str = "direct",
+                    motion: str = "free") -> np.ndarray:
     """``(P, 3)`` positions combining ``vertices`` and ``target_normals`` (see ``nehab_solve``)."""
-    return nehab_solve(vertices, faces, target_normals, position_weight, iterations, max_displacement, solver)[0]
+    return nehab_solve(vertices, faces, target_normals, position_weight, iterations, max_displacement, solver,
+                       motion)[0]
 
 
 @register("geometry", "nehab")
@@ -216,6 +270,8 @@ class NehabGeometry(Stage):
         max_displacement: float = value_range(3.0, 0.0, 1000.0,
                                               help="clamp of each vertex's move, in mean edge lengths")
         solver: str = choices("direct", "cg", help="SuperLU on the normal equations, or preconditioned CG")
+        motion: str = choices("free", "normal", help="free: 3 unknowns per vertex; normal: move only along "
+                                                     "the vertex normal (no tangential drift)")
 
     # the connectivity is fixed, so faces, normals and weights carry over unchanged; the
     # observations belong to the old positions and are dropped (the next observe remakes them)
@@ -224,7 +280,7 @@ class NehabGeometry(Stage):
     def __call__(self, capture: Capture, state: State) -> State:
         positions, facts = nehab_solve(state.vertices, state.faces, state.shading_normals(),
                                        self.cfg.position_weight, self.cfg.iterations, self.cfg.max_displacement,
-                                       self.cfg.solver)
+                                       self.cfg.solver, self.cfg.motion)
         vertices = torch.as_tensor(positions, dtype=state.dtype, device=state.device)
         info = {f"nehab_{key}": value for key, value in facts.items()}
         return state.replace(vertices=vertices, observations=None, info=info)
