@@ -17,8 +17,13 @@ NEHAB = REPO / "plugins" / "svflash_nehab"
 
 sys.path.insert(0, str(NEHAB))
 try:
-    import svflash_nehab
-    from svflash_nehab import NehabGeometry, mesh_edges, nehab_positions, nehab_solve, vertex_normals
+    from svflash_nehab import (
+        NehabGeometry,
+        mesh_edges,
+        nehab_positions,
+        nehab_solve,
+        vertex_normals,
+    )
 finally:
     sys.path.remove(str(NEHAB))
 
@@ -272,7 +277,7 @@ def test_plugin_is_listed_and_selected_by_config(tmp_path, synthetic_capture):
 
     env = register_nehab(tmp_path / "site")
     listing = subprocess.run([sys.executable, "-m", "svflash.cli", "plugins", f"json={tmp_path / 'p.json'}"],
-                             capture_output=True, text=True, env=env, timeout=120)
+                             check=False, capture_output=True, text=True, env=env, timeout=120)
     assert listing.returncode == 0, listing.stderr
     stages = json.loads((tmp_path / "p.json").read_text())["stages"]
     nehab = [s for s in stages if (s["kind"], s["name"]) == ("geometry", "nehab")]
@@ -283,7 +288,7 @@ def test_plugin_is_listed_and_selected_by_config(tmp_path, synthetic_capture):
     run = subprocess.run([sys.executable, "-m", "svflash.cli", "run", f"capture={synthetic_capture}",
                           f"output={out}", "geometry=nehab", "pipeline.max_iterations=1", "brdf.num_basis=2",
                           "progress=false"],
-                         capture_output=True, text=True, env=env, timeout=300)
+                         check=False, capture_output=True, text=True, env=env, timeout=300)
     assert run.returncode == 0, run.stderr[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
     geometry = metrics["iterations"][0]["stages"]["geometry"]

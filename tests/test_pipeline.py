@@ -4,6 +4,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 from svflash.pipeline import split_photos
@@ -48,3 +49,42 @@ def test_resume_continues_from_the_last_checkpoint(tmp_path, synthetic_capture):
     assert "resuming from" in (second.stdout + second.stderr)
     metrics = json.loads((out / "metrics.json").read_text())
     assert [it["iteration"] for it in metrics["iterations"]] == [1, 2]
+
+
+def test_killed_run_resumes_to_the_same_result(tmp_path, synthetic_capture):
+    import os
+    import signal
+    import time
+
+    import numpy as np
+
+    from svflash.io.result import load_mesh
+
+    arguments = [sys.executable, "-m", "svflash.cli", "run", f"capture={synthetic_capture}", "progress=false",
+                 "brdf.num_basis=2", "pipeline.max_iterations=3", "pipeline.stop_when_test_rises=false",
+                 "normals.iterations=5"]
+    reference = subprocess.run(arguments + [f"output={tmp_path / 'whole'}"], capture_output=True, text=True,
+                               timeout=600)
+    assert reference.returncode == 0, reference.stderr[-2000:]
+
+    out = tmp_path / "interrupted"
+    process = subprocess.Popen(arguments + [f"output={out}"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    checkpoint = out / "checkpoints" / "latest.pt"
+    deadline = time.time() + 600
+    while not checkpoint.exists() and time.time() < deadline and process.poll() is None:
+        time.sleep(0.05)
+    os.kill(process.pid, signal.SIGKILL)
+    process.wait()
+    assert checkpoint.exists() and not (out / "metrics.json").exists(), "the run must be killed mid-way"
+
+    resumed = subprocess.run(arguments + [f"output={out}"], capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert "resuming from" in resumed.stdout + resumed.stderr
+    whole = json.loads((tmp_path / "whole" / "metrics.json").read_text())
+    again = json.loads((out / "metrics.json").read_text())
+    assert [it["iteration"] for it in again["iterations"]] == [1, 2, 3]
+    for a, b in zip(whole["iterations"], again["iterations"]):
+        assert a["test_rmse"] == pytest.approx(b["test_rmse"], rel=1e-6)
+    first, second = load_mesh(tmp_path / "whole" / "mesh.ply"), load_mesh(out / "mesh.ply")
+    assert np.allclose(first["weights"], second["weights"], atol=1e-6)
+    assert np.allclose(first["normals"], second["normals"], atol=1e-6)

@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import inspect
 from dataclasses import dataclass
-from typing import Optional, Tuple
 
 import numpy as np
 import torch
@@ -53,8 +52,16 @@ from svflash.registry import register
 from svflash.stage import Stage
 from svflash.types import Capture, State
 
-__all__ = ["mesh_edges", "edge_normals", "vertex_normals", "motion_basis", "nehab_solve", "nehab_positions",
-           "NehabGeometry", "MIN_EDGE_FRACTION"]
+__all__ = [
+    "MIN_EDGE_FRACTION",
+    "NehabGeometry",
+    "edge_normals",
+    "mesh_edges",
+    "motion_basis",
+    "nehab_positions",
+    "nehab_solve",
+    "vertex_normals",
+]
 
 MIN_EDGE_FRACTION = 0.1  # edge lengths l_ij are clamped to at least this x h
 
@@ -124,7 +131,7 @@ def _normal_equations(anchor: np.ndarray, current: np.ndarray, edges: np.ndarray
     weighted = sp.diags(edge_weight) @ gradient
     system = (gradient.T @ weighted + sp.identity(3 * count, format="csr") * (position_weight / count)).tocsc()
     rhs = -(weighted.T @ offsets)
-    return system, rhs, lengths, edge_weight, gradient, offsets
+    return system, rhs, edge_weight, gradient, offsets
 
 
 def _reduce(system, rhs, basis, position_weight: float):
@@ -140,7 +147,7 @@ def _reduce(system, rhs, basis, position_weight: float):
     return reduced.tocsc(), basis.T @ rhs
 
 
-def _solve(system, rhs, solver: str, start: np.ndarray, tolerance: float) -> Tuple[np.ndarray, int]:
+def _solve(system, rhs, solver: str, start: np.ndarray, tolerance: float) -> tuple[np.ndarray, int]:
     import scipy.sparse.linalg as spla
 
     if solver == "direct":
@@ -170,8 +177,8 @@ def _edge_cosine_rms(positions: np.ndarray, edges: np.ndarray, normals_e: np.nda
 
 
 def nehab_solve(vertices, faces, target_normals, position_weight: float = 0.1, iterations: int = 2,
-                max_displacement: Optional[float] = None, solver: str = "direct",
-                motion: str = "free", tolerance: float = 1e-10) -> Tuple[np.ndarray, dict]:
+                max_displacement: float | None = None, solver: str = "direct",
+                motion: str = "free", tolerance: float = 1e-10) -> tuple[np.ndarray, dict]:
     """New positions ``(P, 3)`` (float64 numpy) and facts about the solve.
 
     Args:
@@ -213,7 +220,7 @@ def nehab_solve(vertices, faces, target_normals, position_weight: float = 0.1, i
         raise ValueError("faces index vertices outside the vertex array")
     normals_e = edge_normals(edges, normals)
     scale = float(np.linalg.norm(anchor[edges[:, 1]] - anchor[edges[:, 0]], axis=1).mean()) if len(edges) else 0.0
-    info = {"unknowns": 3 * len(anchor) if motion == "free" else len(anchor), "edges": int(len(edges)),
+    info = {"unknowns": 3 * len(anchor) if motion == "free" else len(anchor), "edges": len(edges),
             "mean_edge_length": scale, "linear_solves": 0, "solver_iterations": 0, "clamped": 0, "objective": 0.0,
             "edge_cosine_rms_before": _edge_cosine_rms(anchor, edges, normals_e)}
     positions = anchor.copy()
@@ -224,7 +231,7 @@ def nehab_solve(vertices, faces, target_normals, position_weight: float = 0.1, i
     unknowns = np.zeros(3 * len(anchor) if basis is None else len(anchor))
     displacement = np.zeros_like(anchor)
     for _ in range(iterations):
-        system, rhs, lengths, edge_weight, gradient, offsets = _normal_equations(
+        system, rhs, edge_weight, gradient, offsets = _normal_equations(
             anchor, positions, edges, normals_e, position_weight, scale)
         system, rhs = _reduce(system, rhs, basis, position_weight)
         unknowns, steps = _solve(system, rhs, solver, unknowns, tolerance)
@@ -250,7 +257,7 @@ def nehab_solve(vertices, faces, target_normals, position_weight: float = 0.1, i
 
 
 def nehab_positions(vertices, faces, target_normals, position_weight: float = 0.1, iterations: int = 2,
-                    max_displacement: Optional[float] = None, solver: str = "direct",
+                    max_displacement: float | None = None, solver: str = "direct",
                     motion: str = "free") -> np.ndarray:
     """``(P, 3)`` positions combining ``vertices`` and ``target_normals`` (see ``nehab_solve``)."""
     return nehab_solve(vertices, faces, target_normals, position_weight, iterations, max_displacement, solver,

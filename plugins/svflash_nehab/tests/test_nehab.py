@@ -1,5 +1,6 @@
-from svflash.testing import check_stage
 from svflash_nehab import NehabGeometry
+
+from svflash.testing import check_stage
 
 
 def test_nehab_geometry_conforms():
