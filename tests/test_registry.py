@@ -81,7 +81,6 @@ def test_broken_plugin_is_reported_by_name_and_others_still_work(tmp_path):
         [svflash.plugins]
         broken = broken_stages
         """, {"broken_stages": "import not_a_real_module_xyz\n"})
-    env = {"PYTHONPATH": str(tmp_path), "PATH": "/usr/bin:/bin"}
     import os
     env = dict(os.environ, PYTHONPATH=str(tmp_path))
     result = subprocess.run([sys.executable, "-m", "svflash.cli", "plugins"], capture_output=True, text=True,
@@ -89,7 +88,8 @@ def test_broken_plugin_is_reported_by_name_and_others_still_work(tmp_path):
     assert result.returncode == 0, result.stderr
     assert "plugin 'broken' from broken_plugin failed to load" in result.stdout
     assert "not_a_real_module_xyz" in result.stdout
-    assert "observe  pyrender" in result.stdout
+    rows = [line.split()[:3] for line in result.stdout.splitlines() if line.strip()]
+    assert ["observe", "pyrender", "svflash"] in rows
 
 
 def test_discovery_is_lazy():

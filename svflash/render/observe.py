@@ -167,17 +167,21 @@ def visible_in_photo(vertices: Tensor, normals: Tensor, depth_map: Tensor, mask:
 
 def observe(capture: Capture, vertices: Tensor, faces: Tensor, options: VisibilityOptions = VisibilityOptions(),
             progress: bool = False) -> Observations:
-    """Observations of every vertex in every photo of ``capture``, packed by vertex."""
-    from svflash.progress import progress_bar
+    """Observations of every vertex in every photo of ``capture``, packed by vertex then photo.
 
+    Two passes: the first rasterises each photo and keeps only a ``(K, P)`` visibility mask;
+    the second writes every visible (vertex, photo) row straight into its place in the
+    packed arrays (a counting sort), so memory is the output plus one photo's rows.
+    """
+    from svflash.progress import progress_bar
     from svflash.render.rasterize import Rasterizer
 
     normals = vertex_normals(vertices, faces)
     edge_length = mean_edge_length(vertices, faces)
     centres = capture.cameras.centres
-    rows_vertex, rows_photo, rows_pixel, rows_radiance, rows_conf = [], [], [], [], []
     factor = int(options.supersample)
     upscale = torch.diag(torch.tensor([factor, factor, 1.0], dtype=vertices.dtype, device=vertices.device))
+    visibility = torch.zeros(len(capture), vertices.shape[0], dtype=torch.bool, device=vertices.device)
     with Rasterizer(vertices, faces, capture.cameras.width * factor, capture.cameras.height * factor,
                     options.platform, face_ids=False) as raster:
         for k in progress_bar(range(len(capture)), "observing", progress):
@@ -185,54 +189,45 @@ def observe(capture: Capture, vertices: Tensor, faces: Tensor, options: Visibili
             world_to_camera = capture.cameras.world_to_camera[k]
             depth_map = torch.from_numpy(raster.depth(upscale @ intrinsics, world_to_camera)).to(vertices.device,
                                                                                                 vertices.dtype)
-            visible, pixel = visible_in_photo(vertices, normals, depth_map, capture.masks[k], intrinsics,
-                                              world_to_camera, centres[k], edge_length, options)
-            index = visible.nonzero().squeeze(-1)
-            seen_pixel = pixel[index]
-            rows_vertex.append(index)
-            rows_photo.append(torch.full_like(index, k))
-            rows_pixel.append(seen_pixel)
-            rows_radiance.append(sample_bilinear(capture.photos[k], seen_pixel))
-            if capture.confidence is not None:
-                rows_conf.append(sample_bilinear(capture.confidence[k][None], seen_pixel)[:, 0])
-            else:
-                rows_conf.append(torch.ones_like(seen_pixel[:, 0]))
-    vertex = _concatenate(rows_vertex)
-    order = torch.argsort(vertex, stable=True)  # rows are already in photo order
-    vertex = vertex[order]
-    photo, pixel, radiance, confidence = (_concatenate(rows)[order] for rows in
-                                          (rows_photo, rows_pixel, rows_radiance, rows_conf))
-    del order
-    geometry = flash_geometry(capture, vertices, normals, vertex, photo)
-    return Observations(vertex=vertex, photo=photo, pixel=pixel, radiance=radiance, confidence=confidence,
-                        num_vertices=vertices.shape[0], num_photos=len(capture), **geometry)
+            visibility[k], _ = visible_in_photo(vertices, normals, depth_map, capture.masks[k], intrinsics,
+                                                world_to_camera, centres[k], edge_length, options)
+    return _pack_observations(capture, vertices, normals, visibility)
 
 
-def _concatenate(parts: list) -> Tensor:
-    """Concatenate and empty ``parts`` (so the pieces can be freed at once)."""
-    whole = torch.cat(parts)
-    parts.clear()
-    return whole
-
-
-def flash_geometry(capture: Capture, vertices: Tensor, normals: Tensor, vertex: Tensor, photo: Tensor,
-                   chunk: int = 1 << 20) -> dict:
-    """Light/view directions, flash distance, irradiance and cosines of observation rows
-    (``(N,)`` vertex and photo indices), computed in chunks to bound temporary memory."""
-    count = vertex.shape[0]
-    channels = capture.flash.intensity.shape[1]
+def _pack_observations(capture: Capture, vertices: Tensor, normals: Tensor, visibility: Tensor) -> Observations:
+    """Rows for every True of ``visibility`` ``(K, P)``, sorted by vertex then photo."""
+    counts = visibility.sum(0)
+    total = int(counts.sum())
+    offsets = torch.cumsum(counts, 0) - counts
+    filled = torch.zeros_like(counts)
+    channels = capture.photos.shape[1]
     like = vertices.new_empty
-    out = {"light": like(count, 3), "view": like(count, 3), "light_distance": like(count),
-           "irradiance": like(count, channels), "cos_light": like(count), "cos_view": like(count)}
-    centres = capture.cameras.centres
-    for start in range(0, count, chunk):
-        rows = slice(start, start + chunk)
-        points = vertices[vertex[rows]]
-        irradiance, light, distance = flash_irradiance(capture, photo[rows], points)
-        view = safe_normalize(centres[photo[rows]] - points)
-        normal = normals[vertex[rows]]
+    out = {"vertex": torch.empty(total, dtype=torch.long, device=vertices.device),
+           "photo": torch.empty(total, dtype=torch.long, device=vertices.device),
+           "pixel": like(total, 2), "radiance": like(total, channels), "confidence": like(total),
+           "light": like(total, 3), "view": like(total, 3), "light_distance": like(total),
+           "irradiance": like(total, channels), "cos_light": like(total), "cos_view": like(total)}
+    for k in range(len(capture)):
+        index = visibility[k].nonzero().squeeze(-1)
+        rows = offsets[index] + filled[index]
+        filled[index] += 1
+        pixel, _ = project_points(vertices[index], capture.cameras.intrinsics[k], capture.cameras.world_to_camera[k])
+        photo = torch.full_like(index, k)
+        out["vertex"][rows], out["photo"][rows], out["pixel"][rows] = index, photo, pixel
+        out["radiance"][rows] = sample_bilinear(capture.photos[k], pixel)
+        out["confidence"][rows] = (sample_bilinear(capture.confidence[k][None], pixel)[:, 0]
+                                   if capture.confidence is not None else 1.0)
+        points = vertices[index]
+        irradiance, light, distance = flash_irradiance(capture, photo, points)
+        view = safe_normalize(centres_of(capture)[k] - points)
+        normal = normals[index]
         out["light"][rows], out["view"][rows], out["light_distance"][rows] = light, view, distance
         out["irradiance"][rows] = irradiance
         out["cos_light"][rows] = (normal * light).sum(-1)
         out["cos_view"][rows] = (normal * view).sum(-1)
-    return out
+    return Observations(num_vertices=vertices.shape[0], num_photos=len(capture), **out)
+
+
+def centres_of(capture: Capture) -> Tensor:
+    """``(K, 3)`` camera centres (world frame)."""
+    return capture.cameras.centres

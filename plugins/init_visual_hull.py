@@ -1,0 +1,116 @@
+"""``init=visual_hull``: start from the visual hull of the object masks.
+
+The masks are carved into a voxel grid (``svflash.geometry.visual_hull.carve``), the hull's
+surface is extracted by marching cubes, and, as in the paper's recipe for its MVS points,
+a coarse screened Poisson surface (octree depth 7) is refined to the working resolution.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import List
+
+import torch
+
+from svflash.config import ConfigError, choices, value_range
+from svflash.geometry.visual_hull import (REFINE_METHODS, VisualHullError, carve, hull_surface, poisson_refine,
+                                          remove_small_components)
+from svflash.registry import register
+from svflash.stage import Stage
+from svflash.types import Capture, State
+
+__all__ = ["VisualHullInit"]
+
+MASKS_HINT = "init=visual_hull needs object masks: add masks/ (same stems as images, nonzero = object)"
+
+
+def _check_masks(capture: Capture, min_photos: int = 3) -> dict:
+    """Counts of the capture's masks; raises ``VisualHullError`` when they cannot make a hull."""
+    count = len(capture)
+    if count < min_photos:
+        raise VisualHullError(f"init=visual_hull needs at least {min_photos} photos with masks, the capture has "
+                              f"{count}; add photos from other directions")
+    flat = capture.masks.reshape(count, -1)
+    full = int(flat.all(dim=1).sum())
+    empty = int((~flat.any(dim=1)).sum())
+    if full == count:
+        raise VisualHullError(f"{MASKS_HINT}; every one of the {count} masks is all object (no masks/ folder?)")
+    informative = count - full
+    if informative < min_photos:
+        raise VisualHullError(f"init=visual_hull needs at least {min_photos} masks that separate the object from "
+                              f"the background; {full} of {count} masks are all object. {MASKS_HINT}")
+    return {"photos": count, "masks_all_object": full, "masks_empty": empty,
+            "empty_names": _names(capture, ~flat.any(dim=1)),
+            "mask_coverage": float(capture.masks.to(torch.float64).mean())}
+
+
+def _names(capture: Capture, which: torch.Tensor, limit: int = 5) -> str:
+    index = which.nonzero().squeeze(-1).tolist()
+    names = [capture.names[i] for i in index[:limit]]
+    return ", ".join(names) + (f" and {len(index) - limit} more" if len(index) > limit else "")
+
+
+@register("init", "visual_hull")
+class VisualHullInit(Stage):
+    """Start from the visual hull of the masks (voxel carving, marching cubes, screened Poisson)."""
+
+    @dataclass
+    class Config:
+        resolution: int = value_range(128, 16, 512, help="voxels along the longest side of the hull's box")
+        min_views: int = value_range(1, 1, None, help="a voxel seen by fewer photos is outside")
+        smoothing: float = value_range(1.0, 0.0, 5.0, help="Gaussian sigma (voxels) before marching cubes")
+        min_component: float = value_range(0.05, 0.0, 1.0,
+                                           help="drop hull pieces smaller than this fraction of the largest")
+        poisson_depth: int = value_range(7, 0, 12, help="screened Poisson octree depth (0: keep the hull's "
+                                                        "marching-cubes surface)")
+        screening: float = value_range(4.0, 0.0, 100.0, help="Poisson screening weight (pymeshlab pointweight)")
+        target_vertices: int = value_range(40000, 0, 10_000_000, help="about how many vertices (0: as Poisson "
+                                                                      "gives)")
+        refine: str = choices(*REFINE_METHODS, help="isotropic remeshing (up or down), loop or midpoint "
+                                                    "subdivision (up only), or none")
+        bounds: List[float] = field(default_factory=list,
+                                    metadata={"help": "box to carve [xmin, ymin, zmin, xmax, ymax, zmax]; "
+                                                      "empty: from the masks"})
+
+    outputs = ("vertices", "faces", "normals", "basis", "weights", "observations", "iteration", "info")
+
+    def __call__(self, capture: Capture, state=None) -> State:
+        cfg = self.cfg
+        counts = _check_masks(capture)
+        bounds = None
+        if cfg.bounds:
+            if len(cfg.bounds) != 6 or not all(float(lo) < float(hi) for lo, hi in zip(cfg.bounds[:3], cfg.bounds[3:])):
+                raise ConfigError(f"init.bounds={list(cfg.bounds)} must be 6 numbers [xmin, ymin, zmin, xmax, ymax, "
+                                  "zmax] with min < max, or empty")
+            bounds = torch.tensor([float(b) for b in cfg.bounds], dtype=torch.float64).reshape(2, 3)
+        grid = carve(capture.masks, capture.cameras.intrinsics, capture.cameras.world_to_camera, bounds,
+                     cfg.resolution, cfg.min_views)
+        inside = int(grid.occupancy.sum())
+        if inside == 0:
+            raise VisualHullError(
+                f"the visual hull of the {len(capture)} masks is empty on its {'x'.join(map(str, grid.shape))} grid: "
+                "no point projects inside the mask of every photo that sees it"
+                + (f" ({counts['masks_empty']} of {len(capture)} masks have no object pixels: "
+                   f"{counts['empty_names']}; fix or remove them)" if counts["masks_empty"] else "")
+                + ". Check that masks/ belong to the images (same stems) and the COLMAP poses are right"
+                + ("" if bounds is None else ", and that init.bounds holds the object"))
+        touching = grid.touches_boundary()
+        if all(touching):
+            raise VisualHullError(
+                f"the visual hull fills its box ({inside} of {grid.occupancy.numel()} voxels inside, touching all 6 "
+                f"sides): the masks cover {100 * counts['mask_coverage']:.0f}% of the images on average and "
+                f"{counts['masks_all_object']} of {len(capture)} are all object; masks must separate the object "
+                "from the background (nonzero = object only)")
+        grid = remove_small_components(grid, cfg.min_component)
+        hull_vertices, hull_faces = hull_surface(grid, cfg.smoothing)
+        vertices, faces = poisson_refine(hull_vertices, hull_faces, cfg.poisson_depth, cfg.target_vertices,
+                                         cfg.refine, screening=cfg.screening)
+        if len(faces) == 0:
+            raise VisualHullError(f"screened Poisson (depth {cfg.poisson_depth}) returned no surface from the "
+                                  f"hull's {len(hull_vertices)} vertices; try init.poisson_depth=0")
+        counts.pop("empty_names")
+        info = {"vertices": int(len(vertices)), "faces": int(len(faces)), "hull_voxels": inside,
+                "grid": "x".join(map(str, grid.shape)), "voxel_size": float(grid.voxel_size),
+                "hull_vertices": int(len(hull_vertices)), **counts}
+        return State(vertices=torch.as_tensor(vertices, dtype=capture.dtype, device=capture.device),
+                     faces=torch.as_tensor(faces, dtype=torch.long, device=capture.device), info=info)
