@@ -284,6 +284,14 @@ def relative_gap(ours: np.ndarray, reference: np.ndarray) -> np.ndarray:
     return (ours - reference) / scale
 
 
+_START = time.perf_counter()
+
+
+def log(message: str) -> None:
+    """Progress line on stderr with the elapsed wall time."""
+    print(f"[{time.perf_counter() - _START:8.1f} s] {message}", file=sys.stderr, flush=True)
+
+
 def load_average() -> float:
     try:
         return os.getloadavg()[0]
@@ -292,7 +300,9 @@ def load_average() -> float:
 
 
 def benchmark_weights(args) -> dict:
+    log(f"weights: generating {args.vertices} vertices x {args.observations * 3} rows")
     design, target, row_weights = weights_problem(args.vertices, args.bases, args.observations, args.seed)
+    log("weights: solving (batched)")
     timings = []
     for _ in range(max(1, args.repeat)):
         reset_resident_peak()
@@ -309,6 +319,7 @@ def benchmark_weights(args) -> dict:
     ours_timings = timings
     timings, solutions = {}, {}
     for name, solver in (("proxsuite", proxsuite_qp), ("osqp", osqp_qp)):
+        log(f"weights: reference {name} on {len(sample)} vertices")
         begin = time.perf_counter()
         solutions[name] = np.stack([reference_weights(d, t, w, solver) for d, t, w in
                                     zip(design_np, target_np, weights_np)])
@@ -354,6 +365,7 @@ def benchmark_basis(args) -> dict:
     chunk = 1 << 20
     accumulate_runs, solve_runs = [], []
     for repeat in range(max(1, args.repeat)):
+        log(f"basis: accumulating {args.basis_observations} rows and solving (run {repeat + 1})")
         generator = torch.Generator().manual_seed(args.seed + 2)   # the same rows in every repeat
         reset_resident_peak()
         before = resident_peak_mb()
@@ -388,6 +400,7 @@ def benchmark_basis(args) -> dict:
         return float(0.5 * x @ gram @ x - equations.rhs[channel].numpy() @ x + equations.constant[channel].item())
 
     for name, solver in (("proxsuite", proxsuite_qp), ("osqp", osqp_qp)):
+        log(f"basis: reference {name} on the 3 channel QPs")
         begin = time.perf_counter()
         solutions = [solver(gram / scale, -equations.rhs[c].numpy() / scale, equality, equality_rhs, inequality,
                             np.zeros(inequality.shape[0])) for c in range(3)]

@@ -6,7 +6,7 @@ a coarse screened Poisson surface (octree depth 7) is refined to the working res
 """
 from __future__ import annotations
 
-import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import List
 
@@ -39,7 +39,15 @@ def _check_masks(capture: Capture, min_photos: int = 3) -> dict:
     if informative < min_photos:
         raise VisualHullError(f"init=visual_hull needs at least {min_photos} masks that separate the object from "
                               f"the background; {full} of {count} masks are all object. {MASKS_HINT}")
-    return {"photos": count, "masks_all_object": full, "masks_empty": empty,
+    masks = capture.masks
+    framed = masks[:, 0, :].any(1) & masks[:, -1, :].any(1) & masks[:, :, 0].any(1) & masks[:, :, -1].any(1)
+    if count - int(framed.sum()) < min_photos:
+        raise VisualHullError(
+            f"the masks cover the whole image: {int(framed.sum())} of {count} masks run into all four image edges "
+            f"(mean coverage {100 * float(masks.to(torch.float64).mean()):.0f}%), so they do not outline the object; "
+            f"a visual hull needs at least {min_photos} photos with background around the object. Are the masks "
+            "inverted? (nonzero = object, zero = background)")
+    return {"photos": count, "masks_all_object": full, "masks_empty": empty, "masks_frame_filling": int(framed.sum()),
             "empty_names": _names(capture, ~flat.any(dim=1)),
             "mask_coverage": float(capture.masks.to(torch.float64).mean())}
 
@@ -57,7 +65,8 @@ class VisualHullInit(Stage):
     @dataclass
     class Config:
         resolution: int = value_range(128, 16, 512, help="voxels along the longest side of the hull's box")
-        min_views: int = value_range(1, 1, None, help="a voxel seen by fewer photos is outside")
+        min_views: int = value_range(0, 0, None, help="a voxel seen by fewer photos is outside (0: half the "
+                                                      "photos, rounded up)")
         smoothing: float = value_range(1.0, 0.0, 5.0, help="Gaussian sigma (voxels) before marching cubes")
         min_component: float = value_range(0.05, 0.0, 1.0,
                                            help="drop hull pieces smaller than this fraction of the largest")
@@ -83,8 +92,9 @@ class VisualHullInit(Stage):
                 raise ConfigError(f"init.bounds={list(cfg.bounds)} must be 6 numbers [xmin, ymin, zmin, xmax, ymax, "
                                   "zmax] with min < max, or empty")
             bounds = torch.tensor([float(b) for b in cfg.bounds], dtype=torch.float64).reshape(2, 3)
+        min_views = cfg.min_views or max(1, math.ceil(len(capture) / 2))
         grid = carve(capture.masks, capture.cameras.intrinsics, capture.cameras.world_to_camera, bounds,
-                     cfg.resolution, cfg.min_views)
+                     cfg.resolution, min_views)
         inside = int(grid.occupancy.sum())
         if inside == 0:
             raise VisualHullError(
@@ -100,7 +110,8 @@ class VisualHullInit(Stage):
                 f"the visual hull fills its box ({inside} of {grid.occupancy.numel()} voxels inside, touching all 6 "
                 f"sides): the masks cover {100 * counts['mask_coverage']:.0f}% of the images on average and "
                 f"{counts['masks_all_object']} of {len(capture)} are all object; masks must separate the object "
-                "from the background (nonzero = object only)")
+                f"from the background (nonzero = object only), and each part of space must be seen by enough "
+                f"photos (now init.min_views={min_views})")
         grid = remove_small_components(grid, cfg.min_component)
         hull_vertices, hull_faces = hull_surface(grid, cfg.smoothing)
         vertices, faces = poisson_refine(hull_vertices, hull_faces, cfg.poisson_depth, cfg.target_vertices,
@@ -111,6 +122,6 @@ class VisualHullInit(Stage):
         counts.pop("empty_names")
         info = {"vertices": int(len(vertices)), "faces": int(len(faces)), "hull_voxels": inside,
                 "grid": "x".join(map(str, grid.shape)), "voxel_size": float(grid.voxel_size),
-                "hull_vertices": int(len(hull_vertices)), **counts}
+                "hull_vertices": int(len(hull_vertices)), "min_views": int(min_views), **counts}
         return State(vertices=torch.as_tensor(vertices, dtype=capture.dtype, device=capture.device),
                      faces=torch.as_tensor(faces, dtype=torch.long, device=capture.device), info=info)

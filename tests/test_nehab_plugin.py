@@ -1,9 +1,7 @@
 """The `geometry=nehab` plugin (plugins/svflash_nehab, its own distribution `svflash-nehab`):
 closed-form checks of the solve, a dense reference, the conformance suite, and a run
 selected by config with the package registered from its setup.cfg."""
-import configparser
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -260,16 +258,10 @@ def test_config_ranges_are_checked():
 # (e) a separate distribution, chosen by config -------------------------------------------------
 
 def register_nehab(root: Path) -> dict:
-    """A dist-info for `svflash-nehab` (from its setup.cfg) on PYTHONPATH, plus the package dir."""
-    parser = configparser.ConfigParser()
-    parser.read(NEHAB / "setup.cfg")
-    name, version = parser["metadata"]["name"], parser["metadata"]["version"]
-    info = root / f"{name.replace('-', '_')}-{version}.dist-info"
-    info.mkdir(parents=True)
-    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: {version}\n")
-    entry_points = parser["options.entry_points"]["svflash.plugins"].strip()
-    (info / "entry_points.txt").write_text(f"[svflash.plugins]\n{entry_points}\n")
-    return dict(os.environ, PYTHONPATH=os.pathsep.join([str(root), str(NEHAB)]))
+    """``svflash-nehab`` as a distribution on PYTHONPATH (see conftest)."""
+    from conftest import register_plugin_distribution
+
+    return register_plugin_distribution(NEHAB, root)
 
 
 def test_plugin_is_listed_and_selected_by_config(tmp_path, synthetic_capture):

@@ -1,6 +1,5 @@
 """The example third-party plugin, registered as its own distribution and chosen by config."""
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -11,19 +10,10 @@ EXAMPLE = REPO / "plugins" / "svflash_example"
 
 
 def register_example(root: Path) -> dict:
-    """Make the example plugin an installed distribution on PYTHONPATH (dist-info from its
-    setup.cfg's entry points), without touching the environment's site-packages."""
-    import configparser
+    """The example plugin as a distribution on PYTHONPATH (see conftest)."""
+    from conftest import register_plugin_distribution
 
-    parser = configparser.ConfigParser()
-    parser.read(EXAMPLE / "setup.cfg")
-    name = parser["metadata"]["name"]
-    info = root / f"{name.replace('-', '_')}-{parser['metadata']['version']}.dist-info"
-    info.mkdir(parents=True)
-    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {name}\nVersion: {parser['metadata']['version']}\n")
-    entry_points = parser["options.entry_points"]["svflash.plugins"].strip()
-    (info / "entry_points.txt").write_text(f"[svflash.plugins]\n{entry_points}\n")
-    return dict(os.environ, PYTHONPATH=os.pathsep.join([str(root), str(EXAMPLE)]))
+    return register_plugin_distribution(EXAMPLE, root)
 
 
 def test_example_plugin_is_listed_and_used_by_config(tmp_path, synthetic_capture):

@@ -42,7 +42,6 @@ __all__ = ["VisualHullError", "HullGrid", "mask_distance_maps", "estimate_bounds
 REFINE_METHODS = ("isotropic", "loop", "midpoint", "none")
 _BAND_VOXELS = 3.0          # the field is clamped to +-3 voxels (enough for the smoothing)
 _MAX_PAIRS = 1 << 22        # voxel x photo pairs evaluated at once (~4M: ~200 MB of temporaries)
-_STATS = []
 _FAR = 1e6                  # the signed pixel distance of a mask with no boundary (all True / all False)
 
 
@@ -252,7 +251,6 @@ def _carve_grid(projector: _Projector, bounds: Tensor, resolution: int, hierarch
             field, views = _upsample(field, level_dims), _upsample(views, level_dims)
             todo = _upsample(unsettled, level_dims).reshape(-1).nonzero().squeeze(-1)
         if todo.numel():
-            _STATS.append((level, int(todo.numel()), field.numel()))
             values, counts = projector.evaluate(_grid_points(level_origin, cell, todo, level_dims),
                                                 band if level == 0 else math.inf)
             field.view(-1)[todo] = values
@@ -260,7 +258,7 @@ def _carve_grid(projector: _Projector, bounds: Tensor, resolution: int, hierarch
         if level > 0:
             evaluated = torch.zeros(field.numel(), dtype=torch.bool, device=device)
             evaluated[todo] = True
-            margin = 1.25 * 0.5 * math.sqrt(3.0) * cell + band
+            margin = 0.2 * cell
             unsettled = evaluated.view(level_dims) & ((field.abs() <= margin) | _neighbourhood_differs(field < 0)
                                                       | _neighbourhood_differs(views))
     field = field.clamp_(-band, band)
@@ -363,6 +361,11 @@ def _initial_box(masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor) -> 
 def _estimate_bounds(projector: _Projector, masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor,
                      coarse_resolution: int, resolution: int, passes: int = 6) -> Tensor:
     box = _initial_box(masks, intrinsics, world_to_camera)
+    # the box grows at most to the cameras' bounding box: what lies beyond every camera is
+    # a cone seen by few photos, not the object
+    rotation = world_to_camera[:, :3, :3].to(torch.float64).cpu()
+    centres = -(rotation.transpose(1, 2) @ world_to_camera[:, :3, 3].to(torch.float64).cpu().unsqueeze(-1))[..., 0]
+    limit = torch.stack([torch.minimum(centres.min(0).values, box[0]), torch.maximum(centres.max(0).values, box[1])])
     for attempt in range(passes):
         grid = _carve_grid(projector, box, coarse_resolution, hierarchical=False)
         # every point of the hull is within half a voxel (per axis) of a voxel centre whose
@@ -380,13 +383,18 @@ def _estimate_bounds(projector: _Projector, masks: Tensor, intrinsics: Tensor, w
         if any(touches) and attempt < passes - 1:
             extent = box[1] - box[0]
             new_box = tight.clone()
-            for axis in range(3):       # grow the sides the hull runs into
+            grown = False
+            for axis in range(3):       # grow the sides the hull runs into, up to the limit
                 if touches[2 * axis]:
-                    new_box[0, axis] = box[0, axis] - 0.5 * extent[axis]
+                    new_box[0, axis] = max(float(box[0, axis] - 0.5 * extent[axis]), float(limit[0, axis]))
+                    grown |= bool(new_box[0, axis] < box[0, axis])
                 if touches[2 * axis + 1]:
-                    new_box[1, axis] = box[1, axis] + 0.5 * extent[axis]
-            box = new_box
-            continue
+                    new_box[1, axis] = min(float(box[1, axis] + 0.5 * extent[axis]), float(limit[1, axis]))
+                    grown |= bool(new_box[1, axis] > box[1, axis])
+            if grown:
+                box = new_box
+                continue
+            tight = torch.stack([torch.maximum(tight[0], box[0]), torch.minimum(tight[1], box[1])])
         converged = bool(((tight - box).abs() <= 0.05 * float((tight[1] - tight[0]).max())).all())
         box = tight
         if converged:

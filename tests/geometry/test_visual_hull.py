@@ -1,0 +1,308 @@
+"""init=visual_hull and svflash.geometry.visual_hull: carving, surfaces, refinement, errors."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from svflash.errors import UserError
+from svflash.geometry import visual_hull as vh
+from svflash.render.rasterize import Rasterizer
+from svflash.synth import load_synth_mesh, look_at, orbit_cameras
+from svflash.types import Cameras
+
+import svflash_plugins.init_visual_hull as plugin  # registers init=visual_hull
+from svflash_plugins.init_visual_hull import VisualHullInit
+
+RADIUS = 0.05
+
+
+def render_masks(vertices, faces, cameras: Cameras) -> torch.Tensor:
+    """``(K, H, W)`` coverage of the mesh in each camera, by svflash's own rasterizer."""
+    with Rasterizer(vertices, faces, cameras.width, cameras.height) as raster:
+        ids = [raster.face_ids(cameras.intrinsics[k], cameras.world_to_camera[k])[0] for k in range(len(cameras))]
+    return torch.from_numpy(np.stack(ids) >= 0)
+
+
+def ring_cameras(count: int, resolution: int, height: float = 0.0, distance: float = 0.35) -> Cameras:
+    """Cameras on a horizontal circle looking at the origin (no views from above)."""
+    poses = [look_at(np.array([distance * math.cos(2 * math.pi * k / count), distance * math.sin(2 * math.pi * k / count),
+                               height]), np.zeros(3), np.array([0.0, 0.0, 1.0])) for k in range(count)]
+    focal = 0.5 * resolution / math.tan(math.radians(15.0))
+    intrinsics = np.array([[focal, 0, resolution / 2], [0, focal, resolution / 2], [0, 0, 1.0]])
+    return Cameras(torch.as_tensor(np.repeat(intrinsics[None], count, 0)), torch.as_tensor(np.stack(poses)),
+                   resolution, resolution)
+
+
+def carve_views(masks, cameras, **kwargs):
+    return vh.carve(masks, cameras.intrinsics, cameras.world_to_camera, **kwargs)
+
+
+@pytest.fixture(scope="module")
+def sphere_views():
+    mesh = trimesh.creation.icosphere(subdivisions=4, radius=RADIUS)
+    cameras = orbit_cameras(24, 0.35, 256, 30.0, seed=0)
+    return mesh, cameras, render_masks(mesh.vertices, mesh.faces, cameras)
+
+
+@pytest.fixture(scope="module")
+def sphere_hull(sphere_views):
+    mesh, cameras, masks = sphere_views
+    grid = carve_views(masks, cameras, bounds=None, resolution=64)
+    vertices, faces = vh.hull_surface(grid, sigma=1.0)
+    return grid, vertices, faces
+
+
+# ------------------------------------------------------------------------------------------------
+# carving
+
+
+def test_sphere_grid_holds_the_sphere_and_little_else(sphere_hull):
+    grid, _, _ = sphere_hull
+    centres = grid.origin.numpy() + grid.voxel_size * np.stack(
+        np.meshgrid(*[np.arange(n) for n in grid.shape], indexing="ij"), -1)
+    radius = np.linalg.norm(centres, axis=-1)
+    occupied = grid.occupancy.numpy()
+    assert occupied[radius < RADIUS - grid.voxel_size].all(), "voxels inside the sphere were carved"
+    # 24 views: the hull bulges less than 3% beyond the sphere
+    assert not occupied[radius > 1.03 * RADIUS + grid.voxel_size].any(), "voxels far outside the sphere survived"
+    assert occupied.sum() > 0.9 * (4 / 3 * math.pi * RADIUS ** 3) / grid.voxel_size ** 3
+    # the field is a distance in world units: about |x| - r near the surface
+    band = (radius > RADIUS - 2 * grid.voxel_size) & (radius < RADIUS + 2 * grid.voxel_size)
+    error = np.abs(grid.field.numpy()[band] - (radius[band] - RADIUS))
+    assert np.median(error) < 0.25 * grid.voxel_size
+
+
+def test_bounds_from_masks_are_tight(sphere_hull):
+    grid, _, _ = sphere_hull
+    low, high = grid.bounds.numpy()
+    assert (low < -RADIUS).all() and (high > RADIUS).all(), f"bounds {grid.bounds.tolist()} cut the sphere"
+    assert ((high - low) < 2 * RADIUS * 1.15).all(), f"bounds {grid.bounds.tolist()} are loose"
+    assert max(grid.shape) == 64 and not any(grid.touches_boundary())
+
+
+def test_narrow_band_carving_equals_dense_carving(sphere_views):
+    _, cameras, masks = sphere_views
+    bounds = torch.tensor([[-0.06, -0.06, -0.06], [0.06, 0.06, 0.06]])
+    band = carve_views(masks, cameras, bounds=bounds, resolution=64, narrow_band=True)
+    dense = carve_views(masks, cameras, bounds=bounds, resolution=64, narrow_band=False)
+    assert torch.equal(band.occupancy, dense.occupancy)
+    assert torch.allclose(band.field, dense.field, atol=1e-7)
+    assert torch.equal(band.occupancy, band.field < 0)
+
+
+def _extra_camera(cameras: Cameras, centre, target, zoom: float) -> Cameras:
+    intrinsics = cameras.intrinsics[:1].clone()
+    intrinsics[0, 0, 0] *= zoom
+    intrinsics[0, 1, 1] *= zoom
+    pose = torch.as_tensor(look_at(np.asarray(centre, float), np.asarray(target, float), np.array([0.0, 0.0, 1.0])))
+    return Cameras(torch.cat([cameras.intrinsics, intrinsics]), torch.cat([cameras.world_to_camera, pose[None]]),
+                   cameras.width, cameras.height)
+
+
+def test_photos_do_not_carve_outside_their_frame(sphere_views):
+    mesh, cameras, masks = sphere_views
+    bounds = torch.tensor([[-0.06, -0.06, -0.06], [0.06, 0.06, 0.06]])
+    reference = carve_views(masks, cameras, bounds=bounds, resolution=32)
+    # a close-up (3x zoom) of the sphere's rim: its frame holds a small part of the sphere
+    closeup = _extra_camera(cameras, [0.0, -0.35, 0.0], [RADIUS, 0.0, 0.0], 3.0)
+    closeup_mask = render_masks(mesh.vertices, mesh.faces, closeup.index(slice(24, 25)))
+    assert 0.2 < float(closeup_mask.float().mean()) < 0.8
+    grid = carve_views(torch.cat([masks, closeup_mask]), closeup, bounds=bounds, resolution=32)
+    changed = int((grid.occupancy != reference.occupancy).sum())
+    assert changed < 0.01 * int(reference.occupancy.sum()), f"{changed} voxels changed"
+    views = grid.views.numpy()
+    assert set(np.unique(views[reference.occupancy.numpy()])) == {24, 25}   # most voxels: outside its frame
+    # a photo looking away from the object, with an empty mask, carves nothing
+    away = _extra_camera(cameras, [0.35, 0.0, 0.0], [1.0, 0.0, 0.0], 1.0)
+    grid = carve_views(torch.cat([masks, torch.zeros_like(masks[:1])]), away, bounds=bounds, resolution=32)
+    assert torch.equal(grid.occupancy, reference.occupancy)
+    # while the same empty mask from a photo that sees the object carves everything it sees
+    facing = _extra_camera(cameras, [0.35, 0.0, 0.0], [0.0, 0.0, 0.0], 1.0)
+    grid = carve_views(torch.cat([masks, torch.zeros_like(masks[:1])]), facing, bounds=bounds, resolution=32)
+    assert not grid.occupancy.any()
+
+
+def test_min_views(sphere_views):
+    _, cameras, masks = sphere_views
+    bounds = torch.tensor([[-0.06, -0.06, -0.06], [0.06, 0.06, 0.06]])
+    assert carve_views(masks, cameras, bounds=bounds, resolution=32, min_views=24).occupancy.any()
+    assert not carve_views(masks, cameras, bounds=bounds, resolution=32, min_views=25).occupancy.any()
+
+
+# ------------------------------------------------------------------------------------------------
+# surfaces
+
+
+def test_sphere_surface_contains_the_sphere_is_close_and_points_outward(sphere_views, sphere_hull):
+    mesh, _, _ = sphere_views
+    grid, vertices, faces = sphere_hull
+    hull = trimesh.Trimesh(vertices, faces, process=False)
+    assert hull.is_watertight and hull.euler_number == 2
+    assert vh.signed_volume(vertices, faces) > 0
+    corners = vertices[faces]
+    normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])   # tiny faces too
+    outward = np.einsum("ij,ij->i", normals, corners.mean(1) - vertices.mean(0))
+    assert (outward > 0).all(), f"{int((outward <= 0).sum())} faces point inward"
+    # every true vertex is inside the hull or within one voxel of it
+    inside = hull.contains(mesh.vertices)
+    outside = mesh.vertices[~inside]
+    if len(outside):
+        _, distance, _ = trimesh.proximity.closest_point(hull, outside)
+        assert distance.max() <= grid.voxel_size, f"{len(outside)} true vertices lie outside by up to {distance.max()}"
+    signed = np.linalg.norm(vertices, axis=1) - RADIUS
+    assert np.abs(signed).mean() < 0.03 * RADIUS, f"mean distance {np.abs(signed).mean() / RADIUS:.4f} r"
+    assert signed.mean() > -0.005 * RADIUS, "the hull is shrunk: masks and projection disagree by a half pixel?"
+    assert signed.max() < 0.06 * RADIUS
+
+
+def test_occupancy_surface_and_orientation_fix(sphere_hull):
+    grid, _, _ = sphere_hull
+    vertices, faces = vh.hull_surface(grid, sigma=0.0, source="occupancy")
+    assert vh.signed_volume(vertices, faces) > 0
+    assert np.abs(np.linalg.norm(vertices, axis=1) - RADIUS).mean() < 0.05 * RADIUS
+    flipped = faces[:, ::-1]
+    assert vh.signed_volume(vertices, flipped) < 0
+    assert np.array_equal(vh.orient_outward(vertices, flipped), faces)
+
+
+def test_torus_hole_is_open_with_views_from_above_and_closed_without():
+    vertices, faces = load_synth_mesh("torus", 0.1, 2)   # major radius 0.035, tube 0.015, axis z
+    above = orbit_cameras(24, 0.35, 128, 30.0, seed=0)   # elevations up to ~64 degrees
+    side = ring_cameras(12, 128)
+    results = {}
+    for name, cameras in (("above", above), ("side", side)):
+        grid = carve_views(render_masks(vertices, faces, cameras), cameras, bounds=None, resolution=64,
+                           min_views=12)
+        hull_v, hull_f = vh.hull_surface(grid, sigma=1.0)
+        refined_v, refined_f = vh.poisson_refine(hull_v, hull_f, depth=6, target_vertices=3000)
+        results[name] = [trimesh.Trimesh(v, f, process=False) for v, f in ((hull_v, hull_f), (refined_v, refined_f))]
+    probes = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.01], [0.035, 0.0, 0.0], [0.0, -0.035, 0.0]])
+    for mesh in results["above"]:
+        assert mesh.euler_number == 0, "the torus hull should have genus 1"
+        assert mesh.contains(probes).tolist() == [False, False, True, True]
+    for mesh in results["side"]:
+        assert mesh.euler_number == 2, "from the side only, the hole cannot be seen"
+        assert mesh.contains(probes).tolist() == [True, True, True, True]
+
+
+@pytest.mark.parametrize("method", ["isotropic", "loop", "midpoint"])
+def test_poisson_refine_reaches_the_target_and_stays_outward(method):
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=RADIUS)
+    vertices, faces = vh.poisson_refine(sphere.vertices, sphere.faces, depth=5, target_vertices=15000, method=method)
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    assert mesh.is_watertight and vh.signed_volume(vertices, faces) > 0
+    assert 15000 / (1.3 if method == "isotropic" else 2.5) < len(vertices) < 15000 * (1.3 if method == "isotropic" else 2.5)
+    assert np.abs(np.linalg.norm(vertices, axis=1) - RADIUS).max() < 0.1 * RADIUS
+    coarse, _ = vh.poisson_refine(sphere.vertices, sphere.faces, depth=5, target_vertices=0)
+    assert len(coarse) < len(vertices)
+
+
+def test_remove_small_components(sphere_views):
+    mesh, cameras, masks = sphere_views
+    bounds = torch.tensor([[-0.06, -0.06, -0.06], [0.06, 0.06, 0.06]])
+    grid = carve_views(masks, cameras, bounds=bounds, resolution=32)
+    speck = grid.occupancy.clone()
+    speck[0, 0, 0] = True
+    noisy = grid._replace(occupancy=speck, field=torch.where(speck, grid.field.clamp_max(-1e-4), grid.field))
+    cleaned = vh.remove_small_components(noisy, 0.05)
+    assert not bool(cleaned.occupancy[0, 0, 0]) and bool(cleaned.field[0, 0, 0] > 0)
+    assert torch.equal(cleaned.occupancy, grid.occupancy)
+
+
+# ------------------------------------------------------------------------------------------------
+# the stage
+
+SMALL = VisualHullInit.Config(resolution=48, poisson_depth=6, target_vertices=3000)
+
+
+def test_stage_conforms(small_scene):
+    from svflash.testing import check_stage
+
+    report = check_stage(VisualHullInit, config=SMALL, scene=small_scene)
+    assert set(report.values()) == {"passed"}
+
+
+def test_stage_on_small_scene(small_scene):
+    from svflash.registry import get_stage
+
+    assert get_stage("init", "visual_hull") is VisualHullInit
+    capture, truth = small_scene
+    state = VisualHullInit(SMALL)(capture)
+    assert state.vertices.dtype == capture.dtype and state.faces.dtype == torch.long
+    assert state.info["vertices"] == state.num_vertices and state.info["faces"] == len(state.faces)
+    assert 1500 < state.num_vertices < 6000
+    assert state.info["min_views"] == 3 and state.info["photos"] == 6
+    vertices, faces = state.vertices.numpy(), state.faces.numpy()
+    assert vh.signed_volume(vertices, faces) > 0
+    # 6 photos: a loose hull, but around the true (bumpy) sphere of radius ~0.05
+    true_mesh = trimesh.Trimesh(truth.vertices.numpy(), truth.faces.numpy(), process=False)
+    hull = trimesh.Trimesh(vertices, faces, process=False)
+    # the true vertices lie inside the hull or within a voxel of it (48 px photos: the hull is
+    # tight to half a pixel, ~0.002, where the silhouettes pass)
+    true_vertices = truth.vertices.numpy()
+    outside = true_vertices[~hull.contains(true_vertices)]
+    _, distance, _ = trimesh.proximity.closest_point(hull, outside)
+    assert distance.max() <= state.info["voxel_size"]
+    _, distance, _ = trimesh.proximity.closest_point(true_mesh, vertices)
+    assert distance.mean() < 0.04 * RADIUS and distance.max() < 0.3 * RADIUS
+
+
+def _with_masks(capture, masks):
+    return dataclasses.replace(capture, masks=masks)
+
+
+def test_stage_needs_masks(small_scene):
+    capture, _ = small_scene
+    with pytest.raises(UserError, match="init=visual_hull needs object masks: add masks/ "
+                                        r"\(same stems as images, nonzero = object\)") as error:
+        VisualHullInit(SMALL)(_with_masks(capture, torch.ones_like(capture.masks)))
+    assert "6 masks" in str(error.value)
+
+
+def test_stage_needs_three_photos(small_scene):
+    capture, _ = small_scene
+    with pytest.raises(UserError, match="at least 3 photos.*has 2"):
+        VisualHullInit(SMALL)(capture.subset(torch.arange(2)))
+
+
+def test_stage_refuses_masks_that_cover_the_images(small_scene):
+    capture, _ = small_scene
+    masks = torch.ones_like(capture.masks)
+    masks[:, :2, :2] = False        # masks exist, but hold (nearly) the whole image
+    with pytest.raises(UserError, match=r"masks cover the whole image: 6 of 6 masks run into all four image edges "
+                                        r"\(mean coverage 100%\).*inverted"):
+        VisualHullInit(SMALL)(_with_masks(capture, masks))
+    with pytest.raises(UserError, match=r"6 of 6 masks run into all four.*inverted"):   # inverted masks
+        VisualHullInit(SMALL)(_with_masks(capture, ~capture.masks))
+
+
+def test_stage_refuses_a_hull_that_fills_its_box(small_scene):
+    capture, _ = small_scene
+    config = dataclasses.replace(SMALL, bounds=[-0.02, -0.02, -0.02, 0.02, 0.02, 0.02])   # inside the object
+    with pytest.raises(UserError, match=r"the visual hull fills its box \(\d+ of \d+ voxels inside, touching all 6 "
+                                        r"sides\).*init.min_views=3"):
+        VisualHullInit(config)(capture)
+
+
+def test_stage_reports_an_empty_hull(small_scene):
+    capture, _ = small_scene
+    masks = capture.masks.clone()
+    masks[2] = False
+    config = dataclasses.replace(SMALL, bounds=[-0.06, -0.06, -0.06, 0.06, 0.06, 0.06])
+    with pytest.raises(UserError, match=r"hull of the 6 masks is empty.*1 of 6 masks have no object pixels: "
+                                        r"view_002\.exr"):
+        VisualHullInit(config)(_with_masks(capture, masks))
+
+
+def test_stage_refuses_bad_bounds(small_scene):
+    capture, _ = small_scene
+    with pytest.raises(UserError, match="init.bounds"):
+        VisualHullInit(dataclasses.replace(SMALL, bounds=[0.0, 0.0, 0.0, 1.0]))(capture)
+    with pytest.raises(UserError, match="resolution"):
+        VisualHullInit({"resolution": 8})
+    assert plugin.MASKS_HINT.startswith("init=visual_hull needs object masks")
