@@ -148,7 +148,8 @@ def run_pipeline(cfg, output: Path) -> dict:
     (output / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
 
     started = time.perf_counter()
-    capture = load_capture(cfg.capture, dtype=dtype, device=device, progress=cfg.progress)
+    capture_dir = type(stages["init"]).prepare(cfg.capture, output, stages["init"].cfg, cfg.progress)
+    capture = load_capture(capture_dir, dtype=dtype, device=device, progress=cfg.progress)
     capture = capture.with_split(split_photos(len(capture), cfg.pipeline.test_fraction, cfg.pipeline.split_seed))
     train_capture = capture.subset(capture.train)
     log.info("capture %s: %d photos (%d train, %d test), %dx%d, on %s/%s", cfg.capture, len(capture),

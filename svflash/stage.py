@@ -42,6 +42,13 @@ class Stage(ABC):
         validate_fields(cfg, prefix=self.kind or type(self).__name__)
         self.cfg = cfg
 
+    @classmethod
+    def prepare(cls, capture_dir, output_dir, cfg=None, progress: bool = True):
+        """Before the capture is loaded, an ``init`` stage may make the capture directory
+        loadable (e.g. run SfM when it has no poses) and return the directory to load.
+        The default returns ``capture_dir`` unchanged."""
+        return capture_dir
+
     @abstractmethod
     def __call__(self, capture: Capture, state: Optional[State]) -> State:
         """Return the next state (``state`` is None only for ``init`` stages)."""

@@ -258,7 +258,7 @@ def _carve_grid(projector: _Projector, bounds: Tensor, resolution: int, hierarch
         if level > 0:
             evaluated = torch.zeros(field.numel(), dtype=torch.bool, device=device)
             evaluated[todo] = True
-            margin = 0.2 * cell
+            margin = 1.25 * 0.5 * math.sqrt(3.0) * cell + band
             unsettled = evaluated.view(level_dims) & ((field.abs() <= margin) | _neighbourhood_differs(field < 0)
                                                       | _neighbourhood_differs(views))
     field = field.clamp_(-band, band)

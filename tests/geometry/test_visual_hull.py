@@ -127,6 +127,48 @@ def test_photos_do_not_carve_outside_their_frame(sphere_views):
     assert not grid.occupancy.any()
 
 
+@pytest.mark.parametrize("narrow_band", [True, False])
+def test_carving_rule_and_pixel_convention(narrow_band):
+    """Photo B (non-square, fx != fy, off-centre principal point) holds a block of object
+    pixels; photo A sees the whole box and says "all object". Inside B's frame a voxel is
+    inside iff it projects into the block (pixel j covers [j, j + 1)); outside B's frame
+    only A decides, so everything is inside."""
+    width, height = 80, 60
+    intrinsics_b = np.array([[100.0, 0, 37.3], [0, 120.0, 28.1], [0, 0, 1]])
+    intrinsics_a = np.array([[20.0, 0, 40.0], [0, 20.0, 30.0], [0, 0, 1]])
+    pose_a = look_at(np.array([0.0, -5.0, 1.5]), np.array([0.0, 0.0, 1.5]), np.array([0.0, 0.0, 1.0]))
+    cameras = Cameras(torch.as_tensor(np.stack([intrinsics_a, intrinsics_b])), torch.as_tensor(np.stack([pose_a, np.eye(4)])),
+                      width, height)
+    masks = torch.zeros(2, height, width, dtype=torch.bool)
+    masks[0] = True
+    masks[1, 20:32, 30:45] = True
+    bounds = torch.tensor([[-1.0, -0.6, 1.0], [1.0, 0.6, 2.0]])
+    grid = carve_views(masks, cameras, bounds=bounds, resolution=96, narrow_band=narrow_band)
+    centres = grid.origin.numpy() + grid.voxel_size * np.stack(
+        np.meshgrid(*[np.arange(n) for n in grid.shape], indexing="ij"), -1).reshape(-1, 3)
+    occupied = grid.occupancy.numpy().reshape(-1)
+
+    def project(intrinsics, pose):
+        local = centres @ pose[:3, :3].T + pose[:3, 3]
+        pixel = local @ intrinsics.T
+        return pixel[:, 0] / pixel[:, 2], pixel[:, 1] / pixel[:, 2], local[:, 2]
+
+    ua, va, za = project(intrinsics_a, pose_a)
+    assert ((za > 0) & (ua >= 0) & (ua < width) & (va >= 0) & (va < height)).all()   # A sees every voxel
+    u, v, z = project(intrinsics_b, np.eye(4))
+    in_frame = (z > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    assert 0.2 < in_frame.mean() < 0.8
+    assert occupied[~in_frame].all(), "a photo carved voxels outside its frame"
+    assert np.array_equal(grid.views.numpy().reshape(-1)[~in_frame], np.ones((~in_frame).sum()))
+    tolerance = 0.05   # pixels; the corners of the block are rounded by the distance transform
+    inside = (u > 30 + tolerance) & (u < 45 - tolerance) & (v > 20 + tolerance) & (v < 32 - tolerance)
+    outside = (u < 30 - tolerance) | (u > 45 + tolerance) | (v < 20 - tolerance) | (v > 32 + tolerance)
+    corner = (np.minimum(np.abs(u - 30), np.abs(u - 45)) < 1) & (np.minimum(np.abs(v - 20), np.abs(v - 32)) < 1)
+    assert occupied[in_frame & inside & ~corner].all()
+    assert not occupied[in_frame & outside & ~corner].any()
+    assert (in_frame & inside).sum() > 1000
+
+
 def test_min_views(sphere_views):
     _, cameras, masks = sphere_views
     bounds = torch.tensor([[-0.06, -0.06, -0.06], [0.06, 0.06, 0.06]])
