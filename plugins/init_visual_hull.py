@@ -67,7 +67,8 @@ class VisualHullInit(Stage):
         resolution: int = value_range(128, 16, 512, help="voxels along the longest side of the hull's box")
         min_views: int = value_range(0, 0, None, help="a voxel seen by fewer photos is outside (0: half the "
                                                       "photos, rounded up)")
-        smoothing: float = value_range(1.0, 0.0, 5.0, help="Gaussian sigma (voxels) before marching cubes")
+        smoothing: float = value_range(0.5, 0.0, 3.0, help="Gaussian sigma (voxels) of the hull's distance field "
+                                                           "before marching cubes")
         min_component: float = value_range(0.05, 0.0, 1.0,
                                            help="drop hull pieces smaller than this fraction of the largest")
         poisson_depth: int = value_range(7, 0, 12, help="screened Poisson octree depth (0: keep the hull's "

@@ -168,6 +168,8 @@ def run_pipeline(cfg, output: Path) -> dict:
         tick = time.perf_counter()
         state = stages["init"](train_capture, None)
         metrics["init"] = {"seconds": time.perf_counter() - tick, **_summarise_info(state.info)}
+        from svflash.io.result import save_mesh
+        save_mesh(output / "init_mesh.ply", state.vertices, state.faces)
         log.info("init=%s: %d vertices, %d faces (%.1f s)", stages["init"].name, state.num_vertices,
                  len(state.faces), metrics["init"]["seconds"])
 

@@ -220,27 +220,49 @@ def _per_vertex_sum(values: Tensor, vertex: Tensor, num_vertices: int) -> Tensor
     return out.index_add_(0, vertex, values)
 
 
+def blended_tables(basis: Tensor, weights: Tensor) -> Tensor:
+    """``(P, C, M + 1)`` each vertex's blended coefficient table Σ_b w_pb f_b."""
+    return torch.einsum("pb,bcm->pcm", weights, basis)
+
+
+def evaluate_blended(tables: Tensor, vertex: Tensor, light: Tensor, view: Tensor, normal: Tensor,
+                     options: ModelOptions) -> Tensor:
+    """``(N, C)`` BRDF values of rows whose vertex has the blended table ``tables[vertex]``
+    (the same value as ``evaluate_brdf`` with the vertex's weights, without the B factor)."""
+    rows = design_rows(light, view, normal, num_bins=tables.shape[-1] - 1, **options.brdf_kwargs())
+    _, channels, width = tables.shape
+    flat = tables.reshape(-1)
+    base = (vertex.unsqueeze(-1) * channels + torch.arange(channels, device=vertex.device)) * width  # (N, C)
+    low_column = (1 + rows.index_low).unsqueeze(-1)
+    return rows.diffuse.unsqueeze(-1) * flat[base] + rows.weight_low.unsqueeze(-1) * flat[base + low_column] + \
+        rows.weight_high.unsqueeze(-1) * flat[base + low_column + 1]
+
+
 def fit_normals(observations: Observations, start: Tensor, basis: Tensor, weights: Tensor, options: ModelOptions,
                 scheme: str = "cos_sin", min_sin_half: float = 0.0, min_observations: int = 5,
                 max_angle_degrees: float = 75.0, iterations: int = 20,
-                relative_tol: float = 1e-6) -> tuple[Tensor, dict]:
+                relative_tol: float = 1e-6, step: float = 1e-3) -> tuple[Tensor, dict]:
     """Step 4: shading normals ``(P, 3)`` by per-vertex weighted least squares on the radiance.
 
     Minimises Σ_k ω_k ‖f(i, o; n)·(n·i) − L/(E/d²)‖² per vertex over unit n, starting from
     ``start`` (the geometric normals), with ω from the start normal, by batched
-    Levenberg-Marquardt in two tangent-plane parameters (Jacobians by forward-mode AD).
-    Vertices with fewer than ``min_observations`` usable rows keep their start normal.
-    Stops after ``iterations`` steps or when a step lowers the total cost by less than
+    Levenberg-Marquardt in two tangent-plane parameters (n = normalize(n0 + a t1 + b t2));
+    the Jacobian by forward differences of ``step`` (radians, about). Only rows with ω > 0
+    are evaluated. Vertices with fewer than ``min_observations`` usable rows keep their start
+    normal. Stops after ``iterations`` steps or when a step lowers the total cost by less than
     ``relative_tol`` (relative). Returns the normals and facts for the log.
     """
-    vertex, count = observations.vertex, start.shape[0]
+    count = start.shape[0]
     rows = reflectance_rows(observations, start, options, scheme, min_sin_half)
-    root_weight = rows.weight.sqrt().unsqueeze(-1)
-    measured = observations.radiance / observations.irradiance.clamp_min(1e-30)
-    usable_rows = _per_vertex_sum((rows.weight > 0).to(start.dtype), vertex, count)
+    used = rows.weight > 0
+    vertex = observations.vertex[used]
+    light, view = observations.light[used], observations.view[used]
+    root_weight = rows.weight[used].sqrt().unsqueeze(-1)
+    measured = observations.radiance[used] / observations.irradiance[used].clamp_min(1e-30)
+    usable_rows = _per_vertex_sum(torch.ones_like(vertex, dtype=start.dtype), vertex, count)
     active = usable_rows >= min_observations
     first, second = tangent_frames(start)
-    row_weights_of = weights[vertex]
+    tables = blended_tables(basis, weights)
     limit = math.tan(math.radians(max_angle_degrees))
 
     def normals_of(params: Tensor) -> Tensor:
@@ -248,39 +270,37 @@ def fit_normals(observations: Observations, start: Tensor, basis: Tensor, weight
 
     def residual(params: Tensor) -> Tensor:
         normal = normals_of(params)[vertex]
-        value = evaluate_brdf(basis, row_weights_of, observations.light, observations.view, normal,
-                              **options.brdf_kwargs())
-        cosine = (normal * observations.light).sum(-1, keepdim=True).clamp_min(0.0)
+        value = evaluate_blended(tables, vertex, light, view, normal, options)
+        cosine = (normal * light).sum(-1, keepdim=True).clamp_min(0.0)
         return (value * cosine - measured) * root_weight
 
-    def cost(params: Tensor) -> Tensor:
-        return _per_vertex_sum(residual(params).square().sum(-1), vertex, count)
+    def cost_of(r: Tensor) -> Tensor:
+        return _per_vertex_sum(r.square().sum(-1), vertex, count)
 
     params = start.new_zeros(count, 2)
     damping = start.new_full((count,), 1e-3)
-    current = cost(params)
+    r = residual(params)
+    current = cost_of(r)
     initial_cost = current.clone()
     steps = 0
+    eye = torch.eye(2, dtype=start.dtype, device=start.device)
     for _ in range(iterations):
-        r, jac_a = torch.func.jvp(residual, (params,), (torch.cat([torch.ones_like(params[:, :1]),
-                                                                   torch.zeros_like(params[:, :1])], 1),))
-        _, jac_b = torch.func.jvp(residual, (params,), (torch.cat([torch.zeros_like(params[:, :1]),
-                                                                   torch.ones_like(params[:, :1])], 1),))
-        jacobian = torch.stack([jac_a, jac_b], dim=-1)  # (N, C, 2)
+        jacobian = torch.stack([(residual(params + step * eye[axis]) - r) / step for axis in range(2)], dim=-1)
         hessian = _per_vertex_sum(torch.einsum("nci,ncj->nij", jacobian, jacobian), vertex, count)
         gradient = _per_vertex_sum(torch.einsum("nci,nc->ni", jacobian, r), vertex, count)
-        eye = torch.eye(2, dtype=start.dtype, device=start.device)
         scale = hessian.diagonal(dim1=1, dim2=2).mean(-1).clamp_min(1e-30)
         system = hessian + (damping * scale).view(-1, 1, 1) * eye
-        step = -torch.linalg.solve(system, gradient.unsqueeze(-1)).squeeze(-1)
-        proposal = params + torch.where(active.unsqueeze(-1), step, torch.zeros_like(step))
+        update = -torch.linalg.solve(system, gradient.unsqueeze(-1)).squeeze(-1)
+        proposal = params + torch.where(active.unsqueeze(-1), update, torch.zeros_like(update))
         norm = proposal.norm(dim=-1, keepdim=True)
         proposal = torch.where(norm > limit, proposal * (limit / norm), proposal)
-        trial = cost(proposal)
+        trial_r = residual(proposal)
+        trial = cost_of(trial_r)
         better = trial < current
         gain = float(((current - trial).clamp_min(0) * active).sum() / current[active].sum().clamp_min(1e-30)) \
             if active.any() else 0.0
         params = torch.where(better.unsqueeze(-1), proposal, params)
+        r = torch.where(better[vertex].unsqueeze(-1), trial_r, r)
         current = torch.where(better, trial, current)
         damping = torch.where(better, damping * 0.3, damping * 10.0).clamp(1e-9, 1e9)
         steps += 1

@@ -286,6 +286,7 @@ def carve(masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor, bounds: Op
         a ``HullGrid`` (occupancy, signed field, view counts, origin, voxel size, bounds).
     """
     _check_inputs(masks, intrinsics, world_to_camera)
+    intrinsics, world_to_camera = intrinsics.to(masks.device), world_to_camera.to(masks.device)
     if resolution < 2:
         raise ValueError(f"resolution must be at least 2, got {resolution}")
     projector = _Projector(masks, intrinsics, world_to_camera, min_views)
@@ -412,6 +413,7 @@ def estimate_bounds(masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor, 
     that way, else it shrinks to the hull and is carved again, until it settles (6 passes
     at most).
     """
+    intrinsics, world_to_camera = intrinsics.to(masks.device), world_to_camera.to(masks.device)
     projector = _Projector(masks, intrinsics, world_to_camera, min_views)
     return _estimate_bounds(projector, masks, intrinsics, world_to_camera, coarse_resolution, resolution)
 

@@ -108,7 +108,11 @@ class Rasterizer:
         else:
             mesh = trimesh.Trimesh(vertices, faces, process=False)
         self._scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[1.0, 1.0, 1.0])
-        self._scene.add(pyrender.Mesh.from_trimesh(mesh, smooth=False))
+        # double-sided: back faces occlude too (open meshes, holes), nothing is culled
+        render_mesh = pyrender.Mesh.from_trimesh(mesh, smooth=False)
+        for primitive in render_mesh.primitives:
+            primitive.material.doubleSided = True
+        self._scene.add(render_mesh)
         near, far = _depth_range(vertices)
         self._near, self._far = near, far
         self._camera_node = None
@@ -136,16 +140,20 @@ class Rasterizer:
         self._camera_node = self._scene.add(camera, pose=opencv_to_opengl_pose(world_to_camera))
 
     def depth(self, intrinsics, world_to_camera) -> np.ndarray:
-        """``(H, W)`` float32 camera-space depth z (0 where no surface)."""
+        """``(H, W)`` float32 camera-space depth z (0 where no surface); back faces included
+        (pyrender's depth-only pass always culls them, so a flat colour pass is used)."""
         self._set_camera(_as_numpy(intrinsics, np.float64), _as_numpy(world_to_camera, np.float64))
-        return self._renderer.render(self._scene, flags=self._pyrender.RenderFlags.DEPTH_ONLY)
+        flags = self._pyrender.RenderFlags.FLAT | self._pyrender.RenderFlags.SKIP_CULL_FACES
+        _, depth = self._renderer.render(self._scene, flags=flags)
+        return depth
 
     def face_ids(self, intrinsics, world_to_camera) -> Tuple[np.ndarray, np.ndarray]:
         """``(H, W)`` int64 face index (-1 = background) and ``(H, W)`` depth."""
         if not self.has_face_ids:
             raise RuntimeError("this Rasterizer was made with face_ids=False")
         self._set_camera(_as_numpy(intrinsics, np.float64), _as_numpy(world_to_camera, np.float64))
-        flags = self._pyrender.RenderFlags.FLAT | self._pyrender.RenderFlags.RGBA
+        flags = self._pyrender.RenderFlags.FLAT | self._pyrender.RenderFlags.RGBA | \
+            self._pyrender.RenderFlags.SKIP_CULL_FACES
         with _no_multisampling():
             colour, depth = self._renderer.render(self._scene, flags=flags)
         ids = decode_face_ids(colour[..., :3])

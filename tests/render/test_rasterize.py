@@ -44,3 +44,27 @@ def test_face_ids_and_depth_match_ray_casting(platform):
     assert report["platform"] == platform
     assert report["agreement"] >= 0.999  # multisampling off: ids are never blended
     assert report["depth_error"] < 1e-3  # 24-bit depth over a tight near/far range
+
+
+def test_back_faces_are_rendered_for_open_meshes():
+    """An open sphere seen through its hole: the inside (back faces) covers the same pixels
+    as the closed side, for depth and for face ids (masks of open scans have no holes)."""
+    import numpy as np
+    import trimesh
+
+    from svflash.render.rasterize import Rasterizer
+
+    sphere = trimesh.creation.icosphere(3)
+    keep = sphere.vertices[sphere.faces].mean(1)[:, 2] < 0.5
+    vertices, faces = sphere.vertices, sphere.faces[keep]
+    intrinsics = np.array([[300.0, 0, 128], [0, 300.0, 128], [0, 0, 1]])
+    from_below = np.eye(4)
+    from_below[2, 3] = 3.0
+    from_above = np.diag([1.0, -1.0, -1.0, 1.0])
+    from_above[2, 3] = 3.0
+    with Rasterizer(vertices, faces, 256, 256) as raster:
+        below = raster.face_ids(intrinsics, from_below)[0] >= 0
+        above = raster.face_ids(intrinsics, from_above)[0] >= 0
+        depth_above = raster.depth(intrinsics, from_above) > 0
+    assert below.mean() > 0.5 and above.sum() == below.sum()
+    assert (depth_above == above).all()
