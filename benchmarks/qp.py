@@ -13,7 +13,9 @@ from the camera, cosine x sine row weights, partial visibility):
   is not timed).
 
 The reference solves a random sample of the same problems one at a time with proxsuite
-(dense PROXQP) and with OSQP (eps 1e-10, polished); ``speedup`` uses the faster of the two:
+(dense PROXQP, eps_abs 1e-10) and with OSQP (eps 1e-10, polished) for the weights, with OSQP
+for the basis QP (proxsuite takes minutes per channel there; ``--basis-references
+osqp,proxsuite`` adds it); ``speedup`` uses the fastest reference:
 (reference seconds per problem x number of problems) / our seconds. ``objective_gap`` is the
 largest relative gap ``(ours - reference) / reference`` of the weighted least-squares
 objective over the sample, both evaluated the same way (positive: ours is worse).
@@ -22,10 +24,13 @@ Usage:
     python benchmarks/qp.py --json results.json [--vertices 200000 --bases 9
         --observations 40 --basis-observations 10000000 --reference-sample 200]
 
-Peak memory is the growth of the process's resident-set high-water mark (``VmHWM`` from
-/proc/self/status, or ``ru_maxrss``) across each timed section: it includes every
-allocation torch makes on the CPU, but not memory freed and reused below an earlier peak
-(so a section that stays under the previous peak reports about 0).
+Peak memory (``peak_memory_mb``) is the growth of the process's resident-set high-water mark
+(``VmHWM`` from /proc/self/status; reset through /proc/self/clear_refs after glibc's
+``malloc_trim`` has returned freed heap pages), measured in a separate untimed pass: the extra
+memory our solver touches on top of its inputs (the design tensors for ``weights``; for
+``basis`` the larger of one 2^20-row chunk's accumulation, the chunk itself excluded, and the
+solve; the accumulators are O(n^2), so this does not grow with the number of rows). It counts every CPU allocation torch makes, but not the inputs, and pages reused
+from the heap without being returned to the OS may hide part of it.
 """
 from __future__ import annotations
 
@@ -44,7 +49,8 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from svflash.solvers import (NormalEquations, accumulate_normal_equations, basis_least_squares,  # noqa: E402
-                             least_squares_objective, project_basis_coefficients, simplex_least_squares)
+                             least_squares_objective, project_basis_coefficients, project_simplex,
+                             simplex_least_squares)
 
 FLASH_HALF_ANGLE = math.radians(5.0)
 NDF_BINS = 90
@@ -67,14 +73,32 @@ def resident_peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def reset_resident_peak() -> bool:
-    """Reset VmHWM to the current RSS (Linux: write 5 to /proc/self/clear_refs)."""
+def resident_now_mb() -> float:
+    """Current resident set size in MiB (VmRSS)."""
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("VmRSS:"):
+                    return float(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+def reset_resident_peak() -> float:
+    """Return freed heap pages to the OS (glibc malloc_trim), reset VmHWM to the current RSS
+    (Linux: write 5 to /proc/self/clear_refs), and return that RSS in MiB: the baseline."""
+    try:
+        import ctypes
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
     try:
         with open("/proc/self/clear_refs", "w") as handle:
             handle.write("5")
-        return True
     except OSError:
-        return False
+        pass
+    return resident_now_mb()
 
 
 # ----------------------------------------------------------------------------------------
@@ -247,6 +271,9 @@ def osqp_qp(hessian: np.ndarray, gradient: np.ndarray, equality: np.ndarray, equ
     return np.array(solver.solve(raise_error=False).x)
 
 
+REFERENCE_SOLVERS = {"proxsuite": proxsuite_qp, "osqp": osqp_qp}
+
+
 def reference_weights(design: np.ndarray, target: np.ndarray, row_weights: np.ndarray, solver) -> np.ndarray:
     """One vertex's simplex least squares with a reference solver (Gram formed in numpy)."""
     bases = design.shape[1]
@@ -305,12 +332,13 @@ def benchmark_weights(args) -> dict:
     log("weights: solving (batched)")
     timings = []
     for _ in range(max(1, args.repeat)):
-        reset_resident_peak()
-        before = resident_peak_mb()
         start = time.perf_counter()
         result = simplex_least_squares(design, target, row_weights, tol=args.tol)
         timings.append(time.perf_counter() - start)
-        peak = resident_peak_mb() - before
+    log("weights: memory pass (untimed)")
+    before = reset_resident_peak()
+    simplex_least_squares(design, target, row_weights, tol=args.tol)
+    peak = resident_peak_mb() - before
     seconds = float(np.median(timings))
 
     rng = np.random.default_rng(args.seed)
@@ -318,7 +346,8 @@ def benchmark_weights(args) -> dict:
     design_np, target_np, weights_np = design[sample].numpy(), target[sample].numpy(), row_weights[sample].numpy()
     ours_timings = timings
     timings, solutions = {}, {}
-    for name, solver in (("proxsuite", proxsuite_qp), ("osqp", osqp_qp)):
+    for name in args.references.split(","):
+        solver = REFERENCE_SOLVERS[name]
         log(f"weights: reference {name} on {len(sample)} vertices")
         begin = time.perf_counter()
         solutions[name] = np.stack([reference_weights(d, t, w, solver) for d, t, w in
@@ -326,12 +355,17 @@ def benchmark_weights(args) -> dict:
         timings[name] = (time.perf_counter() - begin) / len(sample)
     ours = result.solution[sample]
     objective_ours = least_squares_objective(design[sample], target[sample], row_weights[sample], ours).numpy()
-    gaps, violations = {}, {}
+    gaps, feasible_gaps, violations = {}, {}, {}
     for name, solution in solutions.items():
         reference = torch.from_numpy(solution)
         objective_ref = least_squares_objective(design[sample], target[sample], row_weights[sample],
                                                 reference).numpy()
         gaps[name] = float(relative_gap(objective_ours, objective_ref).max())
+        # The reference's answer made exactly feasible (it may violate sum = 1 by ~eps_abs,
+        # which lowers its objective below the constrained optimum).
+        objective_feasible = least_squares_objective(design[sample], target[sample], row_weights[sample],
+                                                     project_simplex(reference)).numpy()
+        feasible_gaps[name] = float(relative_gap(objective_ours, objective_feasible).max())
         violations[name] = float(max(np.abs(solution.sum(-1) - 1).max(), (-solution).max(initial=0)))
     fastest = min(timings, key=timings.get)
     return {
@@ -343,6 +377,7 @@ def benchmark_weights(args) -> dict:
         "speedup_vs": {name: timings[name] * args.vertices / seconds for name in timings},
         "reference_seconds_per_problem_by_solver": timings,
         "objective_gap_vs": gaps,
+        "objective_gap_vs_projected_reference": feasible_gaps,
         "reference_constraint_violation": violations,
         "iterations": {"mean": float(result.iterations.double().mean()),
                        "median": float(result.iterations.double().median()),
@@ -367,8 +402,6 @@ def benchmark_basis(args) -> dict:
     for repeat in range(max(1, args.repeat)):
         log(f"basis: accumulating {args.basis_observations} rows and solving (run {repeat + 1})")
         generator = torch.Generator().manual_seed(args.seed + 2)   # the same rows in every repeat
-        reset_resident_peak()
-        before = resident_peak_mb()
         accumulate_seconds = 0.0
         equations = NormalEquations.zeros(size, 3, dtype=torch.float64)
         for start in range(0, args.basis_observations, chunk):
@@ -382,9 +415,18 @@ def benchmark_basis(args) -> dict:
         result = basis_least_squares(equations.gram, equations.rhs, cutoff, num_bases=args.bases,
                                      constant=equations.constant, tol=args.tol)
         solve_seconds = time.perf_counter() - begin
-        peak = resident_peak_mb() - before
         accumulate_runs.append(accumulate_seconds)
         solve_runs.append(solve_seconds)
+    log("basis: memory pass (untimed): one chunk's accumulation, then the solve")
+    columns, values, targets, weights = basis_rows(min(chunk, args.basis_observations), truth, generator)
+    before = reset_resident_peak()
+    accumulate_normal_equations(columns, values, targets, weights, size)
+    peak = resident_peak_mb() - before
+    del columns, values, targets, weights
+    before = reset_resident_peak()
+    basis_least_squares(equations.gram, equations.rhs, cutoff, num_bases=args.bases, constant=equations.constant,
+                        tol=args.tol)
+    peak = max(peak, resident_peak_mb() - before)
     totals = [a + b for a, b in zip(accumulate_runs, solve_runs)]
     middle = int(np.argsort(totals)[len(totals) // 2])
     accumulate_seconds, solve_seconds = accumulate_runs[middle], solve_runs[middle]
@@ -399,7 +441,8 @@ def benchmark_basis(args) -> dict:
     def objective(x: np.ndarray, channel: int) -> float:
         return float(0.5 * x @ gram @ x - equations.rhs[channel].numpy() @ x + equations.constant[channel].item())
 
-    for name, solver in (("proxsuite", proxsuite_qp), ("osqp", osqp_qp)):
+    for name in args.basis_references.split(","):
+        solver = REFERENCE_SOLVERS[name]
         log(f"basis: reference {name} on the 3 channel QPs")
         begin = time.perf_counter()
         solutions = [solver(gram / scale, -equations.rhs[c].numpy() / scale, equality, equality_rhs, inequality,
@@ -469,6 +512,11 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     parser.add_argument("--skip", choices=["weights", "basis"], action="append", default=[])
+    parser.add_argument("--references", default="proxsuite,osqp",
+                        help="reference solvers for the weights QP (comma-separated: proxsuite, osqp)")
+    parser.add_argument("--basis-references", default="osqp",
+                        help="reference solvers for the basis QP; proxsuite is very slow on it (minutes per "
+                             "channel at 1M rows), so only OSQP by default")
     parser.add_argument("--repeat", type=int, default=1, help="time our solver this many times, report the median")
     args = parser.parse_args(argv)
     if args.threads:

@@ -17,7 +17,7 @@ __all__ = ["screened_poisson", "trim_low_density", "closest_point_transfer", "ha
 
 
 def screened_poisson(points: np.ndarray, normals: np.ndarray, depth: int = 9, screening: float = 1.0,
-                     samples_per_node: float = 1.5, threads: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                     samples_per_node: float = 1.5, threads: int = 1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Screened Poisson surface of oriented points.
 
     Args:

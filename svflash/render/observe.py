@@ -198,6 +198,7 @@ def _pack_observations(capture: Capture, vertices: Tensor, normals: Tensor, visi
     """Rows for every True of ``visibility`` ``(K, P)``, sorted by vertex then photo."""
     counts = visibility.sum(0)
     total = int(counts.sum())
+    centres = capture.cameras.centres
     offsets = torch.cumsum(counts, 0) - counts
     filled = torch.zeros_like(counts)
     channels = capture.photos.shape[1]
@@ -211,23 +212,18 @@ def _pack_observations(capture: Capture, vertices: Tensor, normals: Tensor, visi
         index = visibility[k].nonzero().squeeze(-1)
         rows = offsets[index] + filled[index]
         filled[index] += 1
-        pixel, _ = project_points(vertices[index], capture.cameras.intrinsics[k], capture.cameras.world_to_camera[k])
-        photo = torch.full_like(index, k)
-        out["vertex"][rows], out["photo"][rows], out["pixel"][rows] = index, photo, pixel
-        out["radiance"][rows] = sample_bilinear(capture.photos[k], pixel)
-        out["confidence"][rows] = (sample_bilinear(capture.confidence[k][None], pixel)[:, 0]
-                                   if capture.confidence is not None else 1.0)
         points = vertices[index]
+        pixel, _ = project_points(points, capture.cameras.intrinsics[k], capture.cameras.world_to_camera[k])
+        photo = torch.full_like(index, k)
         irradiance, light, distance = flash_irradiance(capture, photo, points)
-        view = safe_normalize(centres_of(capture)[k] - points)
+        view = safe_normalize(centres[k] - points)
         normal = normals[index]
-        out["light"][rows], out["view"][rows], out["light_distance"][rows] = light, view, distance
-        out["irradiance"][rows] = irradiance
-        out["cos_light"][rows] = (normal * light).sum(-1)
-        out["cos_view"][rows] = (normal * view).sum(-1)
+        confidence = (sample_bilinear(capture.confidence[k][None], pixel)[:, 0] if capture.confidence is not None
+                      else torch.ones_like(distance))
+        values = {"vertex": index, "photo": photo, "pixel": pixel, "radiance": sample_bilinear(capture.photos[k], pixel),
+                  "confidence": confidence, "light": light, "view": view, "light_distance": distance,
+                  "irradiance": irradiance, "cos_light": (normal * light).sum(-1), "cos_view": (normal * view).sum(-1)}
+        for name, value in values.items():
+            out[name].index_copy_(0, rows, value.to(out[name].dtype))
     return Observations(num_vertices=vertices.shape[0], num_photos=len(capture), **out)
 
-
-def centres_of(capture: Capture) -> Tensor:
-    """``(K, 3)`` camera centres (world frame)."""
-    return capture.cameras.centres

@@ -175,18 +175,25 @@ class NormalEquations:
 _HASH_GENERATOR_SEED = 20181204
 
 
-def _pattern_keys(column_indices: Tensor, num_columns: int, seed: int = _HASH_GENERATOR_SEED) -> Tensor:
+def _pattern_keys(column_indices: Tensor, num_columns: int, seed: int = _HASH_GENERATOR_SEED,
+                  block_rows: int = 8192) -> Tensor:
     """Two independent random linear hashes of each row's index pattern, ``(N, S) -> (N, 2)``.
 
     The coefficients are integers below ``2^52 / (S n)``, so every key is an exact integer in
     float64: equal patterns give bit-equal keys, and two different patterns share both keys
-    with probability about ``(S n / 2^52)^2`` (below 1e-21 for the basis design).
+    with probability about ``(S n / 2^52)^2`` (below 1e-21 for the basis design). Computed
+    ``block_rows`` rows at a time so that the float64 copy of the indices stays in cache.
     """
-    slots = column_indices.shape[1]
+    count, slots = column_indices.shape
     bound = max(2, int(2 ** 52 // (max(1, slots) * max(1, num_columns))))
     generator = torch.Generator().manual_seed(seed)
     coefficients = torch.randint(1, bound, (slots, 2), generator=generator, dtype=torch.int64)
-    return column_indices.to(torch.float64) @ coefficients.to(torch.float64).to(column_indices.device)
+    coefficients = coefficients.to(device=column_indices.device, dtype=torch.float64)
+    keys = torch.empty(count, 2, dtype=torch.float64, device=column_indices.device)
+    for start in range(0, count, block_rows):
+        stop = min(count, start + block_rows)
+        torch.mm(column_indices[start:stop].to(torch.float64), coefficients, out=keys[start:stop])
+    return keys
 
 
 def _accumulate_outer_products(equations: NormalEquations, indices: Tensor, values: Tensor, targets: Tensor,
@@ -200,7 +207,7 @@ def _accumulate_outer_products(equations: NormalEquations, indices: Tensor, valu
         index = indices[start:start + chunk_rows]
         block = values[start:start + chunk_rows]
         goals = targets[start:start + chunk_rows]
-        weight = weights[start:start + chunk_rows]
+        weight = weights[start:start + chunk_rows].clamp_min(0)
         weighted = block * weight.unsqueeze(-1)
         keys = (index.unsqueeze(-1) * size + index.unsqueeze(-2)).reshape(-1)
         flat_gram.index_add_(0, keys, (weighted.unsqueeze(-1) * block.unsqueeze(-2)).reshape(-1))
@@ -209,13 +216,21 @@ def _accumulate_outer_products(equations: NormalEquations, indices: Tensor, valu
         equations.constant.view(channels).add_(0.5 * (weight.unsqueeze(-1) * goals * goals).sum(0))
 
 
+def _check_columns(indices: Tensor, num_columns: int) -> None:
+    if indices.numel():
+        lowest, highest = torch.aminmax(indices)
+        if int(lowest) < 0 or int(highest) >= num_columns:
+            raise ValueError(f"column indices must lie in [0, {num_columns}), got [{int(lowest)}, {int(highest)}]")
+
+
 def _accumulate_chunk(equations: NormalEquations, indices: Tensor, values: Tensor, targets: Tensor,
                       weights: Tensor, min_group_rows: int) -> None:
     """Add one chunk of rows to shared-Gram accumulators (``targets`` is ``(N, C)``).
 
     Rows are sorted by their pattern hash; each pattern occurring at least
-    ``min_group_rows`` times is reduced by one ``(S + C) x rows x (S + C)`` product of the
-    transposed, weighted block ``[values | targets]`` and scattered into the Gram matrix.
+    ``min_group_rows`` times is reduced by one ``(S + C) x (S + C)`` product of its rows of
+    ``sqrt(r) [values | targets]`` (which gives the Gram block, the right-hand side and the
+    squared targets at once) and scattered into the Gram matrix.
     """
     count, slots = indices.shape
     size = equations.gram.shape[-1]
@@ -228,31 +243,31 @@ def _accumulate_chunk(equations: NormalEquations, indices: Tensor, values: Tenso
     second = keys[:, 1][order]
     if not bool((second == torch.repeat_interleave(second[starts], counts)).all()):
         # Two patterns share the first key: take the generic path for this chunk.
+        _check_columns(indices, size)
         _accumulate_outer_products(equations, indices, values, targets, weights)
         return
+    patterns = indices.index_select(0, order[starts])
+    _check_columns(patterns, size)  # every row equals its pattern's representative
     large = counts >= min_group_rows
     if bool(large.any()):
-        rows_in_large = torch.repeat_interleave(large, counts)
-        large_order = order[rows_in_large]
-        # Transposed, weighted copies: products of row-major (S + C, rows) blocks are fast.
-        block = torch.cat([values.index_select(0, large_order).T, targets.index_select(0, large_order).T], 0)
-        weighted = block * weights.index_select(0, large_order).unsqueeze(0)
-        large_counts = counts[large]
-        large_ends = torch.cumsum(large_counts, 0).tolist()
+        large_order = order[torch.repeat_interleave(large, counts)] if not bool(large.all()) else order
+        block = torch.cat([values, targets], dim=1).index_select(0, large_order)
+        block.mul_(weights.index_select(0, large_order).clamp_min(0).sqrt().unsqueeze(-1))
+        large_ends = torch.cumsum(counts[large], 0).tolist()
         large_starts = [0] + large_ends[:-1]
-        patterns = indices.index_select(0, order[starts[large]])
-        rhs = equations.rhs.view(channels, size)
-        constant = equations.constant.view(channels)
-        locals_ = torch.stack([weighted[:, a:b] @ block[:, a:b].T for a, b in zip(large_starts, large_ends)])
-        # locals_: (U, S + C, S + C); scatter all patterns at once.
-        rows = patterns.unsqueeze(-1).expand(-1, slots, slots)
-        columns = patterns.unsqueeze(-2).expand(-1, slots, slots)
+        local = torch.stack([block[a:b].T @ block[a:b] for a, b in zip(large_starts, large_ends)])
+        # local: (U, S + C, S + C); scatter all patterns at once.
+        kept = patterns[large]
+        rows = kept.unsqueeze(-1).expand(-1, slots, slots)
+        columns = kept.unsqueeze(-2).expand(-1, slots, slots)
         equations.gram.index_put_((rows.reshape(-1), columns.reshape(-1)),
-                                  locals_[:, :slots, :slots].reshape(-1), accumulate=True)
+                                  local[:, :slots, :slots].reshape(-1), accumulate=True)
+        rhs = equations.rhs.view(channels, size)
         for channel in range(channels):
-            rhs[channel].index_put_((patterns.reshape(-1),), locals_[:, :slots, slots + channel].reshape(-1),
+            rhs[channel].index_put_((kept.reshape(-1),), local[:, :slots, slots + channel].reshape(-1),
                                     accumulate=True)
-        constant.add_(0.5 * torch.diagonal(locals_[:, slots:, slots:], dim1=-2, dim2=-1).sum(0))
+        equations.constant.view(channels).add_(
+            0.5 * torch.diagonal(local[:, slots:, slots:], dim1=-2, dim2=-1).sum(0))
     if not bool(large.all()):
         small_rows = order[~torch.repeat_interleave(large, counts)]
         _accumulate_outer_products(equations, indices[small_rows], values[small_rows], targets[small_rows],
@@ -280,7 +295,8 @@ def accumulate_normal_equations(column_indices: Tensor, values: Tensor, targets:
         values: ``(N, S)`` the non-zeros.
         targets: ``(N,)`` or ``(N, C)`` targets (one column per colour channel).
         row_weights: ``(N,)`` non-negative weights shared by the channels, ``(N, C)``
-            per-channel weights (then one Gram matrix per channel), or None for 1.
+            per-channel weights (then one Gram matrix per channel), or None for 1; negative
+            weights count as 0.
         num_columns: ``n``, the number of unknowns.
         out: accumulators to add to (from a previous call or ``NormalEquations.zeros``).
         chunk_size: rows per chunk.
@@ -306,10 +322,6 @@ def accumulate_normal_equations(column_indices: Tensor, values: Tensor, targets:
         out = NormalEquations.zeros(num_columns, None if one_dimensional else channels,
                                     per_channel_gram=per_channel and not one_dimensional,
                                     dtype=dtype, device=device)
-    if count:
-        lowest, highest = torch.aminmax(column_indices)
-    if count and (int(lowest) < 0 or int(highest) >= num_columns):
-        raise ValueError(f"column indices must lie in [0, {num_columns})")
     if per_channel:
         if row_weights.shape != (count, channels):
             raise ValueError(f"per-channel row_weights must be (N, C) = ({count}, {channels})")
