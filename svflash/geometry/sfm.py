@@ -56,14 +56,10 @@ class SfMError(UserError, RuntimeError):
 
 
 def _image_files(image_dir: Path) -> List[Path]:
-    from svflash.io.images import IMAGE_SUFFIXES
+    """The photos of an ``images/`` folder (the capture format's rules and errors)."""
+    from svflash.io.capture import list_images
 
-    if not image_dir.is_dir():
-        raise SfMError(f"{image_dir}: missing; put the photos in an `images/` folder")
-    files = sorted(p for p in image_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
-    if not files:
-        raise SfMError(f"{image_dir}: holds no photos ({', '.join(IMAGE_SUFFIXES)})")
-    return files
+    return list_images(image_dir)
 
 
 def sfm_images(files: Sequence[Path], out_dir: Path, colour_space: str = "srgb") -> Dict[str, str]:
