@@ -22,7 +22,10 @@ objective over the sample, both evaluated the same way (positive: ours is worse)
 
 Usage:
     python benchmarks/qp.py --json results.json [--vertices 200000 --bases 9
-        --observations 40 --basis-observations 10000000 --reference-sample 200]
+        --observations 40 --basis-observations 10000000 --reference-sample 200
+        --threads 1 --repeat 1]
+
+All problems are float64 on the CPU; the reference solvers do not use torch threads.
 
 Peak memory (``peak_memory_mb``) is the growth of the process's resident-set high-water mark
 (``VmHWM`` from /proc/self/status; reset through /proc/self/clear_refs after glibc's
@@ -49,7 +52,7 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from svflash.solvers import (NormalEquations, accumulate_normal_equations, basis_least_squares,  # noqa: E402
-                             least_squares_objective, project_basis_coefficients, project_simplex,
+                             least_squares_objective, project_simplex,
                              simplex_least_squares)
 
 FLASH_HALF_ANGLE = math.radians(5.0)
@@ -510,7 +513,11 @@ def main(argv=None) -> int:
     parser.add_argument("--reference-sample", type=int, default=200)
     parser.add_argument("--tol", type=float, default=1e-10)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch intra-op threads (default 1; 0: torch's default). On this shared 2-CPU "
+                             "machine a 2-thread pool makes each parallel kernel wait for a descheduled "
+                             "worker whenever other processes run (measured 10x slower under load), and the "
+                             "solvers' kernels are small, so 1 thread is both faster and reproducible.")
     parser.add_argument("--skip", choices=["weights", "basis"], action="append", default=[])
     parser.add_argument("--references", default="proxsuite,osqp",
                         help="reference solvers for the weights QP (comma-separated: proxsuite, osqp)")

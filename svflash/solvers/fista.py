@@ -28,7 +28,6 @@ convex set given by its (exact) projection. The method:
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Callable, Optional, Union
 
@@ -102,11 +101,12 @@ def quadratic_objective(gram: Tensor, linear: Tensor, x: Tensor, constant: Optio
     return value if constant is None else value + constant
 
 
-def jacobi_metric(gram: Tensor, relative_floor: float = 1e-12) -> Tensor:
+def jacobi_metric(gram: Tensor, relative_floor: float = 1e-8) -> Tensor:
     """Diagonal preconditioner ``diag(A)``, floored, ``(P, n, n) -> (P, n)``.
 
-    Entries below ``relative_floor * max(diag)`` are raised to it (unobserved unknowns); a
-    problem whose diagonal is all zero (no data) gets the identity metric.
+    Entries below ``relative_floor * max(diag)`` are raised to it (barely observed unknowns:
+    a smaller metric would amplify the rounding noise of their gradients in the steps and the
+    residual); a problem whose diagonal is all zero (no data) gets the identity metric.
     """
     diagonal = torch.diagonal(gram, dim1=-2, dim2=-1).clamp_min(0)
     largest = diagonal.amax(dim=-1, keepdim=True)

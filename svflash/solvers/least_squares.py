@@ -19,7 +19,6 @@ FISTA has found the active constraints.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Optional, Tuple, Union
 
@@ -232,7 +231,7 @@ def _accumulate_chunk(equations: NormalEquations, indices: Tensor, values: Tenso
     ``sqrt(r) [values | targets]`` (which gives the Gram block, the right-hand side and the
     squared targets at once) and scattered into the Gram matrix.
     """
-    count, slots = indices.shape
+    slots = indices.shape[1]
     size = equations.gram.shape[-1]
     channels = targets.shape[1]
     keys = _pattern_keys(indices, size)
@@ -646,9 +645,10 @@ def least_squares_objective(design: Tensor, target: Tensor, row_weights: Optiona
     return 0.5 * squared.sum(-1)
 
 
-def _solver_options(tol: float, max_iter: int, check_every: int, polish: bool,
-                    metric: Union[str, Tensor, None], objective_tol: Optional[float]) -> dict:
-    return dict(tol=tol, max_iter=max_iter, check_every=check_every, metric=metric, objective_tol=objective_tol)
+def _solver_options(tol: float, max_iter: int, check_every: int, metric: Union[str, Tensor, None],
+                    objective_tol: Optional[float]) -> dict:
+    return {"tol": tol, "max_iter": max_iter, "check_every": check_every, "metric": metric,
+            "objective_tol": objective_tol}
 
 
 def simplex_quadratic_program(gram: Tensor, linear: Tensor, constant: Optional[Tensor] = None, *,
@@ -663,7 +663,7 @@ def simplex_quadratic_program(gram: Tensor, linear: Tensor, constant: Optional[T
     result = accelerated_projected_gradient(
         gram, linear, project_simplex, constant=constant, initial=initial,
         polish=polish_simplex_face if polish else None,
-        **_solver_options(tol, max_iter, check_every, polish, metric, objective_tol))
+        **_solver_options(tol, max_iter, check_every, metric, objective_tol))
     no_data = torch.diagonal(gram, dim1=-2, dim2=-1).abs().amax(-1) == 0
     if bool(no_data.any()):
         uniform = torch.full_like(result.solution, 1.0 / gram.shape[-1])
@@ -750,7 +750,7 @@ def nonnegative_least_squares(design: Tensor, target: Tensor, row_weights: Optio
     result = accelerated_projected_gradient(
         gram, linear, project_nonnegative, constant=constant, initial=initial,
         polish=polish_orthant_face if polish else None,
-        **_solver_options(tol, max_iter, check_every, polish, metric, objective_tol))
+        **_solver_options(tol, max_iter, check_every, metric, objective_tol))
     result.no_data = torch.diagonal(gram, dim1=-2, dim2=-1).abs().amax(-1) == 0
     return result
 
@@ -807,4 +807,4 @@ def basis_least_squares(gram: Tensor, rhs: Tensor, cutoff_index: Optional[int], 
     return accelerated_projected_gradient(
         gram.contiguous(), rhs, project, constant=constant, initial=initial,
         polish=polish_face if polish else None,
-        **_solver_options(tol, max_iter, check_every, polish, metric, objective_tol))
+        **_solver_options(tol, max_iter, check_every, metric, objective_tol))

@@ -289,6 +289,12 @@ def basis_reference(gram, rhs, num_bases, bins, cutoff):
                         np.zeros(len(inequalities)))
 
 
+def channel_objective(equations, channel, x):
+    """1/2 x'Gx - b_c'x + const_c with the shared Gram matrix, in numpy."""
+    gram = equations.gram.numpy()
+    return 0.5 * x @ gram @ x - equations.rhs[channel].numpy() @ x + float(equations.constant[channel])
+
+
 def cook_torrance_rows(count, num_bases, bins, seed, bump=False):
     """Sparse rows w_b [1/pi, g(1-a), g a] at (diffuse, node j, node j+1) of every basis.
 
@@ -340,8 +346,8 @@ def test_basis_least_squares_matches_proxsuite(cutoff):
     gram = equations.gram.numpy()
     for c in range(3):
         reference = basis_reference(gram, equations.rhs[c].numpy(), num_bases, bins, cutoff)
-        objective = lambda x: 0.5 * x @ gram @ x - equations.rhs[c].numpy() @ x + float(equations.constant[c])
-        assert relative_gap(objective(result.solution[c].numpy()), objective(reference)) < 1e-6
+        ours = channel_objective(equations, c, result.solution[c].numpy())
+        assert relative_gap(ours, channel_objective(equations, c, reference)) < 1e-6
     assert torch.all(result.converged)
     assert float(result.residual.max()) < 1e-6
 
@@ -358,8 +364,8 @@ def test_basis_fista_alone_and_projection_is_feasible():
     gram = equations.gram.numpy()
     for c in range(3):
         reference = basis_reference(gram, equations.rhs[c].numpy(), num_bases, bins, cutoff)
-        objective = lambda x: 0.5 * x @ gram @ x - equations.rhs[c].numpy() @ x + float(equations.constant[c])
-        assert relative_gap(objective(result.solution[c].numpy()), objective(reference)) < 1e-6
+        ours = channel_objective(equations, c, result.solution[c].numpy())
+        assert relative_gap(ours, channel_objective(equations, c, reference)) < 1e-6
 
 
 def test_basis_active_set_alone_from_zero_and_float32():
@@ -392,6 +398,7 @@ def test_basis_active_set_alone_from_zero_and_float32():
 
 # ---------------------------------------------------------------- devices
 
+@pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="CUDA is not available on this machine")
 def test_cuda_path_runs_and_agrees_with_cpu():
     design, target, weights = random_simplex_problems(200, 30, 9, seed=13)

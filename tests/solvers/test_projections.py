@@ -121,7 +121,7 @@ def test_isotonic_matches_pava_loop(weighted):
 
 
 def test_isotonic_chunked_equals_unchunked(monkeypatch):
-    import svflash.solvers.projections as projections
+    from svflash.solvers import projections
     generator = torch.Generator().manual_seed(4)
     values = torch.randn(64, 30, generator=generator, dtype=torch.float64)
     whole = isotonic_nonincreasing(values)
