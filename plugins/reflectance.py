@@ -12,6 +12,13 @@ from svflash.stage import Stage
 from svflash.types import Capture, State
 
 
+@dataclass
+class RowWeighting:
+    """Config keys shared by the reflectance stages: how observation rows are weighted."""
+    row_weighting: str = choices("cos_sin", "cos", "uniform", help="row weights v cos(theta_i) sin(theta_h)")
+    min_sin_half: float = value_range(0.0, 0.0, 1.0, help="floor of sin(theta_h) in the row weights")
+
+
 def _require_observations(stage: Stage, state: State) -> None:
     if state.observations is None or len(state.observations) == 0:
         from svflash.errors import UserError
@@ -24,14 +31,12 @@ class BasisBrdf(Stage):
     """Basis BRDFs (tabulated-NDF Cook-Torrance) by a per-channel QP over all observations."""
 
     @dataclass
-    class Config:
+    class Config(RowWeighting):
         num_basis: int = value_range(9, 1, 64, help="number of basis BRDFs B (the sweep key)")
         num_bins: int = value_range(90, 8, 512, help="NDF bins M over theta_h (square-root mapping)")
         cutoff_degrees: float = value_range(60.0, 10.0, 89.0, help="D = 0 above this half-angle")
         fresnel: str = choices("constant", "schlick", help="constant F (the paper's) or Schlick with `ior`")
         ior: float = value_range(1.5, 1.0, 5.0, help="index of refraction for fresnel=schlick")
-        row_weighting: str = choices("cos_sin", "cos", "uniform", help="row weights v cos(theta_i) sin(theta_h)")
-        min_sin_half: float = value_range(0.0, 0.0, 1.0, help="floor of sin(theta_h) in the row weights")
         seed: int = 0
         tol: float = value_range(1e-9, 1e-14, 1e-2, help="solver tolerance (relative KKT residual)")
         ridge: float = value_range(1e-8, 0.0, 1e-2, help="minimum-norm tie-break for unobserved NDF bins")
@@ -70,9 +75,7 @@ class QpWeights(Stage):
     """Per-vertex blending weights on the simplex by a batched QP (one weight per basis)."""
 
     @dataclass
-    class Config:
-        row_weighting: str = choices("cos_sin", "cos", "uniform", help="row weights v cos(theta_i) sin(theta_h)")
-        min_sin_half: float = value_range(0.0, 0.0, 1.0, help="floor of sin(theta_h) in the row weights")
+    class Config(RowWeighting):
         tol: float = value_range(1e-10, 1e-14, 1e-2, help="solver tolerance (relative KKT residual)")
         max_iter: int = value_range(3000, 10, 100000, help="solver iterations at most")
 
@@ -105,9 +108,7 @@ class LsqNormals(Stage):
     """Per-vertex shading normals by weighted least squares from the geometric normal."""
 
     @dataclass
-    class Config:
-        row_weighting: str = choices("cos_sin", "cos", "uniform", help="row weights v cos(theta_i) sin(theta_h)")
-        min_sin_half: float = value_range(0.0, 0.0, 1.0, help="floor of sin(theta_h) in the row weights")
+    class Config(RowWeighting):
         min_observations: int = value_range(5, 2, 10000, help="fewer usable rows keep the geometric normal")
         max_angle_degrees: float = value_range(75.0, 1.0, 89.0, help="largest tilt from the geometric normal")
         iterations: int = value_range(15, 1, 500, help="Levenberg-Marquardt iterations at most")
