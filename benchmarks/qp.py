@@ -47,6 +47,9 @@ import time
 from typing import Dict, Tuple
 
 import numpy as np
+
+from svflash.solvers.reference import basis_constraints as reference_basis_constraints
+from svflash.solvers.reference import proxsuite_qp as reference_qp
 import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
@@ -245,19 +248,8 @@ def basis_rows(count: int, bases: Dict[str, torch.Tensor], generator: torch.Gene
 
 def proxsuite_qp(hessian: np.ndarray, gradient: np.ndarray, equality: np.ndarray, equality_rhs: np.ndarray,
                  inequality: np.ndarray, lower: np.ndarray) -> np.ndarray:
-    """``min 1/2 x'Hx + g'x, E x = e, C x >= lower`` with dense PROXQP at eps_abs 1e-10."""
-    import proxsuite
-    size = hessian.shape[0]
-    problem = proxsuite.proxqp.dense.QP(size, equality.shape[0], inequality.shape[0])
-    problem.settings.eps_abs = 1e-10
-    problem.settings.eps_rel = 0.0
-    problem.settings.max_iter = 100000
-    problem.settings.verbose = False
-    problem.init(hessian, gradient, equality if equality.shape[0] else None,
-                 equality_rhs if equality.shape[0] else None, inequality, lower,
-                 np.full(inequality.shape[0], 1e30))
-    problem.solve()
-    return np.array(problem.results.x)
+    """The per-problem PROXQP reference, unscaled (as the benchmark has always timed it)."""
+    return reference_qp(hessian, gradient, equality, equality_rhs, inequality, lower, scale=False)
 
 
 def osqp_qp(hessian: np.ndarray, gradient: np.ndarray, equality: np.ndarray, equality_rhs: np.ndarray,
@@ -287,22 +279,10 @@ def reference_weights(design: np.ndarray, target: np.ndarray, row_weights: np.nd
 
 
 def basis_constraints(num_bases: int, bins: int, cutoff: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Linear constraints of the basis QP: equalities (zeros past the cut) and ``C x >= 0``."""
-    size = num_bases * (bins + 1)
-    equalities, inequalities = [], []
-    for b in range(num_bases):
-        offset = b * (bins + 1)
-        row = np.zeros(size); row[offset] = 1; inequalities.append(row)              # rho_d >= 0
-        for j in range(min(cutoff, bins)):
-            row = np.zeros(size)
-            row[offset + 1 + j] = 1
-            if j + 1 < min(cutoff, bins):
-                row[offset + 2 + j] = -1                                              # D_j >= D_j+1
-            inequalities.append(row)                                                  # last: D >= 0
-        for j in range(cutoff, bins):
-            row = np.zeros(size); row[offset + 1 + j] = 1; equalities.append(row)    # D_j = 0
-    equality = np.array(equalities).reshape(-1, size)
-    return equality, np.zeros(equality.shape[0]), np.array(inequalities)
+    """Linear constraints of the basis QP: equalities (zeros past the cut), their zero
+    right-hand side, and ``C x >= 0`` (``svflash.solvers.reference.basis_constraints``)."""
+    equality, inequality = reference_basis_constraints(num_bases, bins, cutoff)
+    return equality, np.zeros(equality.shape[0]), inequality
 
 
 # ----------------------------------------------------------------------------------------

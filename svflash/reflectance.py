@@ -21,7 +21,7 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from svflash.brdf import DesignRows, apply_design, cutoff_index, design_rows, evaluate_brdf, half_vector_angles
+from svflash.brdf import DesignRows, apply_design, cutoff_index, design_rows, half_vector_angles
 from svflash.geometry.mesh import safe_normalize
 from svflash.types import Observations
 

@@ -222,7 +222,7 @@ def test_render_capture_writes_a_loadable_capture(mi, tmp_path):
 def test_llvm_variant_matches_scalar(tmp_path):
     images = {}
     for variant in ("llvm_ad_rgb", "scalar_rgb"):
-        mi = mc.use_variant(variant)
+        mc.use_variant(variant)
         scene, _ = diffuse_scene_and_state((0.5, 0.5, 0.5), subdivisions=2)
         from svflash.synth import orbit_cameras
         cameras = orbit_cameras(1, mc.DISTANCE, 32, mc.FOV_DEGREES, seed=0)

@@ -136,21 +136,9 @@ def test_reflectance_stages_conform(scene, kind, name):
     assert set(check_stage(cls, config=config, scene=scene).values()) == {"passed"}
 
 
-def _solver_references():
-    """The proxsuite references of the solver tests (tests/solvers/test_least_squares.py)."""
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parent / "solvers" / "test_least_squares.py"
-    spec = importlib.util.spec_from_file_location("solver_references", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_real_weight_problems_match_proxsuite(scene):
     """Weights QP on observations of a rendered capture (pixel sampling noise included)."""
-    references = _solver_references()
+    from svflash.solvers import reference as references
     capture, truth = scene
     rows = reflectance_rows(truth.observations, truth.normals, ModelOptions())
     vertex = truth.observations.vertex
@@ -163,7 +151,7 @@ def test_real_weight_problems_match_proxsuite(scene):
         design = values[mine].permute(0, 2, 1).reshape(-1, values.shape[1]).numpy()
         target = rows.target[mine].reshape(-1).numpy()
         row_weight = rows.weight[mine].repeat_interleave(3).numpy()
-        reference = references.reference_simplex(design, target, row_weight)
+        reference = references.simplex_reference(design, target, row_weight)
         objective = lambda w: 0.5 * float((row_weight * (design @ w - target) ** 2).sum())
         ours = weights[p].numpy()
         assert abs(ours.sum() - 1) < 1e-7 and (ours >= -1e-12).all()
@@ -173,7 +161,7 @@ def test_real_weight_problems_match_proxsuite(scene):
 
 def test_real_basis_problem_matches_proxsuite(scene):
     """Basis QP (2 bases x 91 coefficients per channel) on a rendered capture's observations."""
-    references = _solver_references()
+    from svflash.solvers import reference as references
     capture, truth = scene
     options = ModelOptions()
     rows = reflectance_rows(truth.observations, truth.normals, options)

@@ -14,30 +14,12 @@ from svflash.solvers import (NormalEquations, accelerated_projected_gradient, ac
 
 proxsuite = pytest.importorskip("proxsuite")
 
+from svflash.solvers.reference import basis_reference, simplex_reference  # noqa: E402
+
 
 # ---------------------------------------------------------------- references
 
-def proxsuite_qp(hessian, gradient, equality, equality_rhs, inequality, lower):
-    """min 1/2 x'Hx + g'x, E x = e, C x >= lower; dense PROXQP, eps_abs 1e-10 on a scaled copy."""
-    scale = max(float(np.abs(np.diag(hessian)).max()), 1e-300)
-    size = hessian.shape[0]
-    problem = proxsuite.proxqp.dense.QP(size, equality.shape[0], inequality.shape[0])
-    problem.settings.eps_abs = 1e-10
-    problem.settings.eps_rel = 0.0
-    problem.settings.max_iter = 100000
-    problem.settings.verbose = False
-    problem.init(hessian / scale, gradient / scale, equality if equality.shape[0] else None,
-                 equality_rhs if equality.shape[0] else None, inequality, lower,
-                 np.full(inequality.shape[0], 1e30))
-    problem.solve()
-    return np.array(problem.results.x)
 
-
-def reference_simplex(design, target, weights):
-    bases = design.shape[1]
-    weighted = design * weights[:, None]
-    return proxsuite_qp(weighted.T @ design, -(weighted.T @ target), np.ones((1, bases)), np.ones(1),
-                        np.eye(bases), np.zeros(bases))
 
 
 def random_simplex_problems(problems, rows, bases, seed, conditioning=None, dtype=torch.float64):
@@ -66,7 +48,7 @@ def check_simplex_feasible(solution, atol=1e-7):
 
 
 def check_against_reference(design, target, weights, result, tolerance=1e-6):
-    references = np.stack([reference_simplex(d, t, w) for d, t, w in
+    references = np.stack([simplex_reference(d, t, w) for d, t, w in
                            zip(design.numpy(), target.numpy(), weights.numpy())])
     ours = least_squares_objective(design, target, weights, result.solution).numpy()
     theirs = least_squares_objective(design, target, weights, torch.from_numpy(references)).numpy()
@@ -140,7 +122,7 @@ def test_simplex_active_set_alone_from_uniform():
     refined = polish_simplex_face(gram, linear, uniform, rounds=40)
     check_simplex_feasible(refined, atol=1e-12)
     ours = quadratic_objective(gram, linear, refined, constant).numpy()
-    references = np.stack([reference_simplex(d, t, w) for d, t, w in
+    references = np.stack([simplex_reference(d, t, w) for d, t, w in
                            zip(design.numpy(), target.numpy(), weights.numpy())])
     theirs = least_squares_objective(design, target, weights, torch.from_numpy(references)).numpy()
     assert relative_gap(ours, theirs).max() < 1e-9
@@ -270,24 +252,6 @@ def test_accumulate_per_channel_weights_and_vector_targets():
 
 
 # ---------------------------------------------------------------- basis least squares
-
-def basis_reference(gram, rhs, num_bases, bins, cutoff):
-    size = num_bases * (bins + 1)
-    equalities, inequalities = [], []
-    for b in range(num_bases):
-        offset = b * (bins + 1)
-        row = np.zeros(size); row[offset] = 1; inequalities.append(row)
-        for j in range(min(cutoff, bins)):
-            row = np.zeros(size); row[offset + 1 + j] = 1
-            if j + 1 < min(cutoff, bins):
-                row[offset + 2 + j] = -1
-            inequalities.append(row)
-        for j in range(cutoff, bins):
-            row = np.zeros(size); row[offset + 1 + j] = 1; equalities.append(row)
-    equality = np.array(equalities).reshape(-1, size)
-    return proxsuite_qp(gram, -rhs, equality, np.zeros(equality.shape[0]), np.array(inequalities),
-                        np.zeros(len(inequalities)))
-
 
 def channel_objective(equations, channel, x):
     """1/2 x'Gx - b_c'x + const_c with the shared Gram matrix, in numpy."""
