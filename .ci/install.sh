@@ -10,7 +10,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python3}
 
-packages="libgl1 libopengl0 libegl1 libegl-mesa0 libgbm1 libgl1-mesa-dri libosmesa6"
+packages="libgl1 libopengl0 libegl1 libegl-mesa0 libgbm1 libgl1-mesa-dri libosmesa6 chromium"
 if command -v apt-get >/dev/null 2>&1; then
   missing=$(for p in $packages; do dpkg -s "$p" >/dev/null 2>&1 || echo "$p"; done)
   if [ -n "$missing" ]; then

@@ -4,6 +4,11 @@
     svflash render result=DIR cameras=COLMAP_MODEL_DIR [lights=JSON] out=DIR [json=FILE]
     svflash synth out=DIR [mesh=bumpy_sphere|sphere|torus|twisted_box|FILE] [num_photos=24 ...]
     svflash plugins [json=FILE]
+    svflash export result=DIR format=exr|gltf|ply|all out=DIR
+    svflash report result=DIR [out=FILE]
+    svflash sweep-report DIR
+    svflash check capture=DIR [json=FILE]
+    svflash calibrate ... out=flash.yaml
 
 User mistakes (bad keys, values, files) print one error naming the key or file and exit 2.
 """
@@ -24,6 +29,19 @@ COMMANDS = {
     "render": "render a result for COLMAP cameras, lit by their flash or by given point lights",
     "synth": "write a synthetic capture (with ground truth) in the capture format",
     "plugins": "list the registered stages, their distributions, and plugins that failed to load",
+    "export": "export a result as textures (EXR), glTF 2.0 (.glb) and per-vertex PLY",
+    "report": "write a self-contained HTML report of a finished run",
+    "sweep-report": "tabulate and plot the jobs of a sweep (svflash run -m ...)",
+    "check": "check a capture: photos, poses, exposures, saturation, flash SNR, specular coverage",
+    "calibrate": "calibrate intrinsics and the flash position from checkerboard and chrome-ball photos",
+}
+# Commands implemented in their own modules: (module, function), imported only when used.
+LAZY_HANDLERS = {
+    "export": ("svflash.export.command", "command_export"),
+    "report": ("svflash.report.command", "command_report"),
+    "sweep-report": ("svflash.report.command", "command_sweep_report"),
+    "check": ("svflash.check", "command_check"),
+    "calibrate": ("svflash.calibrate.command", "command_calibrate"),
 }
 log = logging.getLogger("svflash")
 
@@ -35,7 +53,7 @@ def _fail(message: str) -> int:
 
 def _usage() -> str:
     lines = ["usage: svflash COMMAND [key=value ...]", "", "commands:"]
-    lines += [f"  {name:<9} {text}" for name, text in COMMANDS.items()]
+    lines += [f"  {name:<13} {text}" for name, text in COMMANDS.items()]
     lines += ["", "`svflash run --help` shows the run config and its groups."]
     return "\n".join(lines)
 
@@ -397,7 +415,16 @@ def command_plugins(arguments: List[str]) -> int:
     return 0
 
 
-HANDLERS = {"run": command_run, "render": command_render, "synth": command_synth, "plugins": command_plugins}
+def _lazy_handler(module: str, function: str):
+    def handler(arguments: List[str]) -> int:
+        import importlib
+
+        return getattr(importlib.import_module(module), function)(arguments)
+    return handler
+
+
+HANDLERS = {"run": command_run, "render": command_render, "synth": command_synth, "plugins": command_plugins,
+            **{name: _lazy_handler(*target) for name, target in LAZY_HANDLERS.items()}}
 
 
 def main(argv: Optional[List[str]] = None) -> int:
