@@ -1,0 +1,246 @@
+"""``svflash export result=DIR out=DIR [format=all|exr|gltf|ply] [resolution=1024] [json=FILE]``.
+
+Writes, under ``out``:
+
+    textures/diffuse_albedo.exr    Σ_b w_b ρd_b (linear RGB float)
+    textures/specular_albedo.exr   Σ_b w_b ∫ s_b cos θh dω_h (see svflash.export.pbr)
+    textures/roughness.exr         the per-texel GGX roughness sqrt(α) of the glTF material (Y)
+    textures/normal_tangent.exr    shading normal in the glTF tangent frame (x, y, z in [-1, 1])
+    textures/normal_object.exr     shading normal in the object (world) frame
+    textures/weight_<b>.exr        blending weight of basis b (Y), one per basis
+    basis_brdfs.json               basis.json's tables (M, bin mapping, values) + each basis's GGX fit
+    mesh_uv.obj                    the atlas mesh: positions, OBJ texture coordinates (v up), normals
+    model.glb                      glTF 2.0 (KHR_materials_specular), see svflash.export.gltf
+    mesh.ply                       per-vertex: x y z, nx ny nz (shading), weight_*, diffuse_*, specular_*,
+                                   roughness, red green blue (sRGB of the diffuse albedo)
+    (json=FILE)                    the summary: files, atlas, fits and their errors, seconds
+
+``format=exr`` writes textures/, basis_brdfs.json and mesh_uv.obj; ``gltf`` model.glb;
+``ply`` mesh.ply; ``all`` everything.
+"""
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import List
+
+import numpy as np
+
+from svflash.config import choices, value_range
+
+__all__ = ["ExportOptions", "export_result", "command_export"]
+
+DILATION_TEXELS = 4
+
+
+@dataclass
+class ExportOptions:
+    result: str = "???"
+    out: str = "???"
+    format: str = choices("all", "exr", "gltf", "ply", help="what to write")
+    resolution: int = value_range(1024, 16, 16384, help="texture width = height in texels")
+    json: str = ""
+    progress: bool = True
+
+
+def _formats(name: str) -> set:
+    return {"exr", "gltf", "ply"} if name == "all" else {name}
+
+
+def _vertex_fields(state, options: dict, progress: bool) -> dict:
+    """Per-vertex reflectance of the result (numpy, float64) and the GGX fits."""
+    from svflash.export.pbr import fit_basis, fit_vertices, gltf_parameters, linear_blend_error, specular_albedo
+
+    basis = state.basis.numpy()
+    weights = state.weights.numpy()
+    cutoff = math.radians(options.get("cutoff_degrees", 60.0))
+    fits = fit_basis(basis, cutoff)
+    alpha, colour, error = fit_vertices(basis, weights, cutoff, progress=progress)
+    fields = {
+        "diffuse_albedo": weights @ basis[:, :, 0],
+        "specular_albedo": weights @ specular_albedo(basis, cutoff),
+        "alpha": alpha, "colour": colour, "fit_error": error,
+        "linear_blend_error": linear_blend_error(basis, weights, fits, cutoff),
+        "shading_normals": state.shading_normals().numpy(), "geometric_normals": state.geometric_normals().numpy(),
+        "weights": weights,
+    }
+    fields["gltf"] = gltf_parameters(fields["diffuse_albedo"], colour, alpha, options.get("fresnel", "constant"),
+                                     options.get("ior", 1.5))
+    return {"fields": fields, "fits": fits, "basis": basis, "cutoff": cutoff}
+
+
+def _statistics(values: np.ndarray) -> dict:
+    return {"mean": float(values.mean()), "p95": float(np.percentile(values, 95)), "max": float(values.max())}
+
+
+def _write_ply(path: Path, state, fields: dict) -> None:
+    import trimesh
+
+    from svflash.io.images import linear_to_srgb
+
+    mesh = trimesh.Trimesh(state.vertices.numpy(), state.faces.numpy(), process=False,
+                           vertex_colors=np.round(linear_to_srgb(fields["diffuse_albedo"]) * 255).astype(np.uint8))
+    columns = {"nx": fields["shading_normals"][:, 0], "ny": fields["shading_normals"][:, 1],
+               "nz": fields["shading_normals"][:, 2]}
+    columns.update({f"weight_{b}": w for b, w in enumerate(fields["weights"].T)})
+    columns.update({f"diffuse_{c}": v for c, v in zip("rgb", fields["diffuse_albedo"].T)})
+    columns.update({f"specular_{c}": v for c, v in zip("rgb", fields["specular_albedo"].T)})
+    columns["roughness"] = fields["gltf"]["roughness"]
+    for name, values in columns.items():
+        mesh.vertex_attributes[name] = np.asarray(values, np.float32)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    mesh.export(str(path))
+
+
+def _write_obj(path: Path, atlas, normals: np.ndarray) -> None:
+    """Positions, OBJ texture coordinates (v up) and normals, one index per corner."""
+    lines = ["# svflash export: atlas mesh (texture coordinates with v up, OBJ convention)"]
+    lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in atlas.vertices]
+    lines += [f"vt {u:.9g} {1.0 - v:.9g}" for u, v in atlas.uvs]
+    lines += [f"vn {x:.7g} {y:.7g} {z:.7g}" for x, y, z in normals]
+    lines += ["f " + " ".join(f"{i}/{i}/{i}" for i in face + 1) for face in atlas.faces]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _bake(atlas, fields: dict, resolution: int) -> dict:
+    """Texture maps ``(R, R, ...)`` of the per-vertex fields on the atlas."""
+    from svflash.export.bake import dilate, interpolate, rasterize_uv, tangent_space, vertex_tangents
+
+    source = atlas.source
+    geometric = fields["geometric_normals"][source]
+    tangents = vertex_tangents(atlas.vertices, atlas.faces, atlas.uvs, geometric)
+    bitangents = np.cross(geometric / np.linalg.norm(geometric, axis=-1, keepdims=True), tangents[:, :3]) * \
+        tangents[:, 3:]
+    parts = {"diffuse_albedo": fields["diffuse_albedo"][source], "specular_albedo": fields["specular_albedo"][source],
+             "shading": fields["shading_normals"][source], "normal": geometric, "tangent": tangents[:, :3],
+             "bitangent": bitangents, "weights": fields["weights"][source], "colour": fields["colour"][source],
+             "alpha": fields["alpha"][source, None]}
+    names = list(parts)
+    sizes = [parts[n].shape[1] for n in names]
+    face_map, bary_map = rasterize_uv(atlas.uvs, atlas.faces, resolution, resolution)
+    covered = face_map >= 0
+    stacked = interpolate(np.concatenate([parts[n] for n in names], axis=1), atlas.faces, face_map, bary_map)
+    stacked = dilate(stacked, covered, DILATION_TEXELS)
+    maps = dict(zip(names, np.split(stacked, np.cumsum(sizes)[:-1], axis=-1)))
+    flat = maps["shading"].reshape(-1, 3)
+    valid = np.linalg.norm(flat, axis=-1) > 0
+    tangent_normals = np.zeros_like(flat)
+    tangent_normals[:, 2] = 1.0
+    tangent_normals[valid] = tangent_space(flat[valid], maps["normal"].reshape(-1, 3)[valid],
+                                           maps["tangent"].reshape(-1, 3)[valid],
+                                           maps["bitangent"].reshape(-1, 3)[valid])
+    shading = maps["shading"] / np.maximum(np.linalg.norm(maps["shading"], axis=-1, keepdims=True), 1e-20)
+    maps["normal_tangent"] = tangent_normals.reshape(maps["shading"].shape)
+    maps["normal_object"] = shading
+    maps["covered"] = covered
+    maps["vertex_tangents"] = tangents
+    return maps
+
+
+def _gltf_textures(maps: dict, options: dict):
+    from svflash.export.gltf import GltfTextures
+    from svflash.export.pbr import DIELECTRIC_F0, gltf_parameters
+
+    values = gltf_parameters(maps["diffuse_albedo"], maps["colour"], maps["alpha"][..., 0],
+                             options.get("fresnel", "constant"), options.get("ior", 1.5))
+    relative = values["f0"] / DIELECTRIC_F0
+    factor = max(float(relative.max()), 1e-6)
+    return GltfTextures(base_colour=values["base_colour"], roughness=values["roughness"],
+                        normal_tangent=maps["normal_tangent"], specular_colour=relative / factor,
+                        specular_factor=factor)
+
+
+def _write_basis(path: Path, fitted: dict, options: dict) -> None:
+    import torch
+
+    from svflash.export.pbr import specular_albedo
+    from svflash.io.result import save_basis
+
+    save_basis(path, torch.as_tensor(fitted["basis"]), options.get("fresnel", "constant"), options.get("ior", 1.5),
+               options.get("cutoff_degrees", 60.0))
+    document = json.loads(path.read_text())
+    albedo = specular_albedo(fitted["basis"], fitted["cutoff"])
+    for entry, fit, value in zip(document["basis"], fitted["fits"], albedo):
+        entry["specular_albedo"] = value.tolist()
+        entry["ggx"] = {"alpha": fit.alpha, "roughness": fit.roughness, "colour": fit.colour.tolist(),
+                        "relative_rms_error": fit.error}
+    document["ggx_fit"] = ("k * D_GGX(theta_h; alpha) least squares on the co-located rendered lobe "
+                           "s * G / (4 cos theta_h), theta_h <= cutoff; glTF roughness = sqrt(alpha)")
+    path.write_text(json.dumps(document, indent=1))
+
+
+def export_result(result: str | Path, out: str | Path, formats: set, resolution: int = 1024,
+                  progress: bool = False) -> dict:
+    """Export a result directory; returns the summary (see the module docstring)."""
+    import torch
+
+    from svflash.export.atlas import build_atlas
+    from svflash.export.gltf import write_glb
+    from svflash.io.images import write_exr
+    from svflash.io.result import ResultError, load_result
+
+    started = time.perf_counter()
+    state, options = load_result(result, dtype=torch.float64)
+    if state.basis is None or state.weights is None:
+        raise ResultError(f"{result}: needs basis.json and per-vertex weights in mesh.ply (a finished `svflash run`)")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    fitted = _vertex_fields(state, options, progress)
+    fields = fitted["fields"]
+    files: List[str] = []
+    summary = {"result": str(result), "out": str(out), "resolution": resolution, "vertices": state.num_vertices,
+               "faces": int(state.faces.shape[0]), "num_basis": int(fitted["basis"].shape[0]),
+               "basis_fits": [{"alpha": f.alpha, "roughness": f.roughness, "colour": f.colour.tolist(),
+                               "relative_rms_error": f.error} for f in fitted["fits"]],
+               "vertex_fit_error": _statistics(fields["fit_error"]),
+               "linear_blend_error": _statistics(fields["linear_blend_error"])}
+    if formats & {"exr", "gltf"}:
+        atlas = build_atlas(state.vertices.numpy(), state.faces.numpy(), resolution)
+        maps = _bake(atlas, fields, resolution)
+        summary["atlas"] = {"vertices": len(atlas.vertices), "coverage": float(maps["covered"].mean()),
+                            "dilation_texels": DILATION_TEXELS}
+    if "exr" in formats:
+        textures = out / "textures"
+        for name in ("diffuse_albedo", "specular_albedo", "normal_tangent", "normal_object"):
+            write_exr(textures / f"{name}.exr", maps[name])
+            files.append(f"textures/{name}.exr")
+        write_exr(textures / "roughness.exr", np.sqrt(np.clip(maps["alpha"][..., 0], 0.0, 1.0)))
+        files.append("textures/roughness.exr")
+        for b in range(maps["weights"].shape[-1]):
+            write_exr(textures / f"weight_{b}.exr", maps["weights"][..., b])
+            files.append(f"textures/weight_{b}.exr")
+        _write_basis(out / "basis_brdfs.json", fitted, options)
+        _write_obj(out / "mesh_uv.obj", atlas, fields["geometric_normals"][atlas.source])
+        files += ["basis_brdfs.json", "mesh_uv.obj"]
+    if "gltf" in formats:
+        material = _gltf_textures(maps, options)
+        normals = fields["geometric_normals"][atlas.source]
+        write_glb(out / "model.glb", atlas.vertices, atlas.faces, normals / np.linalg.norm(normals, axis=-1,
+                                                                                          keepdims=True),
+                  maps["vertex_tangents"], atlas.uvs, material)
+        summary["gltf"] = {"specular_color_factor": material.specular_factor, "extensions": ["KHR_materials_specular"]}
+        files.append("model.glb")
+    if "ply" in formats:
+        _write_ply(out / "mesh.ply", state, fields)
+        files.append("mesh.ply")
+    summary["files"] = files
+    summary["seconds"] = time.perf_counter() - started
+    return summary
+
+
+def command_export(arguments: List[str]) -> int:
+    """The ``svflash export`` command (arguments are ``key=value`` strings)."""
+    from svflash.cli import parse_options
+
+    options = parse_options(ExportOptions, arguments, "export")
+    summary = export_result(options.result, options.out, _formats(options.format), options.resolution,
+                            progress=options.progress)
+    if options.json:
+        Path(options.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(options.json).write_text(json.dumps(summary, indent=1))
+    print(f"svflash export: wrote {len(summary['files'])} files to {options.out} in {summary['seconds']:.1f} s "
+          f"(vertex GGX fit error mean {summary['vertex_fit_error']['mean']:.3f})")
+    return 0
