@@ -4,7 +4,12 @@
     DIR/masks/         optional, same stem as the photo, nonzero = object
     DIR/sparse/0/      COLMAP model (text or binary): cameras and world-to-camera poses
     DIR/flash.yaml     position: [x, y, z] (camera frame, OpenCV axes), intensity: [r, g, b]
-    DIR/capture.yaml   optional: units, colour_space, exposures, brackets, saturation
+    DIR/capture.yaml   optional: units, colour_space, exposures, brackets, saturation, tags,
+                       exposure_factors, raw_white_balance, raw_colour, response
+    DIR/exposures.csv  optional: per-photo exposure tags (see svflash.io.exif)
+
+Photos may be RAW files (svflash.io.raw); their exposure (time, ISO, aperture) comes from
+their tags (svflash.io.exif) unless ``exposures`` gives relative exposures explicitly.
 """
 from __future__ import annotations
 
@@ -13,26 +18,39 @@ from svflash.errors import UserError
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Union
 
 import numpy as np
 import torch
 import yaml
 
 from svflash.io.colmap import ColmapError, find_model_dir, read_model
+from svflash.io.exif import (EXPOSURE_FACTORS, PhotoTags, TagError, apply_overrides, missing_factor_message,
+                             parse_overrides, read_exposures_csv, read_tags, relative_exposures)
 from svflash.io.images import IMAGE_SUFFIXES, ImageError, read_image, read_mask
-from svflash.io.radiometry import merge_exposures
+from svflash.io.radiometry import apply_response, group_brackets, merge_exposures, recover_response
+from svflash.io.raw import RAW_COLOURS, RAW_SUFFIXES, is_raw, read_raw
 from svflash.types import Cameras, Capture, Flash
 
-__all__ = ["CaptureError", "CaptureOptions", "load_capture", "read_flash", "read_capture_options",
-           "list_images", "bracket_groups"]
+__all__ = ["CaptureError", "CaptureOptions", "CapturePlan", "load_capture", "read_flash",
+           "read_capture_options", "list_images", "bracket_groups", "plan_capture", "PHOTO_SUFFIXES"]
 
 UNITS = ("m", "cm", "mm", "unit")
 COLOUR_SPACES = ("srgb", "linear")
+PHOTO_SUFFIXES = IMAGE_SUFFIXES + RAW_SUFFIXES
+TAGGED_SUFFIXES = (".jpg", ".jpeg", ".tif", ".tiff") + RAW_SUFFIXES  # formats that carry EXIF
 
 
 class CaptureError(UserError, ValueError):
     """The capture directory is incomplete or inconsistent; the message says how to fix it."""
+
+
+def _warn(message: str) -> None:
+    """Something doubtful but usable (missing tags, 8-bit input, flash not fired): logged once as a
+    warning of the ``svflash`` logger (and kept in ``CapturePlan.notes``)."""
+    import logging
+
+    logging.getLogger("svflash").warning(message)
 
 
 @dataclass
@@ -41,9 +59,15 @@ class CaptureOptions:
     units: str = "unit"
     colour_space: str = "srgb"
     exposures: Dict[str, float] = field(default_factory=dict)
-    brackets: Dict[str, List[str]] = field(default_factory=dict)
+    brackets: Union[Dict[str, List[str]], str] = field(default_factory=dict)
     saturation: float = 0.99
     black: float = 0.002
+    tags: Dict[str, dict] = field(default_factory=dict)  # per file: exposure_time, iso, f_number, flash_ev ...
+    exposure_factors: List[str] = field(default_factory=lambda: ["time", "iso", "aperture"])  # what exposure is
+    raw_white_balance: Optional[List[float]] = None  # R, G, B multipliers for RAW; None = the camera's as-shot
+    raw_colour: str = "camera"  # RAW output: camera RGB or linear sRGB primaries
+    response: str = ""  # 8-bit decoding: "" (colour_space), "recover" (from a bracket) or a 256x3 CSV
+    bracket_gap_seconds: float = 2.0  # `brackets: auto`: most seconds between one photo's end and the next
 
 
 def _read_yaml(path: Path) -> dict:
@@ -108,15 +132,24 @@ def read_capture_options(path: Path) -> CaptureOptions:
         raise CaptureError(f"{path}: units={options.units!r}; choose one of {', '.join(UNITS)}")
     if options.colour_space not in COLOUR_SPACES:
         raise CaptureError(f"{path}: colour_space={options.colour_space!r}; choose one of {', '.join(COLOUR_SPACES)}")
+    if options.raw_colour not in RAW_COLOURS:
+        raise CaptureError(f"{path}: raw_colour={options.raw_colour!r}; choose one of {', '.join(RAW_COLOURS)}")
+    if isinstance(options.brackets, str) and options.brackets != "auto":
+        raise CaptureError(f"{path}: brackets={options.brackets!r}; write `auto` (group by timestamp and name "
+                           "sequence) or a mapping {name: [file, file, ...]}")
+    if options.raw_white_balance is not None and (len(options.raw_white_balance) not in (3, 4) or
+                                                  min(options.raw_white_balance) <= 0):
+        raise CaptureError(f"{path}: raw_white_balance must be 3 positive numbers (R, G, B multipliers), "
+                           f"got {options.raw_white_balance!r}")
     return options
 
 
 def list_images(images_dir: Path) -> List[Path]:
     if not images_dir.is_dir():
         raise CaptureError(f"{images_dir}: missing; put the photos in an `images/` folder")
-    files = sorted(p for p in images_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    files = sorted(p for p in images_dir.iterdir() if p.suffix.lower() in PHOTO_SUFFIXES)
     if not files:
-        raise CaptureError(f"{images_dir}: holds no photos ({', '.join(IMAGE_SUFFIXES)})")
+        raise CaptureError(f"{images_dir}: holds no photos ({', '.join(IMAGE_SUFFIXES)} or camera RAW)")
     return files
 
 
@@ -126,7 +159,8 @@ def bracket_groups(files: List[Path], options: CaptureOptions, options_path: Pat
     by_name = {f.name: f for f in files}
     grouped: Dict[str, List[Path]] = {}
     used = set()
-    for group, members in options.brackets.items():
+    manifest = options.brackets if isinstance(options.brackets, dict) else {}
+    for group, members in manifest.items():
         missing = [m for m in members if m not in by_name]
         if missing:
             raise CaptureError(f"{options_path}: bracket {group!r} lists {missing}, not found in images/")
@@ -145,12 +179,174 @@ def _exposure(name: str, options: CaptureOptions, options_path: Path) -> float:
     return value
 
 
-def _load_photo(members: List[Path], options: CaptureOptions, options_path: Path):
-    images = [read_image(m, options.colour_space) for m in members]
+@dataclass
+class CapturePlan:
+    """What a capture directory holds before any pixel is read.
+
+    Attributes:
+        groups: photo name -> its files (one, or a bracket).
+        tags: file name -> its exposure metadata (tags with overrides applied).
+        exposures: file name -> relative exposure its values are divided by.
+        flash_gain: file name -> flash intensity factor 2**flash_ev.
+        notes: the warnings raised while planning (also logged).
+    """
+    root: Path
+    options: CaptureOptions
+    options_path: Path
+    flash: dict
+    groups: Dict[str, List[Path]]
+    tags: Dict[str, PhotoTags]
+    exposures: Dict[str, float]
+    flash_gain: Dict[str, float]
+    notes: List[str] = field(default_factory=list)
+
+
+def _file_tags(files: List[Path], options: CaptureOptions, root: Path, options_path: Path) -> Dict[str, PhotoTags]:
+    """Tags of every file (read only from formats that carry EXIF), with the overrides applied."""
+    overrides: Dict[str, dict] = {}
+    csv_path = root / "exposures.csv"
+    try:
+        if csv_path.is_file():
+            overrides.update(read_exposures_csv(csv_path))
+        for name, values in options.tags.items():
+            if not isinstance(values, dict):
+                raise TagError(f"{options_path}: tags.{name} must be a mapping such as {{exposure_time: 0.01}}")
+            overrides.setdefault(name, {}).update(parse_overrides(str(options_path), name, values))
+    except TagError as error:
+        raise CaptureError(str(error)) from error
+    names = {f.name for f in files}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise CaptureError(f"{options_path if options.tags else csv_path}: gives tags for {unknown[:5]}, "
+                           "not found in images/")
+    return {f.name: apply_overrides(read_tags(f) if f.suffix.lower() in TAGGED_SUFFIXES else PhotoTags(),
+                                    overrides.get(f.name, {}))
+            for f in files}
+
+
+def _tag_exposures(files: List[Path], tags: Dict[str, PhotoTags], options: CaptureOptions,
+                   options_path: Path, notes: List[str]) -> Dict[str, float]:
+    """Relative exposures: capture.yaml's ``exposures`` when given, else from the tags."""
+    if options.exposures:
+        return {f.name: _exposure(f.name, options, options_path) for f in files}
+    names = [f.name for f in files]
+    try:
+        values, absent = relative_exposures(names, [tags[n] for n in names], options.exposure_factors, options_path)
+    except TagError as error:
+        raise CaptureError(str(error)) from error
+    raws = [f.name for f in files if is_raw(f)]
+    for factor in absent:
+        if raws:
+            notes.append(missing_factor_message(EXPOSURE_FACTORS[factor], raws, options_path) +
+                         "; counting it as equal for every photo, which is right only if they were all shot alike")
+    return dict(zip(names, values.tolist()))
+
+
+def plan_capture(root: str | Path) -> CapturePlan:
+    """Read capture.yaml, flash.yaml, the file list, tags, exposures and bracket groups (no pixels)."""
+    root = Path(root)
+    if not root.is_dir():
+        raise CaptureError(f"{root}: capture directory not found")
+    options_path = root / "capture.yaml"
+    options = read_capture_options(options_path)
+    flash = read_flash(root / "flash.yaml")
+    files = list_images(root / "images")
+    notes: List[str] = []
+    tags = _file_tags(files, options, root, options_path)
+    exposures = _tag_exposures(files, tags, options, options_path, notes)
+    if options.brackets == "auto":
+        automatic = group_brackets([f.name for f in files], [tags[f.name].timestamp for f in files],
+                                   [tags[f.name].exposure_time for f in files], [exposures[f.name] for f in files],
+                                   options.bracket_gap_seconds)
+        options = CaptureOptions(**{**options.__dict__, "brackets": {g[0]: g for g in automatic if len(g) > 1}})
+    groups = bracket_groups(files, options, options_path)
+    not_fired = [f.name for f in files if tags[f.name].flash_fired is False]
+    if not_fired:
+        shown = ", ".join(not_fired[:5]) + (f" and {len(not_fired) - 5} more" if len(not_fired) > 5 else "")
+        notes.append(f"{shown}: the file's tags say the flash did not fire; svflash models every photo as lit "
+                     "by flash.yaml's flash: remove ambient-only photos (or move them to no_flash/ for "
+                     "`svflash check`), or set `tags: {NAME: {flash_fired: true}}` in capture.yaml if the tag is wrong")
+    eight_bit = [f.name for f in files if _is_eight_bit(f)]
+    if eight_bit and options.colour_space == "srgb":
+        how = ("the response recovered from the bracket" if options.response == "recover" else
+               f"the response curve {options.response}" if options.response else "the inverse sRGB curve")
+        notes.append(f"{len(eight_bit)} photos ({eight_bit[0]} ...) are 8-bit JPEG/PNG, not linear: decoded with "
+                     f"{how}; a camera's tone curve differs from it, so shoot RAW for measurement "
+                     "(or set `response: recover` in capture.yaml with an exposure bracket)")
+    for note in notes:
+        _warn(note)
+    flash_gain = {f.name: 2.0 ** tags[f.name].flash_ev for f in files}
+    return CapturePlan(root, options, options_path, flash, groups, tags, exposures, flash_gain, notes)
+
+
+def _is_eight_bit(path: Path) -> bool:
+    suffix = path.suffix.lower()
+    if suffix in (".jpg", ".jpeg"):
+        return True
+    if suffix == ".png":
+        with open(path, "rb") as handle:
+            header = handle.read(25)
+        return len(header) == 25 and header[24] == 8
+    return False
+
+
+def _response_table(plan: CapturePlan) -> Optional[np.ndarray]:
+    """The ``(256, 3)`` response for 8-bit photos: None (inverse sRGB / linear), a CSV, or recovered."""
+    response = plan.options.response
+    if not response:
+        return None
+    if response == "recover":
+        bracket = next((files for files in plan.groups.values() if len(files) > 1 and _is_eight_bit(files[0])), None)
+        if bracket is None:
+            raise CaptureError(f"{plan.options_path}: `response: recover` needs an exposure bracket of 8-bit photos "
+                               "(list it under `brackets:` or use `brackets: auto`)")
+        from svflash.io.images import read_raster
+        codes = np.stack([read_raster(f)[0] for f in bracket])
+        return recover_response(codes, np.array([plan.exposures[f.name] for f in bracket]))
+    path = plan.root / response
+    try:
+        table = np.loadtxt(path, delimiter=",", ndmin=2)
+    except (OSError, ValueError) as error:
+        raise CaptureError(f"{plan.options_path}: response={response!r}: cannot read {path} ({error}); give a CSV "
+                           "of 256 rows x 3 columns (linear value per code value), or `recover`") from error
+    if table.shape != (256, 3) or (np.diff(table, axis=0) < 0).any():
+        raise CaptureError(f"{path}: a response must be 256 rows x 3 columns, non-decreasing; got {table.shape}")
+    return table
+
+
+def _read_file(path: Path, options: CaptureOptions, response: Optional[np.ndarray]):
+    """One file as linear ``(H, W, 3)`` plus its known-saturated ``(H, W)`` mask (None if unknown)."""
+    if is_raw(path):
+        raw = read_raw(path, options.raw_white_balance, options.raw_colour)
+        return raw.image, raw.saturated
+    if response is not None and _is_eight_bit(path):
+        from svflash.io.images import read_raster
+        codes, _ = read_raster(path)
+        if codes.shape[-1] == 1:
+            codes = np.repeat(codes, 3, axis=-1)
+        return apply_response(codes, response), codes.max(-1) >= round(255 * options.saturation)
+    return read_image(path, options.colour_space), None
+
+
+def _load_photo(members: List[Path], options: CaptureOptions, options_path: Path,
+                exposures: Optional[Dict[str, float]] = None, response: Optional[np.ndarray] = None):
+    read = [_read_file(m, options, response) for m in members]
+    images = [image for image, _ in read]
     shapes = {im.shape for im in images}
     if len(shapes) > 1:
         raise CaptureError(f"bracket {[m.name for m in members]} mixes image sizes {sorted(shapes)}")
-    exposures = np.array([_exposure(m.name, options, options_path) for m in members])
+    exposures = np.array([exposures[m.name] if exposures is not None else _exposure(m.name, options, options_path)
+                          for m in members])
+    known = [mask for _, mask in read]
+    if all(mask is not None for mask in known) and is_raw(members[0]):
+        saturated = np.stack(known)
+        if len(members) == 1:
+            return images[0] / exposures[0], (~saturated[0]).astype(np.float32)
+        return merge_exposures(np.stack(images), exposures, 1.0 + 1e-6, options.black, saturated=saturated)
+    if response is not None and all(mask is not None for mask in known):
+        saturated = np.stack(known)
+        return merge_exposures(np.stack(images), exposures, float(response.max()) * (1 + 1e-6),
+                               options.black if len(members) > 1 else 0.0, saturated=saturated)
     integer_input = members[0].suffix.lower() != ".exr"
     if len(members) == 1 and not integer_input:
         return images[0] / exposures[0], np.ones(images[0].shape[:2], np.float32)
@@ -166,17 +362,16 @@ def _falloff_tensors(flash: dict, dtype):
 
 
 def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device="cpu",
-                 progress: bool = False) -> Capture:
-    """Read a capture directory into a ``Capture`` (all photos in the training split)."""
+                 progress: bool = False, plan: Optional[CapturePlan] = None) -> Capture:
+    """Read a capture directory into a ``Capture`` (all photos in the training split).
+
+    ``plan``: the directory's ``plan_capture(root)`` when the caller has it already (not re-read).
+    """
     from svflash.progress import progress_bar
 
-    root = Path(root)
-    if not root.is_dir():
-        raise CaptureError(f"{root}: capture directory not found")
-    options_path = root / "capture.yaml"
-    options = read_capture_options(options_path)
-    flash = read_flash(root / "flash.yaml")
-    groups = bracket_groups(list_images(root / "images"), options, options_path)
+    plan = plan if plan is not None else plan_capture(root)
+    root, options, options_path, flash, groups = plan.root, plan.options, plan.options_path, plan.flash, plan.groups
+    response = _response_table(plan)
     model_dir = find_model_dir(root)
     if model_dir is None:
         raise CaptureError(f"{root}: no COLMAP model in sparse/0 (cameras, images, points3D as .txt or .bin); "
@@ -186,26 +381,23 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
     except ColmapError as error:
         raise CaptureError(str(error)) from error
 
-    names, photos, masks, confidences, intrinsics, extrinsics = [], [], [], [], [], []
-    size = None
+    names, photos, masks, confidences, intrinsics, extrinsics, gains = [], [], [], [], [], [], []
+    sizes: Dict[str, tuple] = {}
+    pose_sizes: Dict[str, tuple] = {}
+    mask_errors: List[str] = []
     for name, members in progress_bar(groups.items(), "reading photos", progress, total=len(groups)):
         pose = next((poses[m.name] for m in members if m.name in poses), None)
         if pose is None:
             raise CaptureError(f"{members[0]}: has no pose in {model_dir}; remove the photo or re-run SfM with it")
         try:
-            radiance, confidence = _load_photo(members, options, options_path)
+            radiance, confidence = _load_photo(members, options, options_path, plan.exposures, response)
         except ImageError as error:
             raise CaptureError(str(error)) from error
         height, width = radiance.shape[:2]
-        if size is None:
-            size = (width, height)
-        if (width, height) != size:
-            raise CaptureError(f"{members[0]}: is {width}x{height}, the other photos are {size[0]}x{size[1]}; "
-                               "all photos must have one size")
-        if (pose.width, pose.height) != (width, height):
-            raise CaptureError(f"{members[0]}: is {width}x{height} but its COLMAP camera is "
-                               f"{pose.width}x{pose.height}; use the images the model was made from")
+        sizes[name] = (width, height)
+        pose_sizes[name] = (members[0], (pose.width, pose.height))
         group = next((g for g, files in options.brackets.items() if files and files[0] == members[0].name), None)
+        gains.append(plan.flash_gain[members[0].name])
         mask_path = _mask_path(root / "masks", members[0], group)
         if mask_path is not None:
             try:
@@ -213,8 +405,9 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
             except ImageError as error:
                 raise CaptureError(str(error)) from error
             if mask.shape != (height, width):
-                raise CaptureError(f"{mask_path}: mask is {mask.shape[1]}x{mask.shape[0]}, its photo is "
+                mask_errors.append(f"{mask_path}: mask is {mask.shape[1]}x{mask.shape[0]}, its photo is "
                                    f"{width}x{height}; masks must match their photos")
+                mask = np.ones((height, width), bool)
         else:
             mask = np.ones((height, width), bool)
         names.append(name)
@@ -224,17 +417,38 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
         intrinsics.append(pose.intrinsics)
         extrinsics.append(pose.world_to_camera)
 
+    size = _common_size(sizes)
+    if mask_errors:
+        raise CaptureError(mask_errors[0])
+    for name, (first, pose_size) in pose_sizes.items():
+        if pose_size != size:
+            raise CaptureError(f"{first}: is {size[0]}x{size[1]} but its COLMAP camera is "
+                               f"{pose_size[0]}x{pose_size[1]}; use the images the model was made from")
     count = len(names)
     cameras = Cameras(torch.as_tensor(np.stack(intrinsics), dtype=dtype),
                       torch.as_tensor(np.stack(extrinsics), dtype=dtype), size[0], size[1])
     angles, values = _falloff_tensors(flash, dtype)
     flash_model = Flash(torch.as_tensor(flash["position"], dtype=dtype).expand(count, 3).clone(),
-                        torch.as_tensor(flash["intensity"], dtype=dtype).expand(count, 3).clone(),
+                        torch.as_tensor(flash["intensity"], dtype=dtype).expand(count, 3) *
+                        torch.as_tensor(gains, dtype=dtype).unsqueeze(-1),
                         angles, values)
     capture = Capture(names=tuple(names), photos=torch.stack(photos).to(dtype), masks=torch.stack(masks),
                       cameras=cameras, flash=flash_model, train=torch.ones(count, dtype=torch.bool),
                       confidence=torch.stack(confidences).to(dtype), units=options.units, source=str(root))
     return capture.to(device=device)
+
+
+def _common_size(sizes: Dict[str, tuple]) -> tuple:
+    """The one (width, height) of all photos; an error naming the photos of other sizes."""
+    from collections import Counter
+
+    counts = Counter(sizes.values())
+    common = counts.most_common(1)[0][0]
+    odd = [f"{name} ({w}x{h})" for name, (w, h) in sizes.items() if (w, h) != common]
+    if odd:
+        raise CaptureError(f"{', '.join(odd[:10])}: not the size of the other {counts[common]} photos "
+                           f"({common[0]}x{common[1]}); all photos must have one size: remove or re-export them")
+    return common
 
 
 def _mask_path(masks_dir: Path, photo: Path, group: Optional[str] = None) -> Optional[Path]:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["ImageError", "IMAGE_SUFFIXES", "read_image", "write_exr", "write_png",
+__all__ = ["ImageError", "IMAGE_SUFFIXES", "read_image", "read_raster", "write_exr", "write_png",
            "srgb_to_linear", "linear_to_srgb", "read_mask"]
 
 IMAGE_SUFFIXES = (".exr", ".png", ".tif", ".tiff", ".jpg", ".jpeg")
@@ -72,17 +72,27 @@ def _read_raster(path: Path) -> tuple[np.ndarray, float]:
     return np.ascontiguousarray(data), scale
 
 
+def read_raster(path: str | Path) -> tuple[np.ndarray, float]:
+    """The stored samples of a PNG/TIFF/JPEG, ``(H, W, C)`` RGB order, and their full scale
+    (255, 65535, or 1 for float)."""
+    return _read_raster(Path(path))
+
+
 def read_image(path: str | Path, colour_space: str = "srgb") -> np.ndarray:
     """Read ``path`` as linear float32 ``(H, W, C)``.
 
     Args:
-        colour_space: ``"srgb"`` or ``"linear"``; ignored for EXR (always linear) and
-            float TIFFs.
+        colour_space: ``"srgb"`` or ``"linear"``; ignored for EXR (always linear), float
+            TIFFs and camera RAW files (read linearly by ``svflash.io.raw``, camera colour
+            and white balance).
     """
     path = Path(path)
     if not path.is_file():
         raise ImageError(f"{path}: no such file")
     suffix = path.suffix.lower()
+    from svflash.io.raw import RAW_SUFFIXES, read_raw
+    if suffix in RAW_SUFFIXES:
+        return read_raw(path).image
     if suffix not in IMAGE_SUFFIXES:
         raise ImageError(f"{path}: unsupported image type {suffix!r}; use one of {', '.join(IMAGE_SUFFIXES)}")
     try:
