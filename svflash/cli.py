@@ -258,10 +258,25 @@ def command_run(arguments: List[str]) -> int:
 @dataclass
 class RenderOptions:
     result: str = "???"
-    cameras: str = "???"
+    cameras: str = ""
     out: str = "???"
     lights: str = ""
     flash: str = ""
+    envmap: str = ""
+    envmap_scale: float = dataclasses.field(default=1.0, metadata={"range": (0.0, None)})
+    envmap_rotation_deg: float = 0.0
+    up: List[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 1.0])
+    samples: int = dataclasses.field(default=64, metadata={"range": (1, 1 << 16)})
+    sampling: str = dataclasses.field(default="envmap", metadata={"choices": ("envmap", "mis")})
+    shadows: bool = True
+    background: bool = False
+    seed: int = 0
+    turntable: int = dataclasses.field(default=0, metadata={"range": (0, 10000)})
+    elevation_deg: float = dataclasses.field(default=20.0, metadata={"range": (-89.0, 89.0)})
+    fov_deg: float = dataclasses.field(default=30.0, metadata={"range": (1.0, 170.0)})
+    resolution: int = dataclasses.field(default=256, metadata={"range": (8, 8192)})
+    gif: bool = True
+    fps: float = dataclasses.field(default=12.0, metadata={"range": (0.1, 100.0)})
     device: str = "auto"
     dtype: str = "float32"
     png: bool = True
@@ -269,7 +284,9 @@ class RenderOptions:
     json: str = ""
 
 
-def _read_lights(path: str) -> dict:
+def _read_lights(path: str) -> tuple[dict, list]:
+    """A lights file: per-image point lights ``{name: {position, intensity}}`` (returned
+    first) or a scene ``{"lights": [...]}`` for every view (returned second)."""
     from svflash.config import ConfigError
 
     file = Path(path)
@@ -279,12 +296,15 @@ def _read_lights(path: str) -> dict:
         raise ConfigError(f"lights={path}: no such file") from None
     except json.JSONDecodeError as error:
         raise ConfigError(f"lights={path}: not valid JSON ({error})") from None
+    if isinstance(data, dict) and isinstance(data.get("lights"), list):
+        return {}, data["lights"]
     if not isinstance(data, dict):
-        raise ConfigError(f"lights={path}: must map image names to {{\"position\": [x,y,z], \"intensity\": [r,g,b]}}")
+        raise ConfigError(f"lights={path}: must map image names to {{\"position\": [x,y,z], \"intensity\": [r,g,b]}} "
+                          "or be a scene file {\"lights\": [{\"type\": \"point\"|\"directional\"|\"envmap\", ...}]}")
     for name, light in data.items():
         if not isinstance(light, dict) or len(light.get("position", [])) != 3 or len(light.get("intensity", [])) != 3:
             raise ConfigError(f"lights={path}: entry {name!r} needs position [x, y, z] and intensity [r, g, b]")
-    return data
+    return data, []
 
 
 def _light_for(lights: dict, name: str):
@@ -301,60 +321,89 @@ def command_render(arguments: List[str]) -> int:
 
     from svflash.config import ConfigError
     from svflash.io.capture import read_flash
-    from svflash.io.colmap import read_model
     from svflash.io.images import write_exr, write_png
     from svflash.io.result import load_result
     from svflash.pipeline import resolve_device
+    from svflash.io.colmap import read_model
     from svflash.render.rasterize import Rasterizer
+    from svflash.render.relight import ShadowCaster, headlight, lights_from_json, load_envmap, render_relit
     from svflash.render.shade import PointLight, render_view
+    from svflash.render.turntable import turntable_views, write_gif
 
     options = parse_options(RenderOptions, arguments, "render")
+    if len(options.up) != 3 or not any(options.up):
+        raise ConfigError(f"up={options.up}: give a non-zero axis [x, y, z]")
+    if bool(options.cameras) == bool(options.turntable):
+        raise ConfigError("`svflash render` needs cameras=COLMAP_MODEL_DIR or turntable=N (frames orbiting the "
+                          "object), one of the two")
     device = resolve_device(options.device)
     dtype = getattr(torch, options.dtype)
     state, _ = load_result(options.result, dtype=dtype, device=device)
-    model_dir = Path(options.cameras)
-    poses = read_model(model_dir)
-    lights = _read_lights(options.lights) if options.lights else {}
+    if options.turntable:
+        views, model_dir = turntable_views(state.vertices, options.turntable, options.resolution,
+                                           options.elevation_deg, options.fov_deg, options.up, dtype, device), None
+    else:
+        model_dir = Path(options.cameras)
+        views = [(name, torch.as_tensor(pose.intrinsics, dtype=dtype, device=device),
+                  torch.as_tensor(pose.world_to_camera, dtype=dtype, device=device), pose.width, pose.height)
+                 for name, pose in sorted(read_model(model_dir).items())]
+    per_image, scene = _read_lights(options.lights) if options.lights else ({}, [])
+    scene_lights = lights_from_json(scene, options.lights, dtype, device, options.up) if scene else []
+    if options.envmap:
+        scene_lights.append(load_envmap(options.envmap, options.envmap_scale, options.envmap_rotation_deg,
+                                        options.up, dtype, device))
     flash = None
-    if len(lights) < len(poses):
+    if not scene_lights and model_dir is not None and len(per_image) < len(views):
         flash_file = Path(options.flash) if options.flash else _find_flash_yaml(model_dir)
         if flash_file is None:
-            raise ConfigError(f"no lights given and no flash.yaml found above {model_dir}; pass flash=FILE "
-                              "or lights=JSON")
+            raise ConfigError(f"no lights given and no flash.yaml found above {model_dir}; pass flash=FILE, "
+                              "lights=JSON or envmap=FILE")
         flash = read_flash(flash_file)
+    relit = bool(scene_lights) or model_dir is None
+    caster = ShadowCaster(state.vertices, state.faces) if relit and options.shadows else False
+    samplers = {}
     out = Path(options.out)
     out.mkdir(parents=True, exist_ok=True)
-    written = []
-    sizes = {(p.width, p.height) for p in poses.values()}
+    written, previews = [], []
+    sizes = {(width, height) for _, _, _, width, height in views}
     rasterizers = {}
     try:
-        for name, pose in progress_bar(sorted(poses.items()), "rendering"):
-            size = (pose.width, pose.height)
+        for index, (name, intrinsics, world_to_camera, width, height) in enumerate(progress_bar(views, "rendering")):
+            size = (width, height)
             if size not in rasterizers:
                 rasterizers[size] = Rasterizer(state.vertices, state.faces, *size)
-            light_spec = _light_for(lights, name)
-            intrinsics = torch.as_tensor(pose.intrinsics, dtype=dtype, device=device)
-            world_to_camera = torch.as_tensor(pose.world_to_camera, dtype=dtype, device=device)
-            if light_spec is None:
-                rotation, translation = world_to_camera[:3, :3], world_to_camera[:3, 3]
-                local = torch.as_tensor(flash["position"], dtype=dtype, device=device)
-                position = rotation.T @ (local - translation)
-                light = PointLight(position, torch.as_tensor(flash["intensity"], dtype=dtype, device=device))
+            if relit:
+                lights = scene_lights or [headlight(world_to_camera, state.vertices, state.basis.shape[1])]
+                image, _ = render_relit(state, intrinsics, world_to_camera, width, height, lights, options.samples,
+                                        caster, options.seed + index, rasterizers[size], options.background,
+                                        samplers=samplers, sampling=options.sampling,
+                                        progress=len(views) == 1)
             else:
-                light = PointLight(torch.as_tensor(light_spec["position"], dtype=dtype, device=device),
-                                   torch.as_tensor(light_spec["intensity"], dtype=dtype, device=device))
-            image, _ = render_view(state, intrinsics, world_to_camera, pose.width, pose.height, light,
-                                   rasterizer=rasterizers[size])
+                light_spec = _light_for(per_image, name)
+                if light_spec is None:
+                    rotation, translation = world_to_camera[:3, :3], world_to_camera[:3, 3]
+                    local = torch.as_tensor(flash["position"], dtype=dtype, device=device)
+                    position = rotation.T @ (local - translation)
+                    light = PointLight(position, torch.as_tensor(flash["intensity"], dtype=dtype, device=device))
+                else:
+                    light = PointLight(torch.as_tensor(light_spec["position"], dtype=dtype, device=device),
+                                       torch.as_tensor(light_spec["intensity"], dtype=dtype, device=device))
+                image, _ = render_view(state, intrinsics, world_to_camera, width, height, light,
+                                       rasterizer=rasterizers[size])
             array = image.permute(1, 2, 0).cpu().numpy()
             stem = Path(name).stem
             write_exr(out / f"{stem}.exr", array)
-            if options.png:
+            if options.png or (model_dir is None and options.gif):
                 write_png(out / "preview" / f"{stem}.png", array, exposure=options.exposure)
+                previews.append(out / "preview" / f"{stem}.png")
             written.append(f"{stem}.exr")
     finally:
         for raster in rasterizers.values():
             raster.close()
     summary = {"out": str(out), "images": written, "sizes": sorted(sizes)}
+    if model_dir is None and options.gif:
+        write_gif(out / "turntable.gif", previews, options.fps)
+        summary["gif"] = str(out / "turntable.gif")
     print(f"rendered {len(written)} views into {out}")
     if options.json:
         Path(options.json).write_text(json.dumps(summary, indent=1))

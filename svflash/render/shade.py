@@ -15,8 +15,8 @@ from torch import Tensor
 from svflash.geometry.mesh import safe_normalize
 from svflash.types import Capture, State
 
-__all__ = ["PointLight", "BrdfOptions", "pixel_rays", "ray_triangle_barycentrics", "render_view",
-           "render_capture_views", "photometric_error"]
+__all__ = ["PointLight", "BrdfOptions", "SurfacePoints", "pixel_rays", "ray_triangle_barycentrics",
+           "visible_surface", "render_view", "render_capture_views", "photometric_error"]
 
 
 @dataclass(frozen=True)
@@ -77,33 +77,50 @@ def ray_triangle_barycentrics(origin: Tensor, directions: Tensor, triangles: Ten
     return bary, distance
 
 
-def _shade_points(state: State, faces: Tensor, bary: Tensor, points: Tensor, view: Tensor,
-                  light: PointLight, brdf: BrdfOptions) -> Tensor:
-    from svflash.brdf import shade
+@dataclass(frozen=True)
+class SurfacePoints:
+    """The surface seen through the covered pixels of one view (N covered pixels).
 
-    normals = state.shading_normals()
-    normal = safe_normalize((normals[faces] * bary.unsqueeze(-1)).sum(1))
-    weights = (state.weights[faces] * bary.unsqueeze(-1)).sum(1)
-    to_light = light.position.to(points) - points
-    distance = to_light.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    irradiance = light.intensity.to(points) / distance.square()
-    return shade(state.basis, weights, to_light / distance, view, normal, irradiance, **brdf.as_kwargs())
+    Attributes:
+        ys, xs: ``(N,)`` long pixel row and column.
+        faces: ``(N, 3)`` long vertex indices of the hit triangle.
+        bary: ``(N, 3)`` barycentric coordinates of the hit in that triangle.
+        points: ``(N, 3)`` world positions of the hits.
+        view: ``(N, 3)`` unit directions from the hits toward the camera.
+    """
+    ys: Tensor
+    xs: Tensor
+    faces: Tensor
+    bary: Tensor
+    points: Tensor
+    view: Tensor
+
+    def __len__(self) -> int:
+        return len(self.ys)
+
+    def select(self, part) -> "SurfacePoints":
+        """The pixels ``part`` (a slice or index tensor) of this set."""
+        return SurfacePoints(self.ys[part], self.xs[part], self.faces[part], self.bary[part], self.points[part],
+                             self.view[part])
+
+    def normals(self, state: State) -> Tensor:
+        """``(N, 3)`` unit shading normals, interpolated as :func:`render_view` does."""
+        return safe_normalize((state.shading_normals()[self.faces] * self.bary.unsqueeze(-1)).sum(1))
+
+    def weights(self, state: State) -> Tensor:
+        """``(N, B)`` interpolated blending weights."""
+        return (state.weights[self.faces] * self.bary.unsqueeze(-1)).sum(1)
 
 
-def render_view(state: State, intrinsics: Tensor, world_to_camera: Tensor, width: int, height: int,
-                light: PointLight, brdf: Optional[BrdfOptions] = None, rasterizer=None,
-                chunk: int = 1 << 18) -> tuple[Tensor, Tensor]:
-    """Render one view of ``state`` lit by ``light`` (BRDF options: ``state.brdf_model``
-    unless ``brdf`` is given).
+def visible_surface(state: State, intrinsics: Tensor, world_to_camera: Tensor, width: int, height: int,
+                    rasterizer=None, chunk: int = 1 << 18) -> tuple[SurfacePoints, Tensor]:
+    """The mesh points seen by one camera: pyrender face ids, then exact barycentrics by ray casting.
 
     Returns:
-        radiance ``(C, H, W)`` (0 off the mesh) and coverage ``(H, W)`` bool.
+        :class:`SurfacePoints` of the covered pixels and coverage ``(H, W)`` bool.
     """
     from svflash.render.rasterize import Rasterizer
 
-    if state.basis is None or state.weights is None:
-        raise ValueError("cannot render a state without basis BRDFs and weights; run the brdf and weights stages")
-    brdf = BrdfOptions(**state.brdf_model) if brdf is None else brdf
     own = rasterizer is None
     raster = Rasterizer(state.vertices, state.faces, width, height) if own else rasterizer
     try:
@@ -115,18 +132,54 @@ def render_view(state: State, intrinsics: Tensor, world_to_camera: Tensor, width
     covered = ids >= 0
     ys, xs = covered.nonzero(as_tuple=True)
     pixels = torch.stack([xs, ys], dim=-1).to(state.dtype) + 0.5
-    channels = state.basis.shape[1]
-    image = torch.zeros(channels, height, width, dtype=state.dtype, device=state.device)
     origin, directions = pixel_rays(pixels, intrinsics.to(state.dtype), world_to_camera.to(state.dtype))
-    values = []
+    faces = state.faces[ids[ys, xs]]
+    bary_parts, point_parts = [], []
     for start in range(0, len(pixels), chunk):
         part = slice(start, start + chunk)
-        faces = state.faces[ids[ys[part], xs[part]]]
-        bary, distance = ray_triangle_barycentrics(origin, directions[part], state.vertices[faces])
-        points = (state.vertices[faces] * bary.unsqueeze(-1)).sum(1)
-        values.append(_shade_points(state, faces, bary, points, -directions[part], light, brdf))
+        corners = state.vertices[faces[part]]
+        bary, _ = ray_triangle_barycentrics(origin, directions[part], corners)
+        bary_parts.append(bary)
+        point_parts.append((corners * bary.unsqueeze(-1)).sum(1))
+    empty = state.vertices.new_zeros(0, 3)
+    bary = torch.cat(bary_parts) if bary_parts else empty
+    points = torch.cat(point_parts) if point_parts else empty
+    return SurfacePoints(ys, xs, faces, bary, points, -directions), covered
+
+
+def _shade_points(state: State, surface: "SurfacePoints", light: PointLight, brdf: BrdfOptions) -> Tensor:
+    """``(N, C)`` radiance of the surface points toward their view under one point light."""
+    from svflash.brdf import shade
+
+    points = surface.points
+    to_light = light.position.to(points) - points
+    distance = to_light.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    irradiance = light.intensity.to(points) / distance.square()
+    return shade(state.basis, surface.weights(state), to_light / distance, surface.view, surface.normals(state),
+                 irradiance, **brdf.as_kwargs())
+
+
+def render_view(state: State, intrinsics: Tensor, world_to_camera: Tensor, width: int, height: int,
+                light: PointLight, brdf: Optional[BrdfOptions] = None, rasterizer=None,
+                chunk: int = 1 << 18) -> tuple[Tensor, Tensor]:
+    """Render one view of ``state`` lit by ``light`` (BRDF options: ``state.brdf_model``
+    unless ``brdf`` is given).
+
+    Returns:
+        radiance ``(C, H, W)`` (0 off the mesh) and coverage ``(H, W)`` bool.
+    """
+    if state.basis is None or state.weights is None:
+        raise ValueError("cannot render a state without basis BRDFs and weights; run the brdf and weights stages")
+    brdf = BrdfOptions(**state.brdf_model) if brdf is None else brdf
+    surface, covered = visible_surface(state, intrinsics, world_to_camera, width, height, rasterizer, chunk)
+    channels = state.basis.shape[1]
+    image = torch.zeros(channels, height, width, dtype=state.dtype, device=state.device)
+    values = []
+    for start in range(0, len(surface), chunk):
+        part = surface.select(slice(start, start + chunk))
+        values.append(_shade_points(state, part, light, brdf))
     if values:
-        image[:, ys, xs] = torch.cat(values).T
+        image[:, surface.ys, surface.xs] = torch.cat(values).T
     return image, covered
 
 

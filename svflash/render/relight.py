@@ -1,0 +1,518 @@
+"""Relighting a reconstruction: point lights anywhere, directional lights and HDR environment
+maps, shaded with the package's BRDF (the blended per-vertex basis, as :func:`render_view`),
+with shadow rays cast against the mesh (trimesh + embree).
+
+Environment maps are lat-long (equirectangular) images ``(C, H, W)``, ``W = 2H``, in
+Blender's world convention for ``up = +z``: row 0 looks along ``up``, the left edge
+(column 0) looks along ``e1`` and the columns turn toward ``e2 = e1 × up``; for ``up = +z``
+``e1 = -x`` and ``e2 = +y``, so the centre column looks along ``+x`` and the column at a
+quarter of the width along ``+y`` (Cycles' ``direction_to_equirectangular``).
+``rotation_deg`` turns the map counter-clockwise about ``up``. The map is piecewise constant over its pixels.
+
+Environment lighting is a Monte Carlo estimate with env-map importance sampling: a pixel
+is drawn with probability proportional to its luminance times ``sin θ`` (its solid angle),
+by a marginal CDF over rows and a conditional CDF over the columns of each row, then a
+uniform point inside it; the solid-angle density is
+``p(ω) = P(pixel) · H W / (2 π² sin θ)``, the ``sin θ`` being the lat-long Jacobian.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import List, Optional, Sequence, Union
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from svflash.errors import UserError
+from svflash.geometry.mesh import safe_normalize
+from svflash.render.shade import BrdfOptions, PointLight, SurfacePoints, pixel_rays, visible_surface
+from svflash.types import State
+
+__all__ = ["DirectionalLight", "EnvironmentMap", "EnvmapSampler", "LightsError", "Light", "envmap_frame",
+           "load_envmap", "pixel_directions", "uv_to_direction", "direction_to_uv", "lookup_envmap",
+           "build_sampler", "sample_envmap", "envmap_pdf", "cosine_hemisphere", "sample_uniforms", "ShadowCaster",
+           "estimate_envmap", "shade_surface", "render_relit", "luminance", "headlight", "lights_from_json"]
+
+LUMINANCE = (0.2126, 0.7152, 0.0722)  # Rec. 709
+
+
+class LightsError(UserError, ValueError):
+    """A lights file or environment map cannot be used; the message names the file and the fix."""
+
+
+@dataclass(frozen=True)
+class DirectionalLight:
+    """A distant light: ``direction`` (3,) the way the light travels (from the light into the
+    scene), ``irradiance`` (C,) on a surface facing it."""
+    direction: Tensor
+    irradiance: Tensor
+
+
+@dataclass(frozen=True)
+class EnvironmentMap:
+    """A lat-long HDR environment: ``radiance`` (C, H, W), ``frame`` (3, 3) rows ``e1, e2, up``."""
+    radiance: Tensor
+    frame: Tensor
+
+    @property
+    def height(self) -> int:
+        return self.radiance.shape[1]
+
+    @property
+    def width(self) -> int:
+        return self.radiance.shape[2]
+
+
+Light = Union[PointLight, DirectionalLight, EnvironmentMap]
+
+
+def luminance(radiance: Tensor) -> Tensor:
+    """Rec. 709 luminance of ``(C, ...)`` RGB (the mean for other channel counts) -> ``(...)``."""
+    if radiance.shape[0] == 3:
+        weights = radiance.new_tensor(LUMINANCE).view(3, *([1] * (radiance.dim() - 1)))
+        return (radiance * weights).sum(0)
+    return radiance.mean(0)
+
+
+def envmap_frame(up: Sequence[float], rotation_deg: float = 0.0, dtype=torch.float64, device=None) -> Tensor:
+    """``(3, 3)`` rows ``e1, e2, up`` of the map: ``e1`` minus the world axis least aligned
+    with ``up``, made orthogonal to it (``-x`` for ``up = +z``), turned by ``rotation_deg``
+    counter-clockwise about ``up`` (right-hand rule: the whole map turns); ``e2 = e1 × up``."""
+    up_vector = safe_normalize(torch.as_tensor(up, dtype=torch.float64))
+    axis = torch.zeros(3, dtype=torch.float64)
+    axis[int(up_vector.abs().argmin())] = -1.0
+    first = safe_normalize(axis - (axis @ up_vector) * up_vector)
+    second = torch.linalg.cross(first, up_vector, dim=-1)
+    angle = math.radians(rotation_deg)
+    turned_first = math.cos(angle) * first - math.sin(angle) * second  # counter-clockwise about up
+    turned_second = torch.linalg.cross(turned_first, up_vector, dim=-1)
+    return torch.stack([turned_first, turned_second, up_vector]).to(dtype=dtype, device=device)
+
+
+def load_envmap(path: Union[str, Path], scale: float = 1.0, rotation_deg: float = 0.0,
+                up: Sequence[float] = (0.0, 0.0, 1.0), dtype=torch.float32, device=None) -> EnvironmentMap:
+    """Read a lat-long HDR map (linear EXR, or any image :func:`read_image` reads) times ``scale``."""
+    from svflash.io.images import read_image
+
+    path = Path(path)
+    if not path.is_file():
+        raise LightsError(f"{path}: environment map not found; give a lat-long EXR (e.g. ../shared/data/envmaps/)")
+    try:
+        image = read_image(path, "linear")
+    except UserError:
+        raise
+    except Exception as error:
+        raise LightsError(f"{path}: cannot be read as an image ({error}); give a linear lat-long EXR") from None
+    image = np.asarray(image, dtype=np.float64)
+    if image.ndim == 2:
+        image = image[..., None].repeat(3, axis=-1)
+    height, width = image.shape[:2]
+    if width != 2 * height:
+        raise LightsError(f"{path}: {width}x{height} is not a lat-long map (width must be twice the height)")
+    if not np.isfinite(image).all():
+        raise LightsError(f"{path}: has NaN or infinite pixels; fix or clamp the map")
+    image = np.clip(image, 0.0, None)  # lossy EXR compression leaves tiny negatives
+    radiance = torch.as_tensor(image * scale, dtype=dtype, device=device).permute(2, 0, 1).contiguous()
+    return EnvironmentMap(radiance, envmap_frame(up, rotation_deg, dtype, device))
+
+
+def pixel_directions(env: EnvironmentMap) -> Tensor:
+    """``(H, W, 3)`` world directions of the map's pixel centres."""
+    rows = (torch.arange(env.height, dtype=env.frame.dtype, device=env.frame.device) + 0.5) / env.height
+    cols = (torch.arange(env.width, dtype=env.frame.dtype, device=env.frame.device) + 0.5) / env.width
+    v, u = torch.meshgrid(rows, cols, indexing="ij")
+    return uv_to_direction(env, torch.stack([u, v], dim=-1))
+
+
+def uv_to_direction(env: EnvironmentMap, uv: Tensor) -> Tensor:
+    """World unit directions ``(..., 3)`` of map coordinates ``uv`` ``(..., 2)`` in ``[0, 1]²``
+    (u along the columns, v down the rows)."""
+    theta = uv[..., 1] * math.pi
+    phi = uv[..., 0] * 2 * math.pi
+    local = torch.stack([theta.sin() * phi.cos(), theta.sin() * phi.sin(), theta.cos()], dim=-1)
+    return local @ env.frame.to(local)
+
+
+def direction_to_uv(env: EnvironmentMap, directions: Tensor) -> Tensor:
+    """Map coordinates ``(..., 2)`` in ``[0, 1]²`` of world directions ``(..., 3)``."""
+    local = safe_normalize(directions) @ env.frame.to(directions).T
+    phi = torch.atan2(local[..., 1], local[..., 0]) % (2 * math.pi)
+    theta = torch.acos(local[..., 2].clamp(-1.0, 1.0))
+    return torch.stack([phi / (2 * math.pi), theta / math.pi], dim=-1)
+
+
+def _uv_to_pixel(env: EnvironmentMap, uv: Tensor) -> tuple[Tensor, Tensor]:
+    cols = (uv[..., 0] * env.width).long().clamp(0, env.width - 1)
+    rows = (uv[..., 1] * env.height).long().clamp(0, env.height - 1)
+    return rows, cols
+
+
+def lookup_envmap(env: EnvironmentMap, directions: Tensor) -> Tensor:
+    """Radiance ``(N, C)`` arriving from world directions ``(N, 3)`` (nearest pixel)."""
+    rows, cols = _uv_to_pixel(env, direction_to_uv(env, directions))
+    return env.radiance[:, rows, cols].T.to(directions)
+
+
+@dataclass(frozen=True)
+class EnvmapSampler:
+    """Tables for importance sampling one map.
+
+    Attributes:
+        marginal: ``(H + 1,)`` CDF over rows (0 first, 1 last).
+        conditional: ``(H, W + 1)`` CDF over the columns of each row.
+        probability: ``(H, W)`` probability of drawing each pixel (sums to 1).
+    """
+    marginal: Tensor
+    conditional: Tensor
+    probability: Tensor
+
+
+def _cdf(weights: Tensor) -> Tensor:
+    """``(..., n + 1)`` normalised CDF of non-negative ``(..., n)`` weights (uniform where all are 0)."""
+    total = weights.sum(-1, keepdim=True)
+    weights = torch.where(total > 0, weights, torch.ones_like(weights))
+    cumulative = weights.cumsum(-1)
+    cumulative = cumulative / cumulative[..., -1:]
+    return torch.cat([torch.zeros_like(cumulative[..., :1]), cumulative], dim=-1)
+
+
+def build_sampler(env: EnvironmentMap) -> EnvmapSampler:
+    """Luminance × ``sin θ`` weighted marginal (rows) and conditional (columns) CDFs."""
+    dtype = torch.float64
+    theta = (torch.arange(env.height, dtype=dtype, device=env.radiance.device) + 0.5) / env.height * math.pi
+    weights = luminance(env.radiance.to(dtype)).clamp_min(0.0) * theta.sin().unsqueeze(-1)
+    if float(weights.sum()) <= 0:
+        weights = theta.sin().unsqueeze(-1).expand(env.height, env.width).clone()
+    row_weights = weights.sum(-1)
+    probability = weights / weights.sum()
+    return EnvmapSampler(_cdf(row_weights), _cdf(weights), probability)
+
+
+def _invert_cdf(cdf: Tensor, uniforms: Tensor) -> tuple[Tensor, Tensor]:
+    """Bin index ``(N,)`` and position inside the bin in [0, 1) of uniforms ``(N,)`` in a
+    1-D CDF ``(n + 1,)``."""
+    index = (torch.searchsorted(cdf, uniforms.contiguous(), right=True) - 1).clamp(0, len(cdf) - 2)
+    low, high = cdf[index], cdf[index + 1]
+    offset = ((uniforms - low) / (high - low).clamp_min(1e-300)).clamp(0.0, 1.0 - 1e-12)
+    return index, offset
+
+
+def _invert_conditional(conditional: Tensor, rows: Tensor, uniforms: Tensor) -> tuple[Tensor, Tensor]:
+    """Column ``(N,)`` and position inside it of uniforms ``(N,)`` in the conditional CDFs
+    ``(H, W + 1)`` of ``rows`` ``(N,)``: one search in the rows laid end to end, row r
+    shifted by r (so the whole table is sorted), without copying a row per sample."""
+    height, width_plus_one = conditional.shape
+    shifted = (conditional + torch.arange(height, dtype=conditional.dtype,
+                                          device=conditional.device).unsqueeze(-1)).flatten()
+    targets = rows.to(conditional.dtype) + uniforms
+    position = torch.searchsorted(shifted, targets.contiguous(), right=True)
+    index = (position - rows * width_plus_one - 1).clamp(0, width_plus_one - 2)
+    low, high = conditional[rows, index], conditional[rows, index + 1]
+    offset = ((uniforms - low) / (high - low).clamp_min(1e-300)).clamp(0.0, 1.0 - 1e-12)
+    return index, offset
+
+
+def sample_envmap(env: EnvironmentMap, sampler: EnvmapSampler, uniforms: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Draw directions by importance: ``uniforms`` ``(N, 2)`` in [0, 1).
+
+    Returns:
+        directions ``(N, 3)``, solid-angle density ``(N,)`` and radiance ``(N, C)``.
+    """
+    uniforms = uniforms.to(torch.float64)
+    rows, row_offset = _invert_cdf(sampler.marginal, uniforms[:, 0])
+    cols, col_offset = _invert_conditional(sampler.conditional, rows, uniforms[:, 1])
+    uv = torch.stack([(cols + col_offset) / env.width, (rows + row_offset) / env.height], dim=-1)
+    directions = uv_to_direction(env, uv)
+    density = _solid_angle_density(env, sampler.probability[rows, cols], uv[:, 1])
+    radiance = env.radiance[:, rows, cols].T
+    dtype = env.radiance.dtype
+    return directions.to(dtype), density.to(dtype), radiance
+
+
+def _solid_angle_density(env: EnvironmentMap, probability: Tensor, v: Tensor) -> Tensor:
+    sin_theta = (v * math.pi).sin().clamp_min(1e-12)
+    return probability * env.height * env.width / (2 * math.pi ** 2 * sin_theta)
+
+
+def envmap_pdf(env: EnvironmentMap, sampler: EnvmapSampler, directions: Tensor) -> Tensor:
+    """Solid-angle density ``(N,)`` with which :func:`sample_envmap` draws ``directions`` ``(N, 3)``."""
+    uv = direction_to_uv(env, directions.to(torch.float64))
+    rows, cols = _uv_to_pixel(env, uv)
+    return _solid_angle_density(env, sampler.probability[rows, cols], uv[:, 1]).to(directions)
+
+
+class ShadowCaster:
+    """Shadow rays against one mesh with trimesh's embree intersector.
+
+    Args:
+        vertices: ``(P, 3)``; faces: ``(F, 3)``.
+        offset: how far rays start off the surface, along its geometric normal (scene units;
+            default 1e-4 of the bounding-box diagonal).
+    """
+
+    def __init__(self, vertices: Tensor, faces: Tensor, offset: Optional[float] = None):
+        import trimesh
+        from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+        vertices_np = vertices.detach().cpu().double().numpy()
+        self._mesh = trimesh.Trimesh(vertices_np, faces.detach().cpu().numpy(), process=False)
+        self._intersector = RayMeshIntersector(self._mesh)
+        diagonal = float(np.linalg.norm(vertices_np.max(0) - vertices_np.min(0)))
+        self.offset = 1e-4 * diagonal if offset is None else offset
+
+    def origins(self, points: Tensor, geometric_normals: Tensor, directions: Tensor) -> Tensor:
+        """Ray starts ``(N, 3)``: ``points`` moved off the surface to the side ``directions`` leave by."""
+        side = torch.sign((geometric_normals * directions).sum(-1, keepdim=True))
+        return points + self.offset * side * geometric_normals
+
+    def visible(self, points: Tensor, geometric_normals: Tensor, directions: Tensor,
+                distances: Optional[Tensor] = None) -> Tensor:
+        """``(N,)`` bool: nothing blocks the ray from each point along ``directions`` ``(N, 3)``
+        (up to ``distances`` ``(N,)`` when given, e.g. a point light's distance)."""
+        if len(points) == 0:
+            return torch.zeros(0, dtype=torch.bool, device=points.device)
+        origins = self.origins(points, geometric_normals, directions).detach().cpu().double().numpy()
+        rays = directions.detach().cpu().double().numpy()
+        if distances is None:
+            blocked = self._intersector.intersects_any(origins, rays)
+            return torch.as_tensor(~blocked, device=points.device)
+        triangles, ray_ids, locations = self._intersector.intersects_id(origins, rays, multiple_hits=False,
+                                                                         return_locations=True)
+        visible = np.ones(len(origins), dtype=bool)
+        if len(ray_ids):
+            hit_distance = np.linalg.norm(locations - origins[ray_ids], axis=-1)
+            limit = distances.detach().cpu().double().numpy()[ray_ids] - self.offset
+            visible[ray_ids[hit_distance < limit]] = False
+        return torch.as_tensor(visible, device=points.device)
+
+
+def _geometric_normals(state: State, surface: SurfacePoints) -> Tensor:
+    corners = state.vertices[surface.faces]
+    return safe_normalize(torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0], dim=-1))
+
+
+def cosine_hemisphere(normal: Tensor, uniforms: Tensor) -> Tensor:
+    """Cosine-weighted directions ``(N, 3)`` about unit ``normal`` ``(N, 3)`` (density
+    ``max(n·ω, 0) / π``) from ``uniforms`` ``(N, 2)`` in [0, 1)."""
+    radius = uniforms[:, 0].sqrt()
+    phi = 2 * math.pi * uniforms[:, 1]
+    height = (1 - uniforms[:, 0]).clamp_min(0).sqrt()
+    helper = torch.zeros_like(normal)
+    helper[:, 0] = 1.0
+    helper[normal[:, 0].abs() > 0.9] = normal.new_tensor([0.0, 1.0, 0.0])
+    tangent = safe_normalize(torch.linalg.cross(helper, normal, dim=-1))
+    bitangent = torch.linalg.cross(normal, tangent, dim=-1)
+    return (radius * phi.cos()).unsqueeze(-1) * tangent + (radius * phi.sin()).unsqueeze(-1) * bitangent + \
+        height.unsqueeze(-1) * normal
+
+
+SAMPLING = ("mis", "envmap")
+
+
+def sample_uniforms(count: int, samples: int, generator: Optional[torch.Generator] = None,
+                    quasi_random: bool = True) -> Tensor:
+    """``(count, samples, 2)`` float64 in [0, 1): per point, a scrambled Sobol set shifted by
+    an independent uniform offset modulo 1 (Cranley-Patterson rotation: each point's
+    estimate stays unbiased, its samples stratified), or plain uniforms."""
+    if not quasi_random:
+        return torch.rand(count, samples, 2, generator=generator, dtype=torch.float64)
+    shift = torch.rand(count, 1, 2, generator=generator, dtype=torch.float64)
+    seed = int(torch.randint(0, 2 ** 31 - 1, (1,), generator=generator))
+    points = torch.quasirandom.SobolEngine(2, scramble=True, seed=seed).draw(samples, dtype=torch.float64)
+    return (points.unsqueeze(0) + shift) % 1.0
+
+
+def estimate_envmap(basis: Tensor, weights: Tensor, normal: Tensor, view: Tensor, env: EnvironmentMap,
+                    sampler: EnvmapSampler, samples: int, generator: Optional[torch.Generator] = None,
+                    visibility=None, brdf: Optional[BrdfOptions] = None, sampling: str = "envmap",
+                    quasi_random: bool = True) -> Tensor:
+    """Per-sample Monte Carlo estimates of the radiance reflected toward ``view``.
+
+    ``sampling="envmap"``: ``L(ω) f(ω, o) cos θ / p_env(ω)`` with ω drawn by env-map importance
+    sampling. ``"mis"``: ``ceil(S/2)`` samples from the env map, the rest cosine-weighted
+    about the normal, each weighted by the balance heuristic, i.e. divided by the mixture
+    density ``(n_env p_env + n_cos p_cos) / S`` (robust where the bright part of the map is
+    below the horizon).
+
+    Args:
+        basis: ``(B, C, M + 1)``; weights: ``(N, B)``; normal, view: ``(N, 3)`` unit.
+        visibility: None, or a function ``(directions (K, 3), point index (K,)) -> bool (K,)``.
+        quasi_random: stratified samples (see :func:`sample_uniforms`) instead of plain uniforms.
+    Returns:
+        ``(N, S, C)`` one estimate per sample (their mean over S is the estimate).
+    """
+    from svflash.brdf import shade
+
+    if sampling not in SAMPLING:
+        raise ValueError(f"sampling={sampling!r}; use one of {', '.join(SAMPLING)}")
+    brdf = BrdfOptions() if brdf is None else brdf
+    count = len(normal)
+    uniforms = sample_uniforms(count, samples, generator, quasi_random).to(normal.device)
+    owner = torch.arange(count, device=normal.device).repeat_interleave(samples)
+    directions, density, radiance = sample_envmap(env, sampler, uniforms.reshape(-1, 2))
+    directions, density, radiance = directions.to(normal), density.to(normal), radiance.to(normal)
+    if sampling == "mis":
+        from_envmap = (samples + 1) // 2
+        from_cosine = (torch.arange(samples, device=normal.device) >= from_envmap).repeat(count)
+        cosine_dirs = cosine_hemisphere(normal[owner[from_cosine]], uniforms.reshape(-1, 2)[from_cosine].to(normal))
+        directions = directions.clone()
+        directions[from_cosine] = cosine_dirs
+        radiance = lookup_envmap(env, directions).to(normal)
+        cosine_density = (normal[owner] * directions).sum(-1).clamp_min(0) / math.pi
+        density = (from_envmap * envmap_pdf(env, sampler, directions) +
+                   (samples - from_envmap) * cosine_density) / samples
+    irradiance = radiance / density.clamp_min(1e-30).unsqueeze(-1)
+    if visibility is not None:
+        lit = (normal[owner] * directions).sum(-1) > 0
+        seen = torch.zeros_like(lit)
+        seen[lit] = visibility(directions[lit], owner[lit])
+        irradiance = irradiance * seen.unsqueeze(-1).to(irradiance)
+    values = shade(basis, weights[owner], directions, view[owner], normal[owner], irradiance, **brdf.as_kwargs())
+    return values.view(count, samples, -1)
+
+
+def shade_surface(state: State, surface: SurfacePoints, lights: Sequence[Light], brdf: BrdfOptions,
+                  samples: int = 64, shadows: Optional[ShadowCaster] = None,
+                  generator: Optional[torch.Generator] = None, samplers: Optional[dict] = None,
+                  sampling: str = "envmap") -> Tensor:
+    """Radiance ``(N, C)`` of the surface points toward their view, summed over ``lights``.
+
+    Point and directional lights are evaluated exactly; environment maps with ``samples``
+    directions per point (``sampling``: see :func:`estimate_envmap`). ``shadows`` (a
+    :class:`ShadowCaster`) masks light that the mesh blocks; None shades unshadowed.
+    """
+    from svflash.brdf import shade
+
+    normal, weights = surface.normals(state), surface.weights(state)
+    geometric = _geometric_normals(state, surface) if shadows is not None else None
+    total = torch.zeros(len(surface), state.basis.shape[1], dtype=state.dtype, device=state.device)
+    samplers = {} if samplers is None else samplers
+    for light in lights:
+        if isinstance(light, EnvironmentMap):
+            sampler = samplers.get(id(light)) or build_sampler(light)
+            samplers[id(light)] = sampler
+            visibility = None
+            if shadows is not None:
+                def visibility(directions, owner):
+                    return shadows.visible(surface.points[owner], geometric[owner], directions)
+            estimates = estimate_envmap(state.basis, weights, normal, surface.view, light, sampler, samples,
+                                        generator, visibility, brdf, sampling)
+            total = total + estimates.mean(1)
+            continue
+        if isinstance(light, PointLight):
+            to_light = light.position.to(surface.points) - surface.points
+            distance = to_light.norm(dim=-1).clamp_min(1e-12)
+            direction = to_light / distance.unsqueeze(-1)
+            irradiance = light.intensity.to(surface.points).expand(len(surface), -1) / distance.square().unsqueeze(-1)
+        elif isinstance(light, DirectionalLight):
+            direction = (-safe_normalize(light.direction.to(surface.points))).expand(len(surface), 3)
+            distance = None
+            irradiance = light.irradiance.to(surface.points).expand(len(surface), -1)
+        else:
+            raise TypeError(f"unknown light type {type(light).__name__}")
+        if shadows is not None:
+            seen = shadows.visible(surface.points, geometric, direction, distance)
+            irradiance = irradiance * seen.unsqueeze(-1).to(irradiance)
+        total = total + shade(state.basis, weights, direction, surface.view, normal, irradiance, **brdf.as_kwargs())
+    return total
+
+
+def render_relit(state: State, intrinsics: Tensor, world_to_camera: Tensor, width: int, height: int,
+                 lights: Sequence[Light], samples: int = 64, shadows: Union[bool, ShadowCaster] = True,
+                 seed: int = 0, rasterizer=None, background: bool = False, brdf: Optional[BrdfOptions] = None,
+                 rows_per_chunk: int = 1 << 18, samplers: Optional[dict] = None,
+                 sampling: str = "envmap", progress: bool = False) -> tuple[Tensor, Tensor]:
+    """Render one view of ``state`` under ``lights`` (point, directional, environment maps).
+
+    Args:
+        samples: Monte Carlo samples per pixel for each environment map.
+        sampling: ``mis`` (env map + cosine, balance heuristic) or ``envmap`` (env map only).
+        shadows: True (build a :class:`ShadowCaster`), False, or a caster to reuse.
+        background: show the first environment map behind the object.
+        rows_per_chunk: pixels × samples shaded at once (memory bound).
+        progress: a progress bar over the chunks of pixels.
+    Returns:
+        radiance ``(C, H, W)`` and coverage ``(H, W)`` bool.
+    """
+    if state.basis is None or state.weights is None:
+        raise ValueError("cannot render a state without basis BRDFs and weights; run the brdf and weights stages")
+    brdf = BrdfOptions(**state.brdf_model) if brdf is None else brdf
+    caster = ShadowCaster(state.vertices, state.faces) if shadows is True else (shadows or None)
+    surface, covered = visible_surface(state, intrinsics, world_to_camera, width, height, rasterizer)
+    generator = torch.Generator().manual_seed(seed)
+    samplers = {} if samplers is None else samplers
+    image = torch.zeros(state.basis.shape[1], height, width, dtype=state.dtype, device=state.device)
+    has_envmap = any(isinstance(light, EnvironmentMap) for light in lights)
+    chunk = max(1, rows_per_chunk // max(1, samples)) if has_envmap else rows_per_chunk
+    from svflash.progress import progress_bar
+
+    for start in progress_bar(range(0, len(surface), chunk), "shading", progress):
+        part = surface.select(slice(start, start + chunk))
+        values = shade_surface(state, part, lights, brdf, samples, caster, generator, samplers, sampling)
+        image[:, part.ys, part.xs] = values.T
+    if background:
+        envmaps = [light for light in lights if isinstance(light, EnvironmentMap)]
+        if envmaps:
+            _paint_background(image, covered, envmaps[0], intrinsics, world_to_camera)
+    return image, covered
+
+
+def _paint_background(image: Tensor, covered: Tensor, env: EnvironmentMap, intrinsics: Tensor,
+                      world_to_camera: Tensor) -> None:
+    """Fill the uncovered pixels of ``image`` ``(C, H, W)`` with the map seen along their rays."""
+    ys, xs = (~covered).nonzero(as_tuple=True)
+    if len(ys) == 0:
+        return
+    pixels = torch.stack([xs, ys], dim=-1).to(image.dtype) + 0.5
+    _, directions = pixel_rays(pixels, intrinsics.to(image.dtype), world_to_camera.to(image.dtype))
+    image[:, ys, xs] = lookup_envmap(env, directions).T.to(image)
+
+
+def lights_from_json(entries: List[dict], source: str, dtype=torch.float32, device=None,
+                     up: Sequence[float] = (0.0, 0.0, 1.0)) -> List[Light]:
+    """Lights from a scene lights file's ``"lights"`` list (see the README); ``source`` is
+    the file, for messages and for envmap paths relative to it."""
+    base = Path(source).parent
+    lights: List[Light] = []
+
+    def vector(entry, key, index, size=3):
+        value = entry.get(key)
+        if not isinstance(value, (list, tuple)) or len(value) != size or \
+                not all(isinstance(v, (int, float)) for v in value):
+            raise LightsError(f"{source}: lights[{index}] ({entry.get('type')}) needs {key}: [{size} numbers]")
+        return torch.as_tensor(value, dtype=dtype, device=device)
+
+    for index, entry in enumerate(entries):
+        kind = entry.get("type") if isinstance(entry, dict) else None
+        if kind == "point":
+            lights.append(PointLight(vector(entry, "position", index), vector(entry, "intensity", index)))
+        elif kind == "directional":
+            direction = vector(entry, "direction", index)
+            if float(direction.norm()) == 0:
+                raise LightsError(f"{source}: lights[{index}] direction is zero")
+            lights.append(DirectionalLight(direction, vector(entry, "irradiance", index)))
+        elif kind == "envmap":
+            if not isinstance(entry.get("path"), str):
+                raise LightsError(f"{source}: lights[{index}] (envmap) needs path: \"map.exr\"")
+            path = Path(entry["path"])
+            path = path if path.is_absolute() else base / path
+            entry_up = entry.get("up", list(up))
+            if not isinstance(entry_up, (list, tuple)) or len(entry_up) != 3:
+                raise LightsError(f"{source}: lights[{index}] up must be [x, y, z]")
+            lights.append(load_envmap(path, float(entry.get("scale", 1.0)), float(entry.get("rotation_deg", 0.0)),
+                                      entry_up, dtype, device))
+        else:
+            raise LightsError(f"{source}: lights[{index}] has type {kind!r}; use point, directional or envmap")
+    return lights
+
+
+def headlight(world_to_camera: Tensor, vertices: Tensor, channels: int = 3) -> PointLight:
+    """A point light at the camera centre giving irradiance 1 at the centre of the
+    bounding box of ``vertices`` ``(P, 3)`` (the light of a turntable given no lights)."""
+    camera_centre = -(world_to_camera[:3, :3].T @ world_to_camera[:3, 3])
+    centre = 0.5 * (vertices.min(0).values + vertices.max(0).values)
+    distance = float((camera_centre.to(centre) - centre).norm())
+    return PointLight(camera_centre.to(centre), vertices.new_full((channels,), distance ** 2))
