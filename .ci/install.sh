@@ -33,6 +33,11 @@ fi
 "$PYTHON" -m pip install -q -e ".[dev]"
 "$PYTHON" -m pip install -q --no-deps -e plugins/svflash_nehab   # geometry=nehab, a separate plugin distribution
 "$PYTHON" -m pip install -q "PyOpenGL==3.1.10" 2>&1 | grep -v "dependency conflicts\|pyrender 0.1.45 requires" || true
+if command -v npm >/dev/null 2>&1; then   # svflash export's tests: glTF-Validator and three.js (.ci/node/package-lock.json)
+  npm ci --prefix .ci/node --no-audit --no-fund --loglevel=error
+else
+  echo "warning: no npm; the glTF-Validator and three.js tests of svflash export will fail (apt-get install nodejs npm)" >&2
+fi
 "$PYTHON" - <<'PY'
 import torch, pyrender, pymeshlab, pycolmap, OpenEXR, rawpy, kornia, hydra
 print(f"svflash installed: torch {torch.__version__}, pycolmap {pycolmap.__version__}")

@@ -1,0 +1,76 @@
+"""``svflash report`` and ``svflash sweep-report``.
+
+    svflash report result=DIR [out=FILE] [capture=DIR] [views=3] [device=cpu]
+    svflash sweep-report DIR [out=DIR] [key=brdf.num_basis]      (or dir=DIR)
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import List
+
+from svflash.config import value_range
+
+__all__ = ["ReportOptions", "SweepReportOptions", "command_report", "command_sweep_report"]
+
+
+@dataclass
+class ReportOptions:
+    result: str = "???"
+    out: str = ""          # default: RESULT/report.html
+    capture: str = ""      # default: config.yaml's capture (or RESULT/sfm/capture)
+    views: int = value_range(3, 0, 50, help="training and held-out photos shown (each)")
+    device: str = "cpu"
+
+
+@dataclass
+class SweepReportOptions:
+    dir: str = "???"
+    out: str = ""          # default: DIR (writes sweep.csv, sweep.md, sweep.png, sweep.html)
+    key: str = ""          # default: the override that varies
+    json: str = ""
+
+
+def command_report(arguments: List[str]) -> int:
+    from svflash.cli import parse_options
+    from svflash.report.run_report import build_run_report
+
+    options = parse_options(ReportOptions, arguments, "report")
+    result = Path(options.result)
+    page, facts = build_run_report(result, options.capture, options.views, options.device)
+    out = Path(options.out) if options.out else result / "report.html"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(page, encoding="utf-8")
+    print(f"wrote {out} ({len(page) / 1e6:.1f} MB, {len(facts['views'])} views re-rendered from {facts['capture']})")
+    return 0
+
+
+def _with_positional_dir(arguments: List[str]) -> List[str]:
+    """``DIR`` as the first argument means ``dir=DIR``."""
+    if arguments and "=" not in arguments[0]:
+        return [f"dir={arguments[0]}", *arguments[1:]]
+    return list(arguments)
+
+
+def command_sweep_report(arguments: List[str]) -> int:
+    from svflash.cli import parse_options
+    from svflash.report.sweep import build_sweep_report
+
+    options = parse_options(SweepReportOptions, _with_positional_dir(arguments), "sweep-report")
+    report = build_sweep_report(Path(options.dir), options.key)
+    out = Path(options.out) if options.out else Path(options.dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "sweep.csv").write_text(report["csv"])
+    (out / "sweep.md").write_text(report["markdown"])
+    (out / "sweep.png").write_bytes(report["png"])
+    (out / "sweep.html").write_text(report["html"], encoding="utf-8")
+    print(report["markdown"], end="")
+    failed = sum(job.status != "ok" for job in report["jobs"])
+    print(f"\n{len(report['jobs'])} jobs ({failed} without metrics); test RMSE against {report['key']} "
+          f"({'numeric' if report['numeric'] else 'categorical'} axis); wrote sweep.csv, sweep.md, sweep.png, "
+          f"sweep.html in {out}")
+    if options.json:
+        Path(options.json).write_text(json.dumps({"key": report["key"], "columns": report["columns"],
+                                                  "rows": report["rows"]}, indent=1))
+    return 0

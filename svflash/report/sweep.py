@@ -1,0 +1,192 @@
+"""Summaries of a sweep (``svflash run -m ... key=a,b,c``): one row per job, a plot per swept key.
+
+A sweep directory (Hydra multirun) holds one folder per job, ``<n>_<overrides>/``, each with
+``.hydra/overrides.yaml`` (the job's command-line overrides) and, once it finished, our
+``metrics.json``. A job folder without ``metrics.json`` (or with an unreadable one) is listed
+with its status instead of stopping the summary.
+
+    jobs = read_sweep(Path("outputs/sweep"))
+    key = choose_key(jobs, "")                 # the one override that varies
+    columns, rows = sweep_table(jobs)
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple
+
+from svflash.report.run_report import ReportError, final_record
+
+__all__ = ["Job", "METRIC_COLUMNS", "read_job", "read_sweep", "varying_keys", "choose_key", "is_numeric",
+           "sweep_table", "table_csv", "table_markdown", "plot_series", "build_sweep_report"]
+
+HIDDEN_KEYS = ("capture", "output")  # the same for every job (Hydra leaves them out of job names too)
+METRIC_COLUMNS = ("best_iteration", "train_rmse", "test_rmse", "test_psnr_db", "hausdorff_mean", "hausdorff_max",
+                  "normal_angle_deg", "seconds_total")
+
+
+@dataclass
+class Job:
+    """One job of a sweep: its folder, Hydra job number, overrides (key -> value text),
+    ``status`` ("ok" or why it has no metrics) and its final metrics (``METRIC_COLUMNS``)."""
+    directory: Path
+    number: Optional[int]
+    overrides: Dict[str, str]
+    status: str
+    metrics: Dict[str, Optional[float]] = field(default_factory=dict)
+
+
+def _parse_overrides(lines: Sequence[str]) -> Dict[str, str]:
+    overrides = {}
+    for line in lines:
+        key, _, value = str(line).partition("=")
+        key = key.lstrip("+~")
+        if key and not key.startswith("hydra") and key not in HIDDEN_KEYS:
+            overrides[key] = value
+    return overrides
+
+
+def _last_error(log_file: Path) -> str:
+    if not log_file.is_file():
+        return ""
+    errors = [line for line in log_file.read_text(errors="replace").splitlines() if "[ERROR]" in line]
+    return errors[-1].split("] - ", 1)[-1].strip() if errors else ""
+
+
+def read_job(directory: Path) -> Job:
+    """A job folder's overrides, status and final metrics (the kept iteration's record)."""
+    import yaml
+
+    match = re.match(r"(\d+)_", directory.name)
+    number = int(match.group(1)) if match else (int(directory.name) if directory.name.isdigit() else None)
+    overrides = _parse_overrides(yaml.safe_load((directory / ".hydra" / "overrides.yaml").read_text()) or [])
+    metrics_file = directory / "metrics.json"
+    if not metrics_file.is_file():
+        error = _last_error(directory / "svflash.log")
+        return Job(directory, number, overrides, f"failed: {error}" if error else "failed (no metrics.json)")
+    try:
+        metrics = json.loads(metrics_file.read_text())
+    except json.JSONDecodeError as problem:
+        return Job(directory, number, overrides, f"failed (unreadable metrics.json: {problem})")
+    record = final_record(metrics)
+    values = {key: record.get(key) for key in METRIC_COLUMNS}
+    values["best_iteration"] = metrics.get("best_iteration")
+    values["seconds_total"] = metrics.get("seconds_total")
+    return Job(directory, number, overrides, "ok", values)
+
+
+def read_sweep(sweep_dir: Path) -> List[Job]:
+    """Every job folder (one with ``.hydra/overrides.yaml``) under ``sweep_dir``, in job-number order."""
+    if not sweep_dir.is_dir():
+        raise ReportError(f"{sweep_dir}: no such directory; pass the output= directory of `svflash run -m ...`")
+    folders = [p for p in sweep_dir.iterdir() if (p / ".hydra" / "overrides.yaml").is_file()]
+    if not folders:
+        raise ReportError(f"{sweep_dir}: holds no sweep jobs (folders with .hydra/overrides.yaml); pass the "
+                          "output= directory of `svflash run -m ...`")
+    jobs = [read_job(folder) for folder in folders]
+    return sorted(jobs, key=lambda job: (job.number is None, job.number or 0, job.directory.name))
+
+
+def varying_keys(jobs: Sequence[Job]) -> List[str]:
+    """Override keys whose value differs between jobs (missing counts as a value), in first-seen order."""
+    keys = list(dict.fromkeys(key for job in jobs for key in job.overrides))
+    return [key for key in keys if len({job.overrides.get(key) for job in jobs}) > 1]
+
+
+def choose_key(jobs: Sequence[Job], key: str) -> str:
+    """``key`` if some job overrides it, else (``key`` empty) the first override that varies."""
+    keys = list(dict.fromkeys(k for job in jobs for k in job.overrides))
+    if key:
+        if key not in keys:
+            raise ReportError(f"key={key}: no job of the sweep overrides it; the overrides are "
+                              f"{', '.join(keys) or 'none'}")
+        return key
+    varying = varying_keys(jobs)
+    if not varying:
+        raise ReportError("no override varies between the jobs of this sweep; pass key=NAME "
+                          f"(one of: {', '.join(keys) or 'none'})")
+    return varying[0]
+
+
+def is_numeric(values: Sequence[Optional[str]]) -> bool:
+    """True when every present value parses as a number."""
+    present = [v for v in values if v is not None]
+    try:
+        [float(v) for v in present]
+    except ValueError:
+        return False
+    return bool(present)
+
+
+def sweep_table(jobs: Sequence[Job]) -> Tuple[List[str], List[list]]:
+    """Columns (job, status, override keys with the varying ones first, metrics) and one row per job."""
+    varying = varying_keys(jobs)
+    constant = [k for k in dict.fromkeys(k for job in jobs for k in job.overrides) if k not in varying]
+    keys = varying + constant
+    columns = ["job", "status"] + keys + list(METRIC_COLUMNS)
+    rows = [[job.directory.name if job.number is None else job.number, job.status]
+            + [job.overrides.get(k) for k in keys] + [job.metrics.get(m) for m in METRIC_COLUMNS] for job in jobs]
+    return columns, rows
+
+
+def _text(value) -> str:
+    if value is None:
+        return ""
+    return f"{value:.6g}" if isinstance(value, float) else str(value)
+
+
+def table_csv(columns: Sequence[str], rows: Sequence[Sequence]) -> str:
+    """The table as CSV (floats in full precision, missing values empty)."""
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(columns)
+    writer.writerows([["" if v is None else repr(v) if isinstance(v, float) else v for v in row] for row in rows])
+    return buffer.getvalue()
+
+
+def table_markdown(columns: Sequence[str], rows: Sequence[Sequence]) -> str:
+    """The table as GitHub markdown (floats to 6 significant digits)."""
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(_text(v).replace("|", "\\|") for v in row) + " |" for row in rows]
+    return "\n".join(lines) + "\n"
+
+
+def plot_series(jobs: Sequence[Job], key: str) -> Dict[str, List[Tuple[str, Optional[float]]]]:
+    """Test RMSE against ``key``: one series per combination of the other varying keys
+    (``{"test RMSE": [(value of key, rmse), ...]}`` when only ``key`` varies); failed jobs left out."""
+    others = [k for k in varying_keys(jobs) if k != key]
+    series: Dict[str, List[Tuple[str, Optional[float]]]] = {}
+    for job in jobs:
+        if job.status != "ok" or key not in job.overrides:
+            continue
+        name = ", ".join(f"{k}={job.overrides.get(k)}" for k in others) or "test RMSE"
+        series.setdefault(name, []).append((job.overrides[key], job.metrics.get("test_rmse")))
+    return series
+
+
+def build_sweep_report(sweep_dir: str | Path, key: str = "") -> dict:
+    """Everything ``svflash sweep-report`` writes: ``columns``, ``rows``, ``key``, ``numeric``,
+    ``csv``, ``markdown``, ``png`` (bytes) and ``html`` (a self-contained page)."""
+    from svflash.report.figures import sweep_png
+    from svflash.report.html import Section, html_page, image_tag, paragraph, table_html
+
+    sweep_dir = Path(sweep_dir)
+    jobs = read_sweep(sweep_dir)
+    key = choose_key(jobs, key)
+    columns, rows = sweep_table(jobs)
+    numeric = is_numeric([job.overrides.get(key) for job in jobs])
+    png = sweep_png(plot_series(jobs, key), key, numeric)
+    failed = [job for job in jobs if job.status != "ok"]
+    notes = paragraph("without metrics: " + "; ".join(f"{job.directory.name}: {job.status}" for job in failed)) \
+        if failed else ""
+    sections = [Section("table", "Jobs", table_html(columns, rows, "jobs") + notes),
+                Section("plot", f"Test RMSE against {key}", image_tag(png, f"test RMSE against {key}"))]
+    summary = f"{len(jobs)} jobs ({len(failed)} without metrics) in {sweep_dir}; swept: " + \
+        (", ".join(varying_keys(jobs)) or "nothing")
+    return {"jobs": jobs, "columns": columns, "rows": rows, "key": key, "numeric": numeric,
+            "csv": table_csv(columns, rows), "markdown": table_markdown(columns, rows), "png": png,
+            "html": html_page(f"svflash sweep: {sweep_dir.name}", sections, summary)}
