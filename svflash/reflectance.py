@@ -26,7 +26,7 @@ from svflash.geometry.mesh import safe_normalize
 from svflash.types import Observations
 
 __all__ = ["ModelOptions", "ReflectanceRows", "reflectance_rows", "row_weights", "median_brightness_colours",
-           "kmeans_weights", "fit_basis", "fit_weights", "fit_normals", "tangent_frames"]
+           "kmeans_weights", "fit_basis", "fit_weights", "fit_normals", "tangent_frames", "RadianceResidual"]
 
 
 @dataclass(frozen=True)
@@ -238,6 +238,65 @@ def evaluate_blended(tables: Tensor, vertex: Tensor, light: Tensor, view: Tensor
         rows.weight_high.unsqueeze(-1) * flat[base + low_column + 1]
 
 
+class RadianceResidual:
+    """Weighted radiance residuals ``(N, C)`` of fixed rows as a function of per-vertex normals.
+
+    ``r_k = √ω_k (f(i_k, o_k; n_p)·max(n_p·i_k, 0) − L_k/(E_k/d_k²))`` with the blended BRDF
+    of vertex p = vertex[k]. Everything that does not depend on n (half vectors, o·h, the
+    Fresnel factor, the diffuse part of the table) is computed once, directions are stored
+    as ``(3, N)`` so dot products are three contiguous multiply-adds, and θh is evaluated as
+    ``2·atan2(|n − h|, |n + h|)`` (exact for unit vectors, accurate near 0). It gives the same
+    values as :func:`evaluate_blended` (tested), several times faster: the normals fit
+    evaluates it three times per iteration.
+    """
+
+    def __init__(self, tables: Tensor, vertex: Tensor, light: Tensor, view: Tensor, measured: Tensor,
+                 root_weight: Tensor, options: ModelOptions):
+        """``tables`` ``(P, C, M + 1)``; ``vertex`` ``(N,)``; ``light``, ``view`` ``(N, 3)`` unit;
+        ``measured`` ``(N, C)`` radiance over irradiance; ``root_weight`` ``(N, 1)``."""
+        from svflash.brdf.cook_torrance import schlick_fresnel
+
+        count, channels, width = tables.shape
+        self.vertex, self.measured, self.root_weight = vertex, measured, root_weight
+        self.num_bins, self.cutoff = width - 1, math.radians(options.cutoff_degrees)
+        self.light, self.view = light.T.contiguous(), view.T.contiguous()
+        self.half = safe_normalize(light + view).T.contiguous()
+        self.cos_diff = (view.T * self.half).sum(0).clamp_min(1e-7)
+        self.fresnel = schlick_fresnel(self.cos_diff, options.ior) if options.fresnel == "schlick" else None
+        self.diffuse = tables[vertex, :, 0] / math.pi
+        self.table_rows = tables[:, :, 1:].permute(0, 2, 1).reshape(count * self.num_bins, channels).contiguous()
+        self.offset = vertex * self.num_bins
+
+    @staticmethod
+    def _dot(a: Tensor, b: Tensor) -> Tensor:
+        return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+    def __call__(self, normals: Tensor) -> Tensor:
+        """``normals`` ``(P, 3)`` unit -> residuals ``(N, C)``."""
+        normal = normals.T.contiguous().index_select(1, self.vertex)
+        cos_light, cos_view = self._dot(normal, self.light), self._dot(normal, self.view)
+        cos_half = self._dot(normal, self.half)
+        theta_h = 2.0 * torch.atan2(((normal - self.half) ** 2).sum(0).sqrt(),
+                                    ((normal + self.half) ** 2).sum(0).sqrt())
+        valid = (cos_light > 0) & (cos_view > 0)
+        position = (theta_h.clamp(0.0, math.pi / 2) / (math.pi / 2)).sqrt() * (self.num_bins - 1)
+        low = position.floor().long().clamp_(0, self.num_bins - 2)
+        frac = position - low.to(position.dtype)
+        light_c, view_c = cos_light.clamp_min(1e-7), cos_view.clamp_min(1e-7)
+        ratio = cos_half.clamp_min(0.0) / (2.0 * self.cos_diff)
+        factor = torch.minimum(1.0 / (4.0 * light_c * view_c).clamp_min(1e-7),
+                               ratio / torch.maximum(light_c, view_c))
+        if self.fresnel is not None:
+            factor = factor * self.fresnel
+        factor = torch.where(valid & (theta_h <= self.cutoff), factor, torch.zeros_like(factor))
+        index = self.offset + low
+        specular = (1.0 - frac).unsqueeze(-1) * self.table_rows.index_select(0, index) + \
+            frac.unsqueeze(-1) * self.table_rows.index_select(0, index + 1)
+        value = torch.where(valid.unsqueeze(-1), self.diffuse, torch.zeros_like(self.diffuse)) + \
+            factor.unsqueeze(-1) * specular
+        return (value * cos_light.clamp_min(0.0).unsqueeze(-1) - self.measured) * self.root_weight
+
+
 def fit_normals(observations: Observations, start: Tensor, basis: Tensor, weights: Tensor, options: ModelOptions,
                 scheme: str = "cos_sin", min_sin_half: float = 0.0, min_observations: int = 5,
                 max_angle_degrees: float = 75.0, iterations: int = 20,
@@ -262,17 +321,15 @@ def fit_normals(observations: Observations, start: Tensor, basis: Tensor, weight
     usable_rows = _per_vertex_sum(torch.ones_like(vertex, dtype=start.dtype), vertex, count)
     active = usable_rows >= min_observations
     first, second = tangent_frames(start)
-    tables = blended_tables(basis, weights)
+    radiance_residual = RadianceResidual(blended_tables(basis, weights), vertex, light, view, measured,
+                                         root_weight, options)
     limit = math.tan(math.radians(max_angle_degrees))
 
     def normals_of(params: Tensor) -> Tensor:
         return safe_normalize(start + params[:, :1] * first + params[:, 1:] * second)
 
     def residual(params: Tensor) -> Tensor:
-        normal = normals_of(params)[vertex]
-        value = evaluate_blended(tables, vertex, light, view, normal, options)
-        cosine = (normal * light).sum(-1, keepdim=True).clamp_min(0.0)
-        return (value * cosine - measured) * root_weight
+        return radiance_residual(normals_of(params))
 
     def cost_of(r: Tensor) -> Tensor:
         return _per_vertex_sum(r.square().sum(-1), vertex, count)

@@ -182,3 +182,23 @@ def test_real_basis_problem_matches_proxsuite(scene):
         assert gap < 1e-6, gap
         ndf = basis[:, channel, 1:]
         assert torch.all(ndf[:, 1:] <= ndf[:, :-1]) and torch.all(ndf[:, cut:] == 0) and torch.all(basis >= 0)
+
+
+def test_radiance_residual_equals_the_blended_brdf_evaluation(exact):
+    """The fast residual of the normals fit against evaluate_blended (the design-row path)."""
+    from svflash.reflectance import RadianceResidual, blended_tables, evaluate_blended
+
+    truth = exact
+    obs = truth.observations
+    generator = torch.Generator().manual_seed(3)
+    normals = safe_normalize(truth.normals + 0.3 * torch.randn(truth.normals.shape, generator=generator,
+                                                              dtype=torch.float64))
+    root_weight = torch.rand(obs.vertex.shape[0], 1, generator=generator, dtype=torch.float64)
+    measured = obs.radiance / obs.irradiance
+    for options in (ModelOptions(), ModelOptions(fresnel="schlick", ior=1.7, cutoff_degrees=45.0)):
+        tables = blended_tables(truth.basis, truth.weights)
+        normal = normals[obs.vertex]
+        value = evaluate_blended(tables, obs.vertex, obs.light, obs.view, normal, options)
+        expected = (value * (normal * obs.light).sum(-1, keepdim=True).clamp_min(0) - measured) * root_weight
+        fast = RadianceResidual(tables, obs.vertex, obs.light, obs.view, measured, root_weight, options)(normals)
+        assert torch.allclose(fast, expected, rtol=1e-9, atol=1e-12), (fast - expected).abs().max()
