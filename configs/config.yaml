@@ -3,7 +3,7 @@
 defaults:
   - svflash_schema
   - _self_
-  - init: mesh
+  - init: auto
   - observe: pyrender
   - brdf: basis
   - weights: qp

@@ -1,4 +1,10 @@
-"""``geometry=poisson``: screened Poisson from the current vertices and their shading normals."""
+"""``geometry=poisson``: screened Poisson from the current vertices and their shading normals.
+
+Poisson at the paper's depth 9-10 returns a surface much finer than the working mesh (a
+10 cm object at depth 9 has ~0.2 mm cells: 39k vertices became 64k, then 147k in the next
+iteration), so by default the new surface is remeshed isotropically back to the current
+vertex count (``geometry.target_vertices=-1``); 0 keeps Poisson's own resolution.
+"""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -6,9 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from svflash.config import value_range
+from svflash.config import choices, value_range
 from svflash.geometry.mesh import safe_normalize
-from svflash.geometry.surface import closest_point_transfer, screened_poisson, trim_low_density
+from svflash.geometry.surface import closest_point_transfer, remesh, screened_poisson, trim_low_density
 from svflash.registry import register
 from svflash.stage import Stage
 from svflash.types import Capture, State
@@ -25,6 +31,9 @@ class PoissonGeometry(Stage):
         samples_per_node: float = value_range(1.5, 1.0, 20.0, help="minimum points per octree node")
         trim_density: float = value_range(0.1, 0.0, 1.0, help="drop surface below this x median density")
         threads: int = value_range(1, 1, 64, help="pymeshlab threads (more than 1 is not deterministic)")
+        target_vertices: int = value_range(-1, -1, 10_000_000, help="remesh to about this many vertices "
+                                           "(-1: as many as the current mesh; 0: as Poisson gives)")
+        remesh: str = choices("isotropic", "loop", "none", help="how to reach target_vertices")
 
     outputs = ("vertices", "faces", "normals", "weights", "observations", "info")
 
@@ -35,6 +44,9 @@ class PoissonGeometry(Stage):
                                                     self.cfg.samples_per_node, self.cfg.threads)
         count = len(vertices)
         vertices, faces = trim_low_density(vertices, faces, density, self.cfg.trim_density)
+        trimmed = count - len(vertices)
+        target = len(points) if self.cfg.target_vertices < 0 else self.cfg.target_vertices
+        vertices, faces = remesh(vertices, faces, target, self.cfg.remesh)
         fields = {}
         if state.normals is not None:
             fields["normals"] = normals
@@ -50,7 +62,7 @@ class PoissonGeometry(Stage):
         if "weights" in carried:
             new_weights = tensor(carried["weights"]).clamp_min(0)
             new_weights = new_weights / new_weights.sum(-1, keepdim=True).clamp_min(1e-12)
-        info = {"poisson_vertices": int(len(vertices)), "poisson_faces": int(len(faces)),
-                "trimmed_vertices": int(count - len(vertices))}
+        info = {"poisson_vertices": int(count), "vertices": int(len(vertices)), "faces": int(len(faces)),
+                "trimmed_vertices": int(trimmed)}
         return state.replace(vertices=tensor(vertices), faces=torch.as_tensor(faces, device=state.device),
                              normals=new_normals, weights=new_weights, observations=None, info=info)

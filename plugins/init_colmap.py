@@ -4,15 +4,17 @@ The capture loader needs poses, so SfM runs *before* loading: ``ColmapInit.prepa
 (``svflash.geometry.sfm.ensure_poses``) turns a capture without ``sparse/`` into
 ``output/sfm/capture/`` (links to the registered photos, masks, flash.yaml, capture.yaml and
 the new PINHOLE model) and the pipeline loads that. The stage itself then builds the
-starting mesh. METHOD.md's recipe is dense MVS + screened Poisson; pycolmap's MVS
-(``patch_match_stereo``) needs a CUDA build and a GPU, so without one (this CPU wheel) the
-stage falls back to the visual hull of the masks (``init=visual_hull``) and says so in
-``state.info``.
+starting mesh. METHOD.md's recipe is dense MVS + screened Poisson depth 7 + subdivision
+(``svflash.geometry.mvs``); pycolmap's MVS (``patch_match_stereo``) needs a CUDA build and a
+GPU, probed in a subprocess first. Without them (the CPU wheel), or when MVS fails, the stage
+falls back to the visual hull of the masks (``init=visual_hull``) and says so in the log and
+in ``state.info`` (``mvs``, ``init_fallback``).
 """
 from __future__ import annotations
 
 import json
 import logging
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,7 +34,7 @@ FALLBACK = "visual_hull (no CUDA build for dense MVS)"
 
 @register("init", "colmap")
 class ColmapInit(Stage):
-    """Poses by SfM (pycolmap) when the capture has none, then the visual hull (MVS needs CUDA)."""
+    """Poses by SfM (pycolmap) when the capture has none, then dense MVS (CUDA) or the visual hull."""
 
     @dataclass
     class Config:
@@ -42,9 +44,13 @@ class ColmapInit(Stage):
         refine_focal_per_image: bool = True
         min_registered: int = value_range(3, 1, None, help="fewer registered photos stop with an error")
         use_masks: bool = True
+        camera_distance: float = value_range(0.0, 0.0, None, help="typical camera-to-object distance in capture "
+                                             "units: scales the SfM model to them (0: SfM's own unit, warned)")
         seed: int = 0
         resolution: int = value_range(128, 16, 512, help="visual hull voxels along the longest side")
         target_vertices: int = value_range(40000, 0, 10_000_000, help="about how many vertices")
+        mvs: bool = True
+        mvs_depth: int = value_range(7, 4, 12, help="screened Poisson depth of the MVS points")
 
     outputs = ("vertices", "faces", "normals", "basis", "weights", "observations", "iteration", "info")
 
@@ -56,7 +62,7 @@ class ColmapInit(Stage):
         return ensure_poses(capture_dir, output_dir, min_registered=cfg.min_registered,
                             camera_model=cfg.camera_model, mapper=cfg.mapper,
                             refine_focal_per_image=cfg.refine_focal_per_image, use_masks=cfg.use_masks,
-                            progress=progress, seed=cfg.seed)
+                            progress=progress, seed=cfg.seed, camera_distance=cfg.camera_distance)
 
     @staticmethod
     def _sfm_counts(capture: Capture) -> dict:
@@ -65,19 +71,47 @@ class ColmapInit(Stage):
         report = root.parent / "sfm.json" if root is not None else None
         if report is not None and report.is_file():
             data = json.loads(report.read_text())
-            return {"sfm_registered": int(data["sfm_registered"]), "sfm_unregistered": int(data["sfm_unregistered"])}
+            return {"sfm_registered": int(data["sfm_registered"]), "sfm_unregistered": int(data["sfm_unregistered"]),
+                    "sfm_scale": data.get("sfm_scale")}
         return {"sfm_registered": len(capture), "sfm_unregistered": 0, "sfm": False}
 
+    def _dense(self, capture: Capture):
+        """The MVS start mesh as a State, or None (and the reason) when MVS cannot run here."""
+        if not self.cfg.mvs:
+            return None, "visual_hull (init.mvs=false)"
+        if not cuda_mvs_available():
+            return None, FALLBACK
+        if not capture.source:
+            return None, "visual_hull (the capture has no directory for MVS)"
+        import torch
+
+        from svflash.geometry.mvs import dense_mesh
+        from svflash.geometry.mesh import vertex_normals
+
+        root = Path(capture.source)
+        # next to the SfM output when SfM ran (output/sfm/mvs), else a temporary folder: never
+        # inside the user's capture
+        work = root.parent / "mvs" if (root.parent / "sfm.json").is_file() else \
+            Path(tempfile.mkdtemp(prefix="svflash_mvs_"))
+        try:
+            vertices, faces, facts = dense_mesh(root, work, self.cfg.mvs_depth, self.cfg.target_vertices)
+        except Exception as error:  # noqa: BLE001 - MVS failing must not lose the run
+            log.warning("init=colmap: dense MVS failed (%s); using the visual hull", error)
+            return None, f"visual_hull (dense MVS failed: {error})"
+        vertices = torch.as_tensor(vertices, dtype=capture.dtype, device=capture.device)
+        faces = torch.as_tensor(faces, device=capture.device)
+        state = State(vertices=vertices, faces=faces, normals=vertex_normals(vertices, faces), iteration=0,
+                      info={**facts, "mvs": True})
+        return state, None
+
     def __call__(self, capture: Capture, state=None) -> State:
-        info = {**self._sfm_counts(capture), "mvs": False}
-        if cuda_mvs_available():
-            # A CUDA pycolmap could run patch_match_stereo + stereo_fusion + Poisson here; that
-            # path is not implemented yet, so the visual hull is used on every machine.
-            log.info("init=colmap: pycolmap has CUDA, but dense MVS is not implemented; using the visual hull")
-            info["init_fallback"] = "visual_hull (dense MVS not implemented)"
-        else:
-            log.info("init=colmap: no CUDA build of pycolmap for dense MVS; starting from the visual hull")
-            info["init_fallback"] = FALLBACK
+        info = self._sfm_counts(capture)
+        dense, reason = self._dense(capture)
+        if dense is not None:
+            log.info("init=colmap: dense MVS start mesh of %d vertices", len(dense.vertices))
+            return dense.replace(info={**dense.info, **info})
+        info.update(mvs=False, init_fallback=reason)
+        log.info("init=colmap: starting from the visual hull: %s", reason)
         from svflash.registry import get_stage
 
         try:

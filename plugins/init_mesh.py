@@ -50,6 +50,8 @@ class MeshInit(Stage):
     class Config:
         path: str = ""
         subdivisions: int = value_range(0, 0, 4, help="midpoint subdivision levels")
+        target_vertices: int = value_range(0, 0, 10_000_000, help="remesh isotropically to about this many "
+                                                                  "vertices (0: keep the mesh's)")
 
     outputs = ("vertices", "faces", "normals", "basis", "weights", "observations", "iteration", "info")
 
@@ -57,6 +59,10 @@ class MeshInit(Stage):
         path = find_capture_mesh(capture, self.cfg.path)
         mesh = load_mesh(path)
         vertices, faces = midpoint_subdivide(mesh["vertices"], mesh["faces"], self.cfg.subdivisions)
+        if self.cfg.target_vertices:
+            from svflash.geometry.surface import remesh
+
+            vertices, faces = remesh(vertices, faces, self.cfg.target_vertices, "isotropic")
         return State(vertices=torch.as_tensor(vertices, dtype=capture.dtype, device=capture.device),
                      faces=torch.as_tensor(faces, dtype=torch.long, device=capture.device),
                      info={"init_mesh": str(path), "vertices": int(len(vertices)), "faces": int(len(faces))})

@@ -395,6 +395,46 @@ def undistort_to_pinhole(model_dir: str | Path, image_dir: str | Path, out_dir: 
             "mask_dir": str(masks_out) if masks_out.is_dir() else None, "cameras_undistorted": changed}
 
 
+def similarity_transform(source: np.ndarray, target: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Umeyama's similarity ``(scale, rotation (3, 3), translation (3,))`` minimising
+    ``Σ |s R source_i + t − target_i|²`` for matched points ``(N, 3)`` (N >= 3, not collinear):
+    e.g. SfM camera centres onto known ones, to compare a reconstruction with ground truth."""
+    source, target = np.asarray(source, np.float64), np.asarray(target, np.float64)
+    mean_source, mean_target = source.mean(0), target.mean(0)
+    a, b = source - mean_source, target - mean_target
+    u, d, vt = np.linalg.svd(b.T @ a / len(source))
+    sign = np.eye(3)
+    sign[2, 2] = np.sign(np.linalg.det(u @ vt))
+    rotation = u @ sign @ vt
+    scale = float(np.trace(np.diag(d) @ sign) / (a ** 2).sum(1).mean())
+    return scale, rotation, mean_target - scale * rotation @ mean_source
+
+
+def scale_to_camera_distance(model_dir: str | Path, camera_distance: float) -> float:
+    """Scale a COLMAP model in place so that the mean distance from the camera centres to the
+    median of its 3D points is ``camera_distance`` (capture units); returns the factor.
+
+    SfM recovers poses only up to a similarity; the flash offset (flash.yaml, in capture
+    units, camera frame) and the 1/d² falloff need the scene in those units, so one measured
+    length fixes it: here the typical camera-to-object distance (a tape measure suffices:
+    an error of x% in it scales the flash offset by x%).
+    """
+    import pycolmap
+
+    if camera_distance <= 0:
+        raise SfMError(f"camera_distance={camera_distance} must be positive (capture units)")
+    reconstruction = pycolmap.Reconstruction(str(model_dir))
+    centres = np.array([image.projection_center() for image in reconstruction.images.values() if image.has_pose])
+    points = np.array([point.xyz for point in reconstruction.points3D.values()])
+    if len(centres) == 0 or len(points) == 0:
+        raise SfMError(f"{model_dir}: the SfM model has no posed photos or no 3D points to scale")
+    current = float(np.linalg.norm(centres - np.median(points, axis=0), axis=1).mean())
+    factor = camera_distance / current
+    reconstruction.transform(pycolmap.Sim3d(factor, pycolmap.Rotation3d(), np.zeros(3)))
+    reconstruction.write_text(str(model_dir))
+    return factor
+
+
 def _link(source: Path, target: Path) -> None:
     if target.exists() or target.is_symlink():
         if target.is_dir() and not target.is_symlink():
@@ -407,7 +447,7 @@ def _link(source: Path, target: Path) -> None:
 def ensure_poses(capture_dir: str | Path, output_dir: str | Path, min_registered: int = 3,
                  camera_model: str = "PINHOLE", mapper: str = "incremental", refine_focal_per_image: bool = True,
                  single_camera: bool = True, use_masks: bool = True, progress: bool = True, seed: int = 0,
-                 report: Optional[dict] = None, **options) -> Path:
+                 report: Optional[dict] = None, camera_distance: float = 0.0, **options) -> Path:
     """A capture directory ``load_capture`` can read, with poses from SfM when it has none.
 
     If ``capture_dir`` already holds a COLMAP model it is returned unchanged. Otherwise SfM runs in ``output_dir/sfm/`` and
@@ -420,7 +460,9 @@ def ensure_poses(capture_dir: str | Path, output_dir: str | Path, min_registered
     Returns the directory. ``report`` (a dict, optional) is updated with ``sfm`` (whether SfM
     ran), ``sfm_registered``/``sfm_unregistered`` counts, the ``registered``/``unregistered``
     names, the reprojection error, the number of points and timings (also written to
-    ``output_dir/sfm/sfm.json``).
+    ``output_dir/sfm/sfm.json``). ``camera_distance`` > 0 scales the model to capture units
+    (``scale_to_camera_distance``); 0 leaves SfM's arbitrary unit, with a warning, since the
+    flash offset of flash.yaml is then in the wrong unit.
     """
     from svflash.io.capture import read_capture_options
     from svflash.io.colmap import find_model_dir
@@ -454,13 +496,21 @@ def ensure_poses(capture_dir: str | Path, output_dir: str | Path, min_registered
             f"({MIN_RECOMMENDED}+ recommended) of a textured object, each sharing most of its view with its "
             "neighbours, or add a COLMAP model as sparse/0")
 
+    model_dir = Path(result["model_dir"])
+    if camera_distance > 0:
+        info["sfm_scale"] = scale_to_camera_distance(model_dir, camera_distance)
+        log.info("SfM model scaled by %.4g to a mean camera distance of %g", info["sfm_scale"], camera_distance)
+    else:
+        info["sfm_scale"] = None
+        log.warning("SfM poses are in an arbitrary unit, but flash.yaml's flash offset is in capture units: "
+                    "set init.camera_distance=D (the typical camera-to-object distance, capture units) "
+                    "so the flash sits where it was")
     out = work / "capture"
     if out.exists():
         shutil.rmtree(out)
     (out / "images").mkdir(parents=True)
     brackets = {group[0]: group for group in capture_options.brackets.values()}
     keep = [m for name in registered for m in brackets.get(name, [name])]
-    model_dir = Path(result["model_dir"])
     import pycolmap
 
     needs_undistortion = any(_has_distortion(c) for c in pycolmap.Reconstruction(str(model_dir)).cameras.values())

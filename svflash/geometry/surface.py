@@ -9,11 +9,14 @@
 """
 from __future__ import annotations
 
+import math
 from typing import Dict
 
 import numpy as np
 
-__all__ = ["screened_poisson", "trim_low_density", "closest_point_transfer", "hausdorff"]
+__all__ = ["screened_poisson", "trim_low_density", "remesh", "closest_point_transfer", "hausdorff", "REMESH_METHODS"]
+
+REMESH_METHODS = ("isotropic", "loop", "midpoint", "none")
 
 
 def screened_poisson(points: np.ndarray, normals: np.ndarray, depth: int = 9, screening: float = 1.0,
@@ -57,6 +60,46 @@ def trim_low_density(vertices: np.ndarray, faces: np.ndarray, density: np.ndarra
     remap = -np.ones(len(vertices), np.int64)
     remap[used] = np.arange(len(used))
     return vertices[used], remap[kept_faces]
+
+
+def remesh(vertices: np.ndarray, faces: np.ndarray, target_vertices: int, method: str = "isotropic",
+           iterations: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """A mesh of about ``target_vertices`` vertices on the same surface (pymeshlab).
+
+    ``isotropic``: explicit isotropic remeshing to the edge length that many vertices of
+    equilateral triangles would have (up or down; vertices are projected back onto the input
+    surface); ``loop`` / ``midpoint``: subdivision, only up, levels chosen to come closest to
+    the target in log scale; ``none``: unchanged. Returns float64 vertices, int64 faces.
+    """
+    import pymeshlab
+
+    if method not in REMESH_METHODS:
+        raise ValueError(f"method={method!r}; choose one of {', '.join(REMESH_METHODS)}")
+    vertices, faces = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    if method == "none" or target_vertices <= 0 or len(faces) == 0:
+        return vertices, faces
+    mesh_set = pymeshlab.MeshSet()
+    mesh_set.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=faces))
+    if method == "isotropic":
+        corners = vertices[faces]
+        area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]),
+                                    axis=1).sum()
+        # a closed mesh of equilateral triangles of edge e has ~ 2 A / (sqrt(3) e^2) vertices
+        edge = math.sqrt(2.0 * area / (math.sqrt(3.0) * target_vertices))
+        mesh_set.meshing_isotropic_explicit_remeshing(iterations=int(iterations),
+                                                      targetlen=pymeshlab.PureValue(edge),
+                                                      maxsurfdist=pymeshlab.PureValue(edge))
+    else:
+        levels = 0
+        while len(vertices) * 4 ** (levels + 1) <= target_vertices * 2:   # nearest in log scale
+            levels += 1
+        if levels:
+            name = "meshing_surface_subdivision_loop" if method == "loop" else "meshing_surface_subdivision_midpoint"
+            getattr(mesh_set, name)(iterations=levels, threshold=pymeshlab.PercentageValue(0))
+    result = mesh_set.current_mesh()
+    vertices = np.asarray(result.vertex_matrix(), np.float64)
+    faces = np.asarray(result.face_matrix(), np.int64)
+    return vertices, faces
 
 
 def closest_point_transfer(source_vertices: np.ndarray, source_faces: np.ndarray,

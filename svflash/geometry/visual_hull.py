@@ -34,12 +34,13 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from svflash.errors import UserError
+from svflash.geometry.surface import REMESH_METHODS, remesh
 
 __all__ = ["VisualHullError", "HullGrid", "mask_distance_maps", "estimate_bounds", "carve",
            "remove_small_components", "hull_surface", "poisson_refine", "signed_volume", "orient_outward",
            "REFINE_METHODS"]
 
-REFINE_METHODS = ("isotropic", "loop", "midpoint", "none")
+REFINE_METHODS = REMESH_METHODS
 _BAND_VOXELS = 3.0          # the field is clamped to +-3 voxels (enough for the smoothing)
 _MAX_PAIRS = 1 << 22        # voxel x photo pairs evaluated at once (~4M: ~200 MB of temporaries)
 _FAR = 1e6                  # the signed pixel distance of a mask with no boundary (all True / all False)
@@ -496,7 +497,7 @@ def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
 
 
-def _largest_piece(vertices: np.ndarray, faces: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+def largest_piece(vertices: np.ndarray, faces: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
     """The connected piece with the most faces (Poisson can leave small islands)."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -546,30 +547,11 @@ def poisson_refine(vertices: np.ndarray, faces: np.ndarray, depth: int = 7, targ
         mesh_set.generate_surface_reconstruction_screened_poisson(depth=int(depth), pointweight=float(screening),
                                                                   preclean=True, threads=int(threads))
         result = mesh_set.current_mesh()
-        vertices, faces = _largest_piece(np.asarray(result.vertex_matrix(), np.float64),
+        vertices, faces = largest_piece(np.asarray(result.vertex_matrix(), np.float64),
                                          np.asarray(result.face_matrix(), np.int64))
         faces = orient_outward(vertices, faces)
         mesh_set = pymeshlab.MeshSet()
     if method == "none" or target_vertices <= 0 or len(faces) == 0:
         return vertices, faces
-    mesh_set.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, face_matrix=faces))
-    if method == "isotropic":
-        corners = vertices[faces]
-        area = 0.5 * np.linalg.norm(np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]),
-                                    axis=1).sum()
-        # a closed mesh of equilateral triangles of edge e has ~ 2 A / (sqrt(3) e^2) vertices
-        edge = math.sqrt(2.0 * area / (math.sqrt(3.0) * target_vertices))
-        mesh_set.meshing_isotropic_explicit_remeshing(iterations=int(iterations),
-                                                      targetlen=pymeshlab.PureValue(edge),
-                                                      maxsurfdist=pymeshlab.PureValue(edge))
-    else:
-        levels = 0
-        while len(vertices) * 4 ** (levels + 1) <= target_vertices * 2:   # nearest in log scale
-            levels += 1
-        if levels:
-            name = "meshing_surface_subdivision_loop" if method == "loop" else "meshing_surface_subdivision_midpoint"
-            getattr(mesh_set, name)(iterations=levels, threshold=pymeshlab.PercentageValue(0))
-    result = mesh_set.current_mesh()
-    vertices = np.asarray(result.vertex_matrix(), np.float64)
-    faces = np.asarray(result.face_matrix(), np.int64)
+    vertices, faces = remesh(vertices, faces, target_vertices, method, iterations)
     return vertices, orient_outward(vertices, faces)

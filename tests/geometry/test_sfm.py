@@ -43,18 +43,6 @@ def render_scene(out: Path, count: int = COUNT, seed: int = 0):
     return cameras
 
 
-def umeyama(source: np.ndarray, target: np.ndarray):
-    """Similarity (scale, rotation, translation) minimising |s R source + t - target|^2."""
-    mu_s, mu_t = source.mean(0), target.mean(0)
-    a, b = source - mu_s, target - mu_t
-    u, d, vt = np.linalg.svd(b.T @ a / len(source))
-    sign = np.eye(3)
-    sign[2, 2] = np.sign(np.linalg.det(u @ vt))
-    rotation = u @ sign @ vt
-    scale = np.trace(np.diag(d) @ sign) / (a ** 2).sum(1).mean()
-    return scale, rotation, mu_t - scale * rotation @ mu_s
-
-
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory):
     root = tmp_path_factory.mktemp("sfm_scene")
@@ -84,7 +72,7 @@ def test_registers_and_recovers_poses(scene, sfm_result):
     index = [int(name[5:8]) for name in result["registered"]]
     true_centres = cameras.centres.numpy()[index]
     recovered = np.stack([-p.world_to_camera[:3, :3].T @ p.world_to_camera[:3, 3] for p in (poses[n] for n in result["registered"])])
-    scale, rotation, shift = umeyama(recovered, true_centres)
+    scale, rotation, shift = sfm.similarity_transform(recovered, true_centres)
     aligned = scale * recovered @ rotation.T + shift
     residual = np.linalg.norm(aligned - true_centres, axis=1)
     print(f"registered {len(poses)}/{COUNT}, centre residual RMS {np.sqrt((residual ** 2).mean()) / DISTANCE:.2%} "
@@ -95,6 +83,24 @@ def test_registers_and_recovers_poses(scene, sfm_result):
     true_focal = 0.5 * RESOLUTION / math.tan(math.radians(FOV) / 2)
     focals = np.array([p.intrinsics[0, 0] for p in poses.values()])
     assert np.abs(focals / true_focal - 1).max() < 0.05, focals
+
+
+def test_scale_to_camera_distance_gives_capture_units(scene, sfm_result, tmp_path):
+    """After scaling to the measured camera distance, the similarity to the true cameras has scale 1."""
+    from svflash.io.colmap import read_model
+
+    _, cameras = scene
+    model = tmp_path / "model"
+    shutil.copytree(sfm_result["model_dir"], model)
+    factor = sfm.scale_to_camera_distance(model, DISTANCE)
+    poses = read_model(model)
+    names = sorted(poses)
+    recovered = np.stack([-poses[n].world_to_camera[:3, :3].T @ poses[n].world_to_camera[:3, 3] for n in names])
+    true_centres = cameras.centres.numpy()[[int(n[5:8]) for n in names]]
+    scale, _, _ = sfm.similarity_transform(recovered, true_centres)
+    assert factor > 0 and abs(scale - 1.0) < 0.02, (factor, scale)
+    with pytest.raises(UserError, match="camera_distance"):
+        sfm.scale_to_camera_distance(model, 0.0)
 
 
 def test_noise_images_are_unregistered_and_left_out(scene, tmp_path):
@@ -197,3 +203,28 @@ def test_colmap_init_stage(scene, tmp_path, monkeypatch):
     assert state.info["sfm_registered"] == len(loaded) >= 36
     assert state.info["mvs"] is False and state.info["init_fallback"].startswith("visual_hull")
     assert len(state.faces) > 100
+
+
+def test_run_from_photos_and_masks_alone(scene, tmp_path):
+    """`svflash run capture=DIR output=OUT` with no poses and no mesh: init=auto runs SfM, starts
+    from the visual hull (no CUDA here) and finishes an iteration."""
+    import json
+
+    from svflash.cli import main
+
+    root, _ = scene
+    capture = tmp_path / "photos_only"
+    capture.mkdir()
+    for name in ("images", "masks", "flash.yaml"):
+        (capture / name).symlink_to(root / name)
+    output = tmp_path / "out"
+    code = main(["run", f"capture={capture}", f"output={output}", "pipeline.max_iterations=1", "progress=false",
+                 "init.target_vertices=3000", "init.resolution=64"])
+    assert code == 0
+    metrics = json.loads((output / "metrics.json").read_text())
+    assert metrics["init"]["init_choice"] == "colmap"
+    assert metrics["init"]["sfm_registered"] >= 36 and metrics["init"]["mvs"] is False
+    assert metrics["init"]["init_fallback"].startswith("visual_hull")
+    assert (output / "sfm" / "sparse" / "0").is_dir() and (output / "mesh.ply").is_file()
+    assert len(metrics["iterations"]) == 1 and metrics["iterations"][0]["test_rmse"] > 0
+    assert not (capture / "sparse").exists()  # nothing written into the user's capture

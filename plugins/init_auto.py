@@ -1,0 +1,72 @@
+"""``init=auto`` (the default): the start that fits what the capture holds.
+
+- the capture has a mesh (``mesh.ply`` / ``mesh.obj``, e.g. a phone scan): ``init=mesh``;
+- it has no COLMAP model (photos + masks alone): ``init=colmap`` (SfM with pycolmap, then
+  dense MVS where a CUDA build and a GPU exist, else the visual hull);
+- it has a model but no mesh: ``init=visual_hull``.
+
+The choice is logged and stored in metrics.json (``init.init_choice``). Pick one of those
+stages by name to force it.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+from svflash.config import value_range
+from svflash.registry import get_stage, register
+from svflash.stage import Stage
+from svflash.types import Capture, State
+
+__all__ = ["AutoInit", "choose_init"]
+
+log = logging.getLogger(__name__)
+
+
+def choose_init(capture_dir: Path, sfm_ran: bool) -> str:
+    """``mesh``, ``colmap`` or ``visual_hull`` for a capture directory (see the module docstring)."""
+    from svflash_plugins.init_mesh import DEFAULT_NAMES
+
+    if any((Path(capture_dir) / name).is_file() for name in DEFAULT_NAMES):
+        return "mesh"
+    return "colmap" if sfm_ran else "visual_hull"
+
+
+@register("init", "auto")
+class AutoInit(Stage):
+    """The capture's mesh if it has one; else SfM (no poses) or the visual hull (posed)."""
+
+    @dataclass
+    class Config:
+        target_vertices: int = value_range(40000, 0, 10_000_000, help="about how many vertices for a hull or "
+                                                                      "MVS start (a given mesh is kept as is)")
+        resolution: int = value_range(128, 16, 512, help="visual hull voxels along the longest side")
+        camera_distance: float = value_range(0.0, 0.0, None, help="SfM only: typical camera-to-object distance "
+                                             "in capture units, to scale the SfM model")
+
+    outputs = ("vertices", "faces", "normals", "basis", "weights", "observations", "iteration", "info")
+
+    @classmethod
+    def prepare(cls, capture_dir, output_dir, cfg=None, progress: bool = True) -> Path:
+        from svflash.io.colmap import find_model_dir
+
+        cfg = cls(cfg).cfg
+        if find_model_dir(Path(capture_dir)) is not None:
+            return Path(capture_dir)
+        colmap = get_stage("init", "colmap")
+        log.info("init=auto: %s has no COLMAP model; running SfM (init=colmap)", capture_dir)
+        return colmap.prepare(capture_dir, output_dir, {"camera_distance": cfg.camera_distance}, progress)
+
+    def __call__(self, capture: Capture, state=None) -> State:
+        root = Path(capture.source) if capture.source else Path.cwd()
+        sfm_ran = (root.parent / "sfm.json").is_file()
+        choice = choose_init(root, sfm_ran)
+        options = {"mesh": {},
+                   "colmap": {"target_vertices": self.cfg.target_vertices, "resolution": self.cfg.resolution,
+                              "camera_distance": self.cfg.camera_distance},
+                   "visual_hull": {"target_vertices": self.cfg.target_vertices,
+                                   "resolution": self.cfg.resolution}}[choice]
+        log.info("init=auto: starting with init=%s", choice)
+        result = get_stage("init", choice)(options)(capture, None)
+        return result.replace(info={**result.info, "init_choice": choice})
