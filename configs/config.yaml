@@ -8,7 +8,7 @@ defaults:
   - brdf: basis
   - weights: qp
   - normals: lsq
-  - geometry: none
+  - geometry: poisson
 
 capture: ???
 output: ???

@@ -1,6 +1,8 @@
 """``init=auto`` (the default): the start that fits what the capture holds.
 
-- the capture has a mesh (``mesh.ply`` / ``mesh.obj``, e.g. a phone scan): ``init=mesh``;
+- ``init.path=FILE`` is given, or the capture has a mesh (``mesh.ply`` / ``mesh.obj``, e.g. a
+  phone scan): ``init=mesh`` (``init.path`` and ``init.subdivisions`` mean what they mean there,
+  so commands written for the earlier default ``init=mesh`` keep working);
 - it has no COLMAP model (photos + masks alone): ``init=colmap`` (SfM with pycolmap, then
   dense MVS where a CUDA build and a GPU exist, else the visual hull);
 - it has a model but no mesh: ``init=visual_hull``.
@@ -39,6 +41,8 @@ class AutoInit(Stage):
 
     @dataclass
     class Config:
+        path: str = ""
+        subdivisions: int = value_range(0, 0, 4, help="init=mesh: midpoint subdivision levels")
         target_vertices: int = value_range(40000, 0, 10_000_000, help="about how many vertices for a hull or "
                                                                       "MVS start (a given mesh is kept as is)")
         resolution: int = value_range(128, 16, 512, help="visual hull voxels along the longest side")
@@ -61,8 +65,8 @@ class AutoInit(Stage):
     def __call__(self, capture: Capture, state=None) -> State:
         root = Path(capture.source) if capture.source else Path.cwd()
         sfm_ran = (root.parent / "sfm.json").is_file()
-        choice = choose_init(root, sfm_ran)
-        options = {"mesh": {},
+        choice = "mesh" if self.cfg.path else choose_init(root, sfm_ran)
+        options = {"mesh": {"path": self.cfg.path, "subdivisions": self.cfg.subdivisions},
                    "colmap": {"target_vertices": self.cfg.target_vertices, "resolution": self.cfg.resolution,
                               "camera_distance": self.cfg.camera_distance},
                    "visual_hull": {"target_vertices": self.cfg.target_vertices,
