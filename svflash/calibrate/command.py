@@ -1,0 +1,169 @@
+"""``svflash calibrate``: intrinsics from checkerboard photos, the flash from chrome balls.
+
+    svflash calibrate checkerboard=DIR balls=DIR ball_radius_mm=25 [pattern=9x6 square_mm=25]
+                      [board=DIR] [out=flash.yaml] [report=FILE.json] [units=m]
+
+Writes ``flash.yaml`` in the capture format (the flash position in the camera frame, in
+``units``; the intensity given by ``intensity=``; the angular falloff when ``board=`` photos
+are given) and a JSON report (intrinsics, RMS reprojection error, every ball's line and its
+residual).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import List, Optional
+
+import numpy as np
+
+from svflash.calibrate.chrome_ball import (BallObservation, centre_on_board, closest_point_to_lines, detect_balls,
+                                           highlight_centroid, reflected_line, silhouette_points,
+                                           sphere_from_silhouette)
+from svflash.calibrate.intrinsics import (CalibrationError, Intrinsics, board_pose, calibrate_intrinsics,
+                                          find_corners, list_photos, parse_pattern, pixel_rays,
+                                          read_grey)
+from svflash.config import choices, value_range
+
+__all__ = ["CalibrateOptions", "FlashEstimate", "estimate_flash", "write_flash_yaml", "command_calibrate"]
+
+UNIT_PER_MM = {"m": 1e-3, "cm": 0.1, "mm": 1.0}
+
+
+@dataclass
+class CalibrateOptions:
+    """Options of ``svflash calibrate`` (its ``key=value`` arguments)."""
+    checkerboard: str = ""          # folder or glob of checkerboard photos (default: the ball photos)
+    balls: str = ""                 # folder or glob of photos of chrome balls beside the checkerboard
+    board: str = ""                 # optional: photos of a white diffuse board (with the checkerboard) for the falloff
+    pattern: str = "9x6"            # inner corners, columns x rows
+    square_mm: float = value_range(25.0, 1e-3, None)
+    ball_radius_mm: float = value_range(0.0, 0.0, None)
+    distortion: str = choices("radial", "none", "full", help="lens distortion model of the intrinsics")
+    balls_on_board: bool = True     # the balls rest on the board: centre at one radius above its plane
+    min_ball_radius_px: float = value_range(8.0, 2.0, None)
+    falloff_bins: int = value_range(8, 2, 90)
+    units: str = choices("m", "cm", "mm")
+    intensity: List[float] = field(default_factory=lambda: [1.0, 1.0, 1.0])
+    out: str = "flash.yaml"
+    report: str = ""                # default: calibration.json beside out
+    progress: bool = True
+
+
+@dataclass(frozen=True)
+class FlashEstimate:
+    """The flash position (camera frame, mm) and the lines it was triangulated from."""
+    position: np.ndarray
+    residuals: np.ndarray
+    observations: tuple
+
+    def as_dict(self) -> dict:
+        lines = [{"photo": o.photo, "circle_px": [o.circle.x, o.circle.y, o.circle.radius],
+                  "centre_mm": o.centre.tolist(), "highlight_px": o.highlight.tolist(),
+                  "residual_mm": float(r)} for o, r in zip(self.observations, self.residuals)]
+        return {"position_mm": self.position.tolist(), "residual_mm_rms": float(np.sqrt(np.mean(self.residuals ** 2))),
+                "residual_mm_max": float(self.residuals.max()), "lines": lines}
+
+
+def observe_balls(path: Path, intrinsics: Intrinsics, radius: float, pattern, square: float, on_board: bool,
+                  min_radius_px: float) -> List[BallObservation]:
+    """Every chrome ball of one photo with its line towards the flash."""
+    grey = read_grey(path)
+    pose = None
+    if on_board:
+        corners = find_corners(grey, pattern)
+        if corners is None:
+            raise CalibrationError(f"{path}: no checkerboard of {pattern[0]}x{pattern[1]} inner corners found "
+                                   "beside the balls; check pattern=, or set balls_on_board=false to place the "
+                                   "balls by their outline alone")
+        pose = board_pose(corners, pattern, square, intrinsics)
+    circles = detect_balls(grey, min_radius_px)
+    if not circles:
+        raise CalibrationError(f"{path}: no chrome ball found (a round dark disc of radius >= {min_radius_px} px "
+                               "against a brighter background); photograph the balls in a dark room with the "
+                               "flash only, or lower min_ball_radius_px=")
+    found = []
+    for circle in circles:
+        edge = silhouette_points(grey, circle)
+        centre, axis = sphere_from_silhouette(pixel_rays(edge, intrinsics), radius)
+        if pose is not None:
+            centre = centre_on_board(axis, radius, pose)
+        highlight = highlight_centroid(grey, circle)
+        if highlight is None:
+            continue
+        origin, direction = reflected_line(highlight, centre, radius, intrinsics)
+        found.append(BallObservation(str(path), circle, centre, highlight, origin, direction))
+    return found
+
+
+def estimate_flash(files, intrinsics: Intrinsics, radius: float, pattern, square: float, on_board: bool = True,
+                   min_radius_px: float = 8.0, progress: bool = True) -> FlashEstimate:
+    """Triangulate the flash (camera frame, mm) from the chrome-ball photos ``files``."""
+    from svflash.progress import progress_bar
+
+    observations = []
+    for path in progress_bar(files, "chrome balls", enabled=progress):
+        observations += observe_balls(Path(path), intrinsics, radius, pattern, square, on_board, min_radius_px)
+    origins = np.array([o.origin for o in observations]).reshape(-1, 3)
+    directions = np.array([o.direction for o in observations]).reshape(-1, 3)
+    position, residuals = closest_point_to_lines(origins, directions)
+    return FlashEstimate(position, residuals, tuple(observations))
+
+
+def write_flash_yaml(path: Path, position_mm: np.ndarray, intensity: List[float], units: str,
+                     falloff: Optional[tuple] = None) -> None:
+    """``flash.yaml`` in the capture format (position converted from mm to ``units``)."""
+    import yaml
+
+    data = {"position": [float(v) * UNIT_PER_MM[units] for v in position_mm],
+            "intensity": [float(v) for v in intensity]}
+    if falloff is not None:
+        data["falloff"] = {"angles_deg": [float(a) for a in falloff[0]], "values": [float(v) for v in falloff[1]]}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(f"# svflash calibrate: the flash in the camera frame (x right, y down, z forward), {units}\n"
+                    + yaml.safe_dump(data, default_flow_style=None, sort_keys=False))
+
+
+def command_calibrate(arguments: List[str]) -> int:
+    from svflash.cli import parse_options
+
+    options = parse_options(CalibrateOptions, arguments, "calibrate")
+    pattern = parse_pattern(options.pattern)
+    if not options.checkerboard and not options.balls:
+        raise CalibrationError("svflash calibrate needs checkerboard=DIR (intrinsics) and/or balls=DIR (the flash)")
+    if options.balls and options.ball_radius_mm <= 0:
+        raise CalibrationError("balls= needs ball_radius_mm=R, the chrome balls' radius in millimetres")
+    if len(options.intensity) != 3:
+        raise CalibrationError(f"intensity={options.intensity}: give three values, e.g. intensity=[1,1,1]")
+    files = list_photos(options.checkerboard, "checkerboard") if options.checkerboard else []
+    files += list_photos(options.balls, "balls") if options.balls and options.balls_on_board else []
+    if not files:
+        raise CalibrationError("balls_on_board=false needs checkerboard=DIR for the intrinsics")
+    intrinsics = calibrate_intrinsics(files, pattern, options.square_mm, key="checkerboard/balls",
+                                      distortion=options.distortion, progress=options.progress)
+    print(f"intrinsics from {len(intrinsics.photos)} photos: fx {intrinsics.matrix[0, 0]:.2f} fy "
+          f"{intrinsics.matrix[1, 1]:.2f} cx {intrinsics.matrix[0, 2]:.2f} cy {intrinsics.matrix[1, 2]:.2f} px "
+          f"(OpenCV pixel centres), RMS reprojection {intrinsics.rms_px:.3f} px")
+    report = {"intrinsics": intrinsics.as_dict(), "pattern": list(pattern), "square_mm": options.square_mm}
+    out = Path(options.out)
+    report_path = Path(options.report) if options.report else out.parent / "calibration.json"
+    if options.balls:
+        flash = estimate_flash(list_photos(options.balls, "balls"), intrinsics, options.ball_radius_mm, pattern,
+                               options.square_mm, options.balls_on_board, options.min_ball_radius_px,
+                               options.progress)
+        falloff = None
+        if options.board:
+            from svflash.calibrate.falloff import fit_falloff_from_photos
+            falloff = fit_falloff_from_photos(list_photos(options.board, "board"), intrinsics, flash.position,
+                                              pattern, options.square_mm, options.falloff_bins)
+            report["falloff"] = {"angles_deg": list(falloff[0]), "values": list(falloff[1])}
+        write_flash_yaml(out, flash.position, options.intensity, options.units, falloff)
+        report["flash"] = flash.as_dict()
+        summary = flash.as_dict()
+        print(f"flash at {np.round(flash.position, 2).tolist()} mm in the camera frame from {len(flash.residuals)} "
+              f"lines; residual RMS {summary['residual_mm_rms']:.3f} mm, max {summary['residual_mm_max']:.3f} mm; "
+              f"wrote {out}")
+    report_path.parent.mkdir(parents=True, exist_ok=True)
+    report_path.write_text(json.dumps(report, indent=1))
+    print(f"wrote {report_path}")
+    return 0
