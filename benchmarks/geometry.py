@@ -2,7 +2,8 @@
 
     python benchmarks/geometry.py [--photos 72] [--test-photos 8] [--resolution 512]
         [--relief 0.0005] [--iterations 6] [--plugins poisson,nehab] [--spp 64]
-        [--variant scalar_rgb|llvm_ad_rgb] [--json FILE] [--keep DIR]
+        [--variant scalar_rgb|llvm_ad_rgb] [--poses true,sfm] [--sfm-label-cells 12000] [--sfm-materials 6]
+        [--json FILE] [--keep DIR]
 
 A ~10 cm sphere with bumps and ridges of ``--relief`` metres (0.5 mm) and three rough-plastic
 materials is rendered by Mitsuba 3 (benchmarks/mitsuba_capture.py: an independent renderer)
@@ -15,7 +16,18 @@ the initial / final mesh (symmetric: both directions' vertex-to-surface distance
 extra views (rendered by svflash, inside the masks, peak = 99th percentile of the photos),
 iterations until the stop, seconds per stage and in total.
 Targets: distance_ratio <= 0.5; held-out PSNR >= 30 dB; a whole run <= 10 minutes.
-Not done here (yet): the same with SfM poses instead of the true ones.
+
+``--poses sfm`` repeats each plugin with poses from structure from motion instead of the true
+ones: SIFT needs texture, which the few large material regions of the first capture lack
+(SfM registers none of them), so a second capture of the same shape is rendered with a
+patchwork of ``--sfm-materials`` materials in ``--sfm-label-cells`` Voronoi cells (with 3
+materials in 4000 cells SfM registered only 3 of the 72 photos; with 6 in 12000, all 72), its
+``sparse/`` left out,
+and ``svflash run init=colmap init.camera_distance=0.35`` (the rig's camera distance, as a
+user would measure it, fixing SfM's scale) poses it. To compare with the truth, the SfM frame
+is mapped onto the true one by the similarity of the camera centres (Umeyama; its residual
+is reported), applied to the initial and final meshes; the held-out views are rendered from
+the aligned result. Reported under ``"<plugin>_sfm"`` in the JSON.
 """
 from __future__ import annotations
 
@@ -27,6 +39,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from typing import Optional
 
 import numpy as np
 
@@ -60,17 +74,62 @@ def held_out_psnr(result: Path, views: Path, work: Path) -> float:
     return 20 * math.log10(max(peaks) / math.sqrt(squared / count))
 
 
-def run_plugin(plugin: str, capture: Path, output: Path, iterations: int) -> dict:
+def camera_centres(model_dir: Path) -> dict:
+    from svflash.io.colmap import read_model
+
+    return {name: -pose.world_to_camera[:3, :3].T @ pose.world_to_camera[:3, 3]
+            for name, pose in read_model(model_dir).items()}
+
+
+def sfm_alignment(sfm_model: Path, true_model: Path) -> dict:
+    """The similarity taking SfM's frame onto the true one, from the shared photos' camera centres."""
+    from svflash.geometry.sfm import similarity_transform
+
+    recovered, truth = camera_centres(sfm_model), camera_centres(true_model)
+    names = sorted(set(recovered) & set(truth))
+    source = np.stack([recovered[n] for n in names])
+    target = np.stack([truth[n] for n in names])
+    scale, rotation, shift = similarity_transform(source, target)
+    residual = np.linalg.norm(scale * source @ rotation.T + shift - target, axis=1)
+    return {"scale": scale, "rotation": rotation, "translation": shift, "photos": len(names),
+            "centre_rms_m": float(np.sqrt((residual ** 2).mean())), "centre_max_m": float(residual.max())}
+
+
+def aligned_mesh(mesh: dict, alignment: Optional[dict]) -> dict:
+    if alignment is None:
+        return mesh
+    vertices = alignment["scale"] * mesh["vertices"] @ alignment["rotation"].T + alignment["translation"]
+    return {**mesh, "vertices": vertices}
+
+
+def align_result(result: Path, alignment: dict, out: Path) -> Path:
+    """A copy of a result directory with its mesh and normals mapped into the true frame."""
+    import torch
+
+    from svflash.io.result import load_result, save_result
+
+    state, extra = load_result(result, dtype=torch.float64)
+    rotation = torch.as_tensor(alignment["rotation"])
+    vertices = alignment["scale"] * state.vertices @ rotation.T + torch.as_tensor(alignment["translation"])
+    normals = None if state.normals is None else state.normals @ rotation.T
+    save_result(out, state.replace(vertices=vertices, normals=normals, observations=None))
+    return out
+
+
+def run_plugin(plugin: str, capture: Path, output: Path, iterations: int, sfm: bool = False,
+               camera_distance: float = 0.35) -> dict:
     from svflash.api import run
     from svflash.io.result import load_mesh
 
+    init = ["init=colmap", f"init.camera_distance={camera_distance}"] if sfm else ["init=visual_hull"]
     tick = time.perf_counter()
-    metrics = run(capture, output, ["init=visual_hull", f"geometry={plugin}", f"pipeline.max_iterations={iterations}",
+    metrics = run(capture, output, [*init, f"geometry={plugin}", f"pipeline.max_iterations={iterations}",
                                     "progress=false"])
     seconds = time.perf_counter() - tick
     truth = load_mesh(capture / "ground_truth" / "mesh.ply")
-    initial = symmetric_distance(load_mesh(output / "init_mesh.ply"), truth)
-    final = symmetric_distance(load_mesh(output / "mesh.ply"), truth)
+    alignment = sfm_alignment(output / "sfm" / "capture" / "sparse" / "0", capture / "true_sparse") if sfm else None
+    initial = symmetric_distance(aligned_mesh(load_mesh(output / "init_mesh.ply"), alignment), truth)
+    final = symmetric_distance(aligned_mesh(load_mesh(output / "mesh.ply"), alignment), truth)
     stages = {}
     for record in metrics["iterations"]:
         for kind, value in record["seconds"].items():
@@ -80,7 +139,32 @@ def run_plugin(plugin: str, capture: Path, output: Path, iterations: int) -> dic
             "distance_ratio": final["mean"] / initial["mean"], "iterations": len(metrics["iterations"]),
             "best_iteration": metrics["best_iteration"], "stopped": metrics["stopped"], "seconds": seconds,
             "init_seconds": metrics["init"]["seconds"], "stage_seconds": stages,
-            "test_psnr_per_iteration": [r.get("test_psnr_db") for r in metrics["iterations"]]}
+            "test_psnr_per_iteration": [r.get("test_psnr_db") for r in metrics["iterations"]],
+            "poses": "sfm" if sfm else "true",
+            **({"sfm_registered": metrics["init"].get("sfm_registered"),
+                "sfm_unregistered": metrics["init"].get("sfm_unregistered"),
+                "sfm_alignment": {k: alignment[k] for k in ("scale", "photos", "centre_rms_m", "centre_max_m")}}
+               if sfm else {})}
+
+
+def sfm_capture(root: Path, args) -> Path:
+    """A textured capture of the same shape without its COLMAP model (poses left to SfM);
+    the true model is kept aside as ``true_sparse`` for the comparison only."""
+    from mitsuba_capture import render_capture
+
+    textured = root / "capture_textured"
+    if not (textured / "sparse").is_dir():
+        render_capture(textured, mesh="sphere", photos=args.photos, resolution=args.resolution, spp=args.spp,
+                       relief=args.relief, variant=args.variant, test_photos=args.test_photos, progress=True,
+                       label_cells=args.sfm_label_cells, materials=args.sfm_materials)
+    capture = root / "capture_sfm"
+    if not capture.is_dir():
+        capture.mkdir()
+        for name in ("images", "masks", "flash.yaml", "capture.yaml", "ground_truth", "test_views"):
+            if (textured / name).exists():
+                (capture / name).symlink_to((textured / name).resolve())
+        (capture / "true_sparse").symlink_to((textured / "sparse" / "0").resolve())
+    return capture
 
 
 def main() -> None:
@@ -93,6 +177,9 @@ def main() -> None:
     parser.add_argument("--plugins", default="poisson,nehab")
     parser.add_argument("--spp", type=int, default=64)
     parser.add_argument("--variant", default="scalar_rgb")
+    parser.add_argument("--poses", default="true,sfm", help="true, sfm or both (true,sfm)")
+    parser.add_argument("--sfm-label-cells", type=int, default=12000)
+    parser.add_argument("--sfm-materials", type=int, default=6)
     parser.add_argument("--json", default="")
     parser.add_argument("--keep", default="")
     args = parser.parse_args()
@@ -107,26 +194,35 @@ def main() -> None:
                        relief=args.relief, variant=args.variant, test_photos=args.test_photos, progress=True)
     render_seconds = time.perf_counter() - tick
     results = []
-    for plugin in args.plugins.split(","):
-        output = root / f"output_{plugin}"
-        result = run_plugin(plugin, capture, output, args.iterations)
-        result["held_out_psnr_db"] = held_out_psnr(output, capture / "test_views", output) \
-            if (capture / "test_views").is_dir() else None
-        results.append(result)
+    poses = args.poses.split(",")
+    for use_sfm in [False] * ("true" in poses) + [True] * ("sfm" in poses):
+        source = sfm_capture(root, args) if use_sfm else capture
+        for plugin in args.plugins.split(","):
+            name = f"{plugin}_sfm" if use_sfm else plugin
+            output = root / f"output_{name}"
+            result = run_plugin(plugin, source, output, args.iterations, sfm=use_sfm)
+            result["name"] = name
+            scored = output
+            if use_sfm:
+                alignment = sfm_alignment(output / "sfm" / "capture" / "sparse" / "0", source / "true_sparse")
+                scored = align_result(output, alignment, root / f"aligned_{name}")
+            result["held_out_psnr_db"] = held_out_psnr(scored, source / "test_views", scored) \
+                if (source / "test_views").is_dir() else None
+            results.append(result)
     print(f"capture: {args.photos} photos {args.resolution}x{args.resolution}, relief {args.relief * 1000:.2f} mm, "
           f"rendered in {render_seconds:.0f} s")
-    print(f"{'plugin':<8} {'init mean/max (mm)':>20} {'final mean/max (mm)':>20} {'ratio':>6} {'PSNR':>7} "
+    print(f"{'run':<12} {'init mean/max (mm)':>20} {'final mean/max (mm)':>20} {'ratio':>6} {'PSNR':>7} "
           f"{'iters':>5} {'seconds':>8}")
     for r in results:
-        print(f"{r['plugin']:<8} {r['initial_mean_distance'] * 1e3:>9.4f}/{r['initial_max_distance'] * 1e3:<9.3f} "
+        print(f"{r['name']:<12} {r['initial_mean_distance'] * 1e3:>9.4f}/{r['initial_max_distance'] * 1e3:<9.3f} "
               f"{r['final_mean_distance'] * 1e3:>9.4f}/{r['final_max_distance'] * 1e3:<9.3f} {r['distance_ratio']:>6.3f} "
               f"{(r['held_out_psnr_db'] or float('nan')):>7.2f} {r['iterations']:>5} {r['seconds']:>8.0f}")
-        print("         seconds per stage: " + ", ".join(f"{k} {v:.0f}" for k, v in r["stage_seconds"].items()))
+        print("             seconds per stage: " + ", ".join(f"{k} {v:.0f}" for k, v in r["stage_seconds"].items()))
     if args.json:
         Path(args.json).write_text(json.dumps({
             "capture": {"photos": args.photos, "test_photos": args.test_photos, "resolution": args.resolution,
                         "relief_m": args.relief, "render_seconds": render_seconds},
-            **{r["plugin"]: r for r in results}}, indent=1))
+            **{r["name"]: r for r in results}}, indent=1))
     if not args.keep:
         shutil.rmtree(root, ignore_errors=True)
 

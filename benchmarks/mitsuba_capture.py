@@ -6,7 +6,7 @@
 
     python benchmarks/mitsuba_capture.py --out DIR [--mesh bumpy_sphere|sphere|torus|twisted_box|FILE]
         [--photos 24] [--test-photos 0] [--resolution 256] [--spp 64] [--materials 3] [--seed 0]
-        [--relief 0.0] [--variant scalar_rgb|llvm_ad_rgb] [--json FILE]
+        [--relief 0.0] [--label-cells 0] [--variant scalar_rgb|llvm_ad_rgb] [--json FILE]
 
 or ``render_capture(out, ...)`` from Python. Writes the svflash capture format (README,
 "The capture directory"): ``images/view_000.exr`` (linear float32), ``masks/view_000.png``,
@@ -270,12 +270,24 @@ def prepare_geometry(mesh: str = "bumpy_sphere", relief: float = 0.0, seed: int 
 
 # ------------------------------------------------------------------------------------ materials
 
-def material_labels(points: np.ndarray, count: int, seed: int) -> np.ndarray:
-    """``(N,)`` int label in ``0..count-1`` of ``points`` ``(N, 3)``: the argmax of ``count`` random smooth
-    sinusoidal fields of the point (normalised by the object's size), so regions are smooth blobs."""
+def material_labels(points: np.ndarray, count: int, seed: int, cells: int = 0) -> np.ndarray:
+    """``(N,)`` int label in ``0..count-1`` of ``points`` ``(N, 3)``.
+
+    ``cells`` = 0: the argmax of ``count`` random smooth sinusoidal fields of the point
+    (normalised by the object's size), so regions are a few smooth blobs. ``cells`` > 0: a
+    random label per cell of the Voronoi diagram of ``cells`` random sites in the object's
+    bounding cube: an irregular patchwork (cells of about SIZE / cells^(1/3)), texture that
+    SIFT can match, still one of the ``count`` materials everywhere.
+    """
     if count <= 1:
         return np.zeros(len(points), dtype=np.int64)
     generator = np.random.default_rng(seed + 5)
+    if cells > 0:
+        from scipy.spatial import cKDTree
+
+        sites = generator.uniform(-0.6 * SIZE, 0.6 * SIZE, size=(cells, 3))
+        site_labels = generator.integers(0, count, size=cells)
+        return site_labels[cKDTree(sites).query(points)[1]].astype(np.int64)
     frequencies = generator.normal(size=(count, 3)) * 3.0 / (0.5 * SIZE)
     phases = generator.uniform(0, 2 * np.pi, size=count)
     return np.argmax(np.sin(points @ frequencies.T + phases), axis=1).astype(np.int64)
@@ -404,7 +416,7 @@ def _names(count: int) -> List[str]:
 
 def render_capture(out, mesh: str = "bumpy_sphere", photos: int = 24, resolution: int = 256, spp: int = 64,
                    materials: int = 3, seed: int = 0, relief: float = 0.0, variant: str = "scalar_rgb",
-                   progress: bool = True, test_photos: int = 0) -> dict:
+                   progress: bool = True, test_photos: int = 0, label_cells: int = 0) -> dict:
     """Render a capture with Mitsuba into ``out`` (see the module docstring); returns a summary dict."""
     import torch
 
@@ -417,8 +429,8 @@ def render_capture(out, mesh: str = "bumpy_sphere", photos: int = 24, resolution
     start = time.perf_counter()
     out = Path(out)
     vertices, faces, normals = prepare_geometry(mesh, relief, seed)
-    vertex_labels = material_labels(vertices, materials, seed)
-    face_labels = material_labels(vertices[faces].mean(axis=1), materials, seed)
+    vertex_labels = material_labels(vertices, materials, seed, label_cells)
+    face_labels = material_labels(vertices[faces].mean(axis=1), materials, seed, label_cells)
     material_list = random_materials(materials, seed)
     parts = split_by_label(vertices, faces, normals, face_labels)
     intensity = well_exposed_intensity()
@@ -461,7 +473,8 @@ def render_capture(out, mesh: str = "bumpy_sphere", photos: int = 24, resolution
     (out / "ground_truth" / "materials.json").write_text(json.dumps(document, indent=1))
     total = time.perf_counter() - start
     return {"out": str(out), "mesh": mesh, "photos": photos, "test_photos": test_photos, "resolution": resolution,
-            "spp": spp, "variant": variant, "materials": materials, "relief_m": relief,
+            "spp": spp, "variant": variant, "materials": materials, "label_cells": label_cells,
+            "relief_m": relief,
             "relief_wavelength_m": RELIEF_WAVELENGTH if relief > 0 else None,
             "vertices": int(len(vertices)), "faces": int(len(faces)), "intensity_w_per_sr": intensity,
             "seconds": total, "geometry_seconds": geometry_seconds, "render_seconds": render_seconds,
@@ -498,11 +511,13 @@ def main(argv: Optional[Sequence[str]] = None) -> dict:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--relief", type=float, default=0.0)
     parser.add_argument("--variant", default="scalar_rgb", choices=VARIANTS)
+    parser.add_argument("--label-cells", type=int, default=0,
+                        help="0: a few large material regions; N: a patchwork of N Voronoi cells SfM can match")
     parser.add_argument("--json", default="")
     args = parser.parse_args(argv)
     summary = render_capture(args.out, mesh=args.mesh, photos=args.photos, resolution=args.resolution, spp=args.spp,
                              materials=args.materials, seed=args.seed, relief=args.relief, variant=args.variant,
-                             test_photos=args.test_photos)
+                             test_photos=args.test_photos, label_cells=args.label_cells)
     rows = summary_rows(summary)
     width = max(len(name) for name, _ in rows)
     for name, value in rows:

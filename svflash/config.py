@@ -84,6 +84,8 @@ class PipelineConfig:
     test_fraction: float = value_range(0.1, 0.0, 0.9, help="fraction of photos held out")
     split_seed: int = 0
     stop_when_test_rises: bool = True
+    patience: int = value_range(1, 1, 100, help="stop after this many iterations in a row without a new best "
+                                                "test RMSE (1: at the first rise, METHOD.md's rule)")
     resume: bool = True
 
 

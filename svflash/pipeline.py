@@ -117,6 +117,11 @@ def _photometric(state: State, capture: Capture, progress: bool) -> Dict[str, Op
     return result
 
 
+def patience_spent(iteration: int, best_iteration: int, patience: int) -> bool:
+    """Whether to stop: ``patience`` iterations in a row have passed without a new best test RMSE."""
+    return iteration - best_iteration >= patience
+
+
 def run_pipeline(cfg, output: Path) -> dict:
     """Run the configured reconstruction and write its outputs into ``output``.
 
@@ -208,9 +213,13 @@ def run_pipeline(cfg, output: Path) -> dict:
         if test_rmse is None or test_rmse <= best_test:
             best, best_test = state, (test_rmse if test_rmse is not None else best_test)
         elif cfg.pipeline.stop_when_test_rises:
-            stopped = {"reason": "test RMSE rose", "iteration": record["iteration"],
-                       "best_iteration": best.iteration}
-            log.info("test RMSE rose at iteration %d; keeping iteration %d", record["iteration"], best.iteration)
+            if patience_spent(record["iteration"], best.iteration, cfg.pipeline.patience):
+                stopped = {"reason": "test RMSE rose", "iteration": record["iteration"],
+                           "best_iteration": best.iteration}
+                log.info("test RMSE rose at iteration %d; keeping iteration %d", record["iteration"], best.iteration)
+            else:
+                log.info("test RMSE rose at iteration %d (best: iteration %d); going on (pipeline.patience=%d)",
+                         record["iteration"], best.iteration, cfg.pipeline.patience)
         metrics["stopped"] = stopped
         _checkpoint(output, state, metrics, best)
     if stopped is None:

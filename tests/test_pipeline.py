@@ -88,3 +88,11 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, synthetic_capture):
     first, second = load_mesh(tmp_path / "whole" / "mesh.ply"), load_mesh(out / "mesh.ply")
     assert np.allclose(first["weights"], second["weights"], atol=1e-6)
     assert np.allclose(first["normals"], second["normals"], atol=1e-6)
+
+
+def test_patience_counts_iterations_since_the_best():
+    from svflash.pipeline import patience_spent
+
+    assert patience_spent(2, 1, 1)            # the paper's rule: stop at the first rise
+    assert not patience_spent(2, 1, 2) and patience_spent(3, 1, 2)
+    assert not patience_spent(3, 3, 1)        # a new best never stops
