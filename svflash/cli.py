@@ -1,14 +1,14 @@
 """The ``svflash`` command. Every subcommand takes Hydra-style ``key=value`` arguments.
 
     svflash run capture=DIR output=DIR [group=option] [key=value ...] [-m for sweeps]
-    svflash render result=DIR cameras=COLMAP_MODEL_DIR [lights=JSON] out=DIR [json=FILE]
+    svflash render result=DIR (cameras=COLMAP_MODEL_DIR | turntable=N) [lights=JSON] [envmap=EXR] out=DIR [json=FILE]
     svflash synth out=DIR [mesh=bumpy_sphere|sphere|torus|twisted_box|FILE] [num_photos=24 ...]
     svflash plugins [json=FILE]
     svflash export result=DIR format=exr|gltf|ply|all out=DIR
     svflash report result=DIR [out=FILE]
     svflash sweep-report DIR
     svflash check capture=DIR [json=FILE]
-    svflash calibrate ... out=flash.yaml
+    svflash calibrate checkerboard=DIR balls=DIR ball_radius_mm=R [board=DIR] out=flash.yaml
 
 User mistakes (bad keys, values, files) print one error naming the key or file and exit 2.
 """
@@ -26,7 +26,7 @@ __all__ = ["main"]
 
 COMMANDS = {
     "run": "run the configured reconstruction on a capture",
-    "render": "render a result for COLMAP cameras, lit by their flash or by given point lights",
+    "render": "render a result for COLMAP cameras or a turntable: flash, point, directional or env-map lights",
     "synth": "write a synthetic capture (with ground truth) in the capture format",
     "plugins": "list the registered stages, their distributions, and plugins that failed to load",
     "export": "export a result as textures (EXR), glTF 2.0 (.glb) and per-vertex PLY",
