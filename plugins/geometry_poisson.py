@@ -34,6 +34,7 @@ class PoissonGeometry(Stage):
         target_vertices: int = value_range(-1, -1, 10_000_000, help="remesh to about this many vertices "
                                            "(-1: as many as the current mesh; 0: as Poisson gives)")
         remesh: str = choices("isotropic", "loop", "none", help="how to reach target_vertices")
+        silhouettes: bool = True   # then a uniform offset along the normals that matches the masks' areas
 
     outputs = ("vertices", "faces", "normals", "weights", "observations", "info")
 
@@ -58,11 +59,15 @@ class PoissonGeometry(Stage):
             return torch.as_tensor(array, dtype=state.dtype, device=state.device)
 
         new_normals = safe_normalize(tensor(carried["normals"])) if "normals" in carried else None
+        from svflash.geometry.silhouette import silhouette_step
+
+        new_vertices, silhouette = silhouette_step(tensor(vertices), torch.as_tensor(faces, device=state.device),
+                                                   capture, self.cfg.silhouettes)
         new_weights = None
         if "weights" in carried:
             new_weights = tensor(carried["weights"]).clamp_min(0)
             new_weights = new_weights / new_weights.sum(-1, keepdim=True).clamp_min(1e-12)
         info = {"poisson_vertices": int(count), "vertices": int(len(vertices)), "faces": int(len(faces)),
-                "trimmed_vertices": int(trimmed)}
-        return state.replace(vertices=tensor(vertices), faces=torch.as_tensor(faces, device=state.device),
+                "trimmed_vertices": int(trimmed), **silhouette}
+        return state.replace(vertices=new_vertices, faces=torch.as_tensor(faces, device=state.device),
                              normals=new_normals, weights=new_weights, observations=None, info=info)

@@ -154,7 +154,7 @@ def test_bad_key_is_one_line_exit_2(capsys):
 
 
 def test_bracket_photos_are_reported(tmp_path):
-    from conftest import SHARED_DATA
+    from support import SHARED_DATA
     from svflash.synth import look_at
 
     root = tmp_path / "b"

@@ -259,7 +259,7 @@ def test_config_ranges_are_checked():
 
 def register_nehab(root: Path) -> dict:
     """``svflash-nehab`` as a distribution on PYTHONPATH (see conftest)."""
-    from conftest import register_plugin_distribution
+    from support import register_plugin_distribution
 
     return register_plugin_distribution(NEHAB, root)
 

@@ -11,7 +11,7 @@ EXAMPLE = REPO / "plugins" / "svflash_example"
 
 def register_example(root: Path) -> dict:
     """The example plugin as a distribution on PYTHONPATH (see conftest)."""
-    from conftest import register_plugin_distribution
+    from support import register_plugin_distribution
 
     return register_plugin_distribution(EXAMPLE, root)
 

@@ -8,7 +8,7 @@ from datetime import datetime, timedelta
 import numpy as np
 import pytest
 
-from conftest import SHARED_DATA
+from support import SHARED_DATA
 from svflash.io.capture import load_capture, plan_capture
 from svflash.io.colmap import read_model, write_model
 from svflash.io.exif import read_tags

@@ -7,7 +7,7 @@ import pytest
 import torch
 import yaml
 
-from conftest import make_synthetic
+from support import make_synthetic
 from svflash.io.capture import CaptureError, load_capture
 from svflash.io.colmap import read_model, write_model
 from svflash.io.images import read_image, srgb_to_linear, linear_to_srgb, write_exr, write_png

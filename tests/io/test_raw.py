@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import SHARED_DATA
+from support import SHARED_DATA
 from svflash.io.capture import CaptureError, load_capture, plan_capture
 from svflash.io.colmap import read_model, write_model
 from svflash.io.exif import read_tags

@@ -279,6 +279,7 @@ class NehabGeometry(Stage):
         solver: str = choices("direct", "cg", help="SuperLU on the normal equations, or preconditioned CG")
         motion: str = choices("free", "normal", help="free: 3 unknowns per vertex; normal: move only along "
                                                      "the vertex normal (no tangential drift)")
+        silhouettes: bool = True   # then a uniform offset along the normals that matches the masks' areas
 
     # the connectivity is fixed, so faces, normals and weights carry over unchanged; the
     # observations belong to the old positions and are dropped (the next observe remakes them)
@@ -288,6 +289,9 @@ class NehabGeometry(Stage):
         positions, facts = nehab_solve(state.vertices, state.faces, state.shading_normals(),
                                        self.cfg.position_weight, self.cfg.iterations, self.cfg.max_displacement,
                                        self.cfg.solver, self.cfg.motion)
+        from svflash.geometry.silhouette import silhouette_step
+
         vertices = torch.as_tensor(positions, dtype=state.dtype, device=state.device)
-        info = {f"nehab_{key}": value for key, value in facts.items()}
+        vertices, silhouette = silhouette_step(vertices, state.faces, capture, self.cfg.silhouettes)
+        info = {**{f"nehab_{key}": value for key, value in facts.items()}, **silhouette}
         return state.replace(vertices=vertices, observations=None, info=info)
