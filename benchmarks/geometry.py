@@ -2,7 +2,7 @@
 
     python benchmarks/geometry.py [--photos 72] [--test-photos 8] [--resolution 512]
         [--relief 0.0005] [--iterations 6] [--plugins poisson,nehab] [--spp 64]
-        [--variant scalar_rgb|llvm_ad_rgb] [--poses true,sfm] [--sfm-label-cells 12000] [--sfm-materials 6]
+        [--variant scalar_rgb|llvm_ad_rgb] [--poses true,sfm] [--stop rule,none] [--sfm-label-cells 12000] [--sfm-materials 6]
         [--json FILE] [--keep DIR]
 
 A ~10 cm sphere with bumps and ridges of ``--relief`` metres (0.5 mm) and three rough-plastic
@@ -16,6 +16,12 @@ the initial / final mesh (symmetric: both directions' vertex-to-surface distance
 extra views (rendered by svflash, inside the masks, peak = 99th percentile of the photos),
 iterations until the stop, seconds per stage and in total.
 Targets: distance_ratio <= 0.5; held-out PSNR >= 30 dB; a whole run <= 10 minutes.
+
+``--stop rule`` is METHOD.md's loop (stop when the held-out RMSE rises, keep the best
+iteration); ``--stop none`` runs all ``--iterations`` and keeps the last
+(``pipeline.stop_when_test_rises=false pipeline.keep=last``), reported as ``"<plugin>_all"``:
+on this capture the held-out RMSE is dominated by the model mismatch against Mitsuba's
+roughplastic and stops the rule after one or two iterations while the geometry still improves.
 
 ``--poses sfm`` repeats each plugin with poses from structure from motion instead of the true
 ones: SIFT needs texture, which the few large material regions of the first capture lack
@@ -117,14 +123,15 @@ def align_result(result: Path, alignment: dict, out: Path) -> Path:
 
 
 def run_plugin(plugin: str, capture: Path, output: Path, iterations: int, sfm: bool = False,
-               camera_distance: float = 0.35) -> dict:
+               camera_distance: float = 0.35, stop_rule: bool = True) -> dict:
     from svflash.api import run
     from svflash.io.result import load_mesh
 
     init = ["init=colmap", f"init.camera_distance={camera_distance}"] if sfm else ["init=visual_hull"]
     tick = time.perf_counter()
+    stop = [] if stop_rule else ["pipeline.stop_when_test_rises=false", "pipeline.keep=last"]
     metrics = run(capture, output, [*init, f"geometry={plugin}", f"pipeline.max_iterations={iterations}",
-                                    "progress=false"])
+                                    "progress=false", *stop])
     seconds = time.perf_counter() - tick
     truth = load_mesh(capture / "ground_truth" / "mesh.ply")
     alignment = sfm_alignment(output / "sfm" / "capture" / "sparse" / "0", capture / "true_sparse") if sfm else None
@@ -178,6 +185,7 @@ def main() -> None:
     parser.add_argument("--spp", type=int, default=64)
     parser.add_argument("--variant", default="scalar_rgb")
     parser.add_argument("--poses", default="true,sfm", help="true, sfm or both (true,sfm)")
+    parser.add_argument("--stop", default="rule,none", help="rule (METHOD.md's stop), none (all iterations) or both")
     parser.add_argument("--sfm-label-cells", type=int, default=12000)
     parser.add_argument("--sfm-materials", type=int, default=6)
     parser.add_argument("--json", default="")
@@ -195,12 +203,15 @@ def main() -> None:
     render_seconds = time.perf_counter() - tick
     results = []
     poses = args.poses.split(",")
-    for use_sfm in [False] * ("true" in poses) + [True] * ("sfm" in poses):
+    rules = args.stop.split(",")
+    variants = [(sfm, rule) for sfm in [False] * ("true" in poses) + [True] * ("sfm" in poses)
+                for rule in [True] * ("rule" in rules) + [False] * ("none" in rules)]
+    for use_sfm, stop_rule in variants:
         source = sfm_capture(root, args) if use_sfm else capture
         for plugin in args.plugins.split(","):
-            name = f"{plugin}_sfm" if use_sfm else plugin
+            name = plugin + ("_sfm" if use_sfm else "") + ("" if stop_rule else "_all")
             output = root / f"output_{name}"
-            result = run_plugin(plugin, source, output, args.iterations, sfm=use_sfm)
+            result = run_plugin(plugin, source, output, args.iterations, sfm=use_sfm, stop_rule=stop_rule)
             result["name"] = name
             scored = output
             if use_sfm:

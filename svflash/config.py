@@ -86,6 +86,7 @@ class PipelineConfig:
     stop_when_test_rises: bool = True
     patience: int = value_range(1, 1, 100, help="stop after this many iterations in a row without a new best "
                                                 "test RMSE (1: at the first rise, METHOD.md's rule)")
+    keep: str = choices("best", "last", help="the result written: the iteration of lowest test RMSE, or the last")
     resume: bool = True
 
 

@@ -225,7 +225,7 @@ def run_pipeline(cfg, output: Path) -> dict:
     if stopped is None:
         metrics["stopped"] = {"reason": "max_iterations", "iteration": state.iteration,
                               "best_iteration": (best or state).iteration}
-    final = best if best is not None else state
+    final = state if cfg.pipeline.keep == "last" or best is None else best
     metrics["best_iteration"] = final.iteration
     metrics["seconds_total"] = metrics.get("seconds_total", 0.0) + time.perf_counter() - started
     save_result(output, final)

@@ -96,3 +96,12 @@ def test_patience_counts_iterations_since_the_best():
     assert patience_spent(2, 1, 1)            # the paper's rule: stop at the first rise
     assert not patience_spent(2, 1, 2) and patience_spent(3, 1, 2)
     assert not patience_spent(3, 3, 1)        # a new best never stops
+
+
+def test_keep_last_writes_the_last_iteration(synthetic_capture, tmp_path):
+    from svflash.api import run
+
+    metrics = run(synthetic_capture, tmp_path / "out", ["pipeline.max_iterations=2", "pipeline.stop_when_test_rises=false",
+                                                        "pipeline.keep=last", "geometry=none", "brdf.num_basis=2",
+                                                        "normals.iterations=3", "progress=false"])
+    assert metrics["best_iteration"] == 2 and metrics["stopped"]["reason"] == "max_iterations"
