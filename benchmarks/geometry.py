@@ -2,7 +2,7 @@
 
     python benchmarks/geometry.py [--photos 72] [--test-photos 8] [--resolution 512]
         [--relief 0.0005] [--iterations 6] [--plugins poisson,nehab] [--spp 64]
-        [--variant scalar_rgb|llvm_ad_rgb] [--poses true,sfm] [--stop rule,none] [--sfm-label-cells 12000] [--sfm-materials 6]
+        [--variant scalar_rgb|llvm_ad_rgb] [--poses true,sfm] [--stop rule,none] [--silhouettes false] [--sfm-label-cells 12000] [--sfm-materials 6]
         [--json FILE] [--keep DIR]
 
 A ~10 cm sphere with bumps and ridges of ``--relief`` metres (0.5 mm) and three rough-plastic
@@ -123,7 +123,7 @@ def align_result(result: Path, alignment: dict, out: Path) -> Path:
 
 
 def run_plugin(plugin: str, capture: Path, output: Path, iterations: int, sfm: bool = False,
-               camera_distance: float = 0.35, stop_rule: bool = True) -> dict:
+               camera_distance: float = 0.35, stop_rule: bool = True, silhouettes: str = "false") -> dict:
     from svflash.api import run
     from svflash.io.result import load_mesh
 
@@ -131,7 +131,7 @@ def run_plugin(plugin: str, capture: Path, output: Path, iterations: int, sfm: b
     tick = time.perf_counter()
     stop = [] if stop_rule else ["pipeline.stop_when_test_rises=false", "pipeline.keep=last"]
     metrics = run(capture, output, [*init, f"geometry={plugin}", f"pipeline.max_iterations={iterations}",
-                                    "progress=false", *stop])
+                                    "progress=false", f"geometry.silhouettes={silhouettes}", *stop])
     seconds = time.perf_counter() - tick
     truth = load_mesh(capture / "ground_truth" / "mesh.ply")
     alignment = sfm_alignment(output / "sfm" / "capture" / "sparse" / "0", capture / "true_sparse") if sfm else None
@@ -186,6 +186,8 @@ def main() -> None:
     parser.add_argument("--variant", default="scalar_rgb")
     parser.add_argument("--poses", default="true,sfm", help="true, sfm or both (true,sfm)")
     parser.add_argument("--stop", default="rule,none", help="rule (METHOD.md's stop), none (all iterations) or both")
+    parser.add_argument("--silhouettes", default="false", choices=("true", "false"),
+                        help="geometry.silhouettes: the uniform silhouette offset after each geometry step")
     parser.add_argument("--sfm-label-cells", type=int, default=12000)
     parser.add_argument("--sfm-materials", type=int, default=6)
     parser.add_argument("--json", default="")
@@ -211,7 +213,8 @@ def main() -> None:
         for plugin in args.plugins.split(","):
             name = plugin + ("_sfm" if use_sfm else "") + ("" if stop_rule else "_all")
             output = root / f"output_{name}"
-            result = run_plugin(plugin, source, output, args.iterations, sfm=use_sfm, stop_rule=stop_rule)
+            result = run_plugin(plugin, source, output, args.iterations, sfm=use_sfm, stop_rule=stop_rule,
+                                silhouettes=args.silhouettes)
             result["name"] = name
             scored = output
             if use_sfm:

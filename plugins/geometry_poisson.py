@@ -34,7 +34,8 @@ class PoissonGeometry(Stage):
         target_vertices: int = value_range(-1, -1, 10_000_000, help="remesh to about this many vertices "
                                            "(-1: as many as the current mesh; 0: as Poisson gives)")
         remesh: str = choices("isotropic", "loop", "none", help="how to reach target_vertices")
-        silhouettes: bool = True   # then a uniform offset along the normals that matches the masks' areas
+        silhouettes: bool = False  # then a uniform offset along the normals matching the masks' areas: helps
+        #                            with exact poses, hurts with SfM poses (benchmarks/geometry.py)
 
     outputs = ("vertices", "faces", "normals", "weights", "observations", "info")
 

@@ -36,3 +36,18 @@ def test_recovers_a_uniform_shrink():
 def test_all_object_masks_are_not_informative():
     assert not informative_masks(torch.ones(4, 8, 8, dtype=torch.bool))
     assert not informative_masks(torch.zeros(4, 8, 8, dtype=torch.bool))
+
+
+def test_silhouette_step_switch():
+    from types import SimpleNamespace
+
+    from svflash.geometry.silhouette import silhouette_step
+
+    size = 128
+    cameras = orbit_cameras(8, 0.35, size, 30.0, seed=1)
+    capture = SimpleNamespace(masks=masks_of(*sphere(0.05), cameras, size), cameras=cameras)
+    vertices, faces = sphere(0.049)
+    same, info = silhouette_step(vertices, faces, capture, enabled=False)
+    assert torch.equal(same, vertices) and info["silhouette_views"] == 0
+    moved, info = silhouette_step(vertices, faces, capture, enabled=True)
+    assert info["silhouette_views"] == 8 and abs(float(moved.norm(dim=1).mean()) - 0.05) < 2e-4
