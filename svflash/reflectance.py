@@ -21,7 +21,8 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from svflash.brdf import DesignRows, apply_design, cutoff_index, design_rows, half_vector_angles
+from svflash.brdf import DesignRows, apply_design, cutoff_index, design_rows, half_vector_angles, interpolation_indices
+from svflash.brdf.cook_torrance import HalfVectorAngles, schlick_fresnel, specular_geometry_factor
 from svflash.geometry.mesh import safe_normalize
 from svflash.types import Observations
 
@@ -254,8 +255,6 @@ class RadianceResidual:
                  root_weight: Tensor, options: ModelOptions):
         """``tables`` ``(P, C, M + 1)``; ``vertex`` ``(N,)``; ``light``, ``view`` ``(N, 3)`` unit;
         ``measured`` ``(N, C)`` radiance over irradiance; ``root_weight`` ``(N, 1)``."""
-        from svflash.brdf.cook_torrance import schlick_fresnel
-
         count, channels, width = tables.shape
         self.vertex, self.measured, self.root_weight = vertex, measured, root_weight
         self.num_bins, self.cutoff = width - 1, math.radians(options.cutoff_degrees)
@@ -279,13 +278,8 @@ class RadianceResidual:
         theta_h = 2.0 * torch.atan2(((normal - self.half) ** 2).sum(0).sqrt(),
                                     ((normal + self.half) ** 2).sum(0).sqrt())
         valid = (cos_light > 0) & (cos_view > 0)
-        position = (theta_h.clamp(0.0, math.pi / 2) / (math.pi / 2)).sqrt() * (self.num_bins - 1)
-        low = position.floor().long().clamp_(0, self.num_bins - 2)
-        frac = position - low.to(position.dtype)
-        light_c, view_c = cos_light.clamp_min(1e-7), cos_view.clamp_min(1e-7)
-        ratio = cos_half.clamp_min(0.0) / (2.0 * self.cos_diff)
-        factor = torch.minimum(1.0 / (4.0 * light_c * view_c).clamp_min(1e-7),
-                               ratio / torch.maximum(light_c, view_c))
+        low, frac = interpolation_indices(theta_h, self.num_bins)
+        factor = specular_geometry_factor(HalfVectorAngles(cos_light, cos_view, cos_half, self.cos_diff, theta_h))
         if self.fresnel is not None:
             factor = factor * self.fresnel
         factor = torch.where(valid & (theta_h <= self.cutoff), factor, torch.zeros_like(factor))

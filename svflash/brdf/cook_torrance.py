@@ -159,7 +159,7 @@ def _fresnel_factor(angles: HalfVectorAngles, fresnel: FresnelMode, ior: float) 
     raise ValueError(f"unknown fresnel mode {fresnel!r}; expected 'constant' or 'schlick'")
 
 
-def _specular_geometry_factor(angles: HalfVectorAngles) -> Tensor:
+def specular_geometry_factor(angles: HalfVectorAngles) -> Tensor:
     """``G / (4 (n·i)(n·o))`` for valid observations, evaluated without large quotients.
 
     For n·i, n·o > 0 this equals ``min(1/(4 ni no), nh/(2 oh no), nh/(2 oh ni))``, which stays
@@ -204,7 +204,7 @@ def design_rows(
     zeros = torch.zeros_like(angles.cos_light)
 
     diffuse = torch.where(valid, zeros + 1.0 / math.pi, zeros)
-    factor = _specular_geometry_factor(angles) * _fresnel_factor(angles, fresnel, ior)
+    factor = specular_geometry_factor(angles) * _fresnel_factor(angles, fresnel, ior)
     factor = torch.where(specular_valid, factor, zeros)
 
     index_low, frac = interpolation_indices(angles.theta_h, num_bins)
