@@ -101,11 +101,13 @@ def sfm_alignment(sfm_model: Path, true_model: Path) -> dict:
             "centre_rms_m": float(np.sqrt((residual ** 2).mean())), "centre_max_m": float(residual.max())}
 
 
+def apply_similarity(points: np.ndarray, alignment: dict) -> np.ndarray:
+    """``(N, 3)`` points mapped by ``sfm_alignment``'s similarity."""
+    return alignment["scale"] * np.asarray(points) @ alignment["rotation"].T + alignment["translation"]
+
+
 def aligned_mesh(mesh: dict, alignment: Optional[dict]) -> dict:
-    if alignment is None:
-        return mesh
-    vertices = alignment["scale"] * mesh["vertices"] @ alignment["rotation"].T + alignment["translation"]
-    return {**mesh, "vertices": vertices}
+    return mesh if alignment is None else {**mesh, "vertices": apply_similarity(mesh["vertices"], alignment)}
 
 
 def align_result(result: Path, alignment: dict, out: Path) -> Path:
@@ -114,16 +116,17 @@ def align_result(result: Path, alignment: dict, out: Path) -> Path:
 
     from svflash.io.result import load_result, save_result
 
-    state, extra = load_result(result, dtype=torch.float64)
-    rotation = torch.as_tensor(alignment["rotation"])
-    vertices = alignment["scale"] * state.vertices @ rotation.T + torch.as_tensor(alignment["translation"])
-    normals = None if state.normals is None else state.normals @ rotation.T
+    state, _ = load_result(result, dtype=torch.float64)
+    vertices = torch.as_tensor(apply_similarity(state.vertices.numpy(), alignment))
+    normals = None if state.normals is None else state.normals @ torch.as_tensor(alignment["rotation"]).T
     save_result(out, state.replace(vertices=vertices, normals=normals, observations=None))
     return out
 
 
 def run_plugin(plugin: str, capture: Path, output: Path, iterations: int, sfm: bool = False,
-               camera_distance: float = 0.35, stop_rule: bool = True, silhouettes: str = "false") -> dict:
+               camera_distance: float = 0.35, stop_rule: bool = True,
+               silhouettes: str = "false") -> tuple[dict, Optional[dict]]:
+    """One ``svflash run`` scored against the truth; returns the row and the SfM alignment (or None)."""
     from svflash.api import run
     from svflash.io.result import load_mesh
 
@@ -151,7 +154,7 @@ def run_plugin(plugin: str, capture: Path, output: Path, iterations: int, sfm: b
             **({"sfm_registered": metrics["init"].get("sfm_registered"),
                 "sfm_unregistered": metrics["init"].get("sfm_unregistered"),
                 "sfm_alignment": {k: alignment[k] for k in ("scale", "photos", "centre_rms_m", "centre_max_m")}}
-               if sfm else {})}
+               if sfm else {})}, alignment
 
 
 def sfm_capture(root: Path, args) -> Path:
@@ -213,13 +216,10 @@ def main() -> None:
         for plugin in args.plugins.split(","):
             name = plugin + ("_sfm" if use_sfm else "") + ("" if stop_rule else "_all")
             output = root / f"output_{name}"
-            result = run_plugin(plugin, source, output, args.iterations, sfm=use_sfm, stop_rule=stop_rule,
-                                silhouettes=args.silhouettes)
+            result, alignment = run_plugin(plugin, source, output, args.iterations, sfm=use_sfm,
+                                           stop_rule=stop_rule, silhouettes=args.silhouettes)
             result["name"] = name
-            scored = output
-            if use_sfm:
-                alignment = sfm_alignment(output / "sfm" / "capture" / "sparse" / "0", source / "true_sparse")
-                scored = align_result(output, alignment, root / f"aligned_{name}")
+            scored = output if alignment is None else align_result(output, alignment, root / f"aligned_{name}")
             result["held_out_psnr_db"] = held_out_psnr(scored, source / "test_views", scored) \
                 if (source / "test_views").is_dir() else None
             results.append(result)
