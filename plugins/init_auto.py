@@ -64,8 +64,9 @@ class AutoInit(Stage):
 
     def __call__(self, capture: Capture, state=None) -> State:
         root = Path(capture.source) if capture.source else Path.cwd()
-        sfm_ran = (root.parent / "sfm.json").is_file()
-        choice = "mesh" if self.cfg.path else choose_init(root, sfm_ran)
+        from svflash.geometry.sfm import sfm_report
+
+        choice = "mesh" if self.cfg.path else choose_init(root, sfm_report(root) is not None)
         options = {"mesh": {"path": self.cfg.path, "subdivisions": self.cfg.subdivisions},
                    "colmap": {"target_vertices": self.cfg.target_vertices, "resolution": self.cfg.resolution,
                               "camera_distance": self.cfg.camera_distance},

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from svflash.config import choices, value_range
 from svflash.errors import UserError
-from svflash.geometry.sfm import CAMERA_MODELS, MAPPERS, cuda_mvs_available, ensure_poses
+from svflash.geometry.sfm import CAMERA_MODELS, MAPPERS, cuda_mvs_available, ensure_poses, sfm_report
 from svflash.registry import register
 from svflash.stage import Stage
 from svflash.types import Capture, State
@@ -67,9 +67,8 @@ class ColmapInit(Stage):
     @staticmethod
     def _sfm_counts(capture: Capture) -> dict:
         """Counts from ``sfm.json`` next to an SfM capture, else (the capture's own model) all posed."""
-        root = Path(capture.source) if capture.source else None
-        report = root.parent / "sfm.json" if root is not None else None
-        if report is not None and report.is_file():
+        report = sfm_report(capture.source)
+        if report is not None:
             data = json.loads(report.read_text())
             return {"sfm_registered": int(data["sfm_registered"]), "sfm_unregistered": int(data["sfm_unregistered"]),
                     "sfm_scale": data.get("sfm_scale")}
@@ -91,8 +90,7 @@ class ColmapInit(Stage):
         root = Path(capture.source)
         # next to the SfM output when SfM ran (output/sfm/mvs), else a temporary folder: never
         # inside the user's capture
-        work = root.parent / "mvs" if (root.parent / "sfm.json").is_file() else \
-            Path(tempfile.mkdtemp(prefix="svflash_mvs_"))
+        work = root.parent / "mvs" if sfm_report(root) else Path(tempfile.mkdtemp(prefix="svflash_mvs_"))
         try:
             vertices, faces, facts = dense_mesh(root, work, self.cfg.mvs_depth, self.cfg.target_vertices)
         except Exception as error:  # noqa: BLE001 - MVS failing must not lose the run

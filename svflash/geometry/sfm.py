@@ -435,6 +435,15 @@ def scale_to_camera_distance(model_dir: str | Path, camera_distance: float) -> f
     return factor
 
 
+def sfm_report(capture_dir: str | Path | None) -> Optional[Path]:
+    """``sfm.json`` of a capture directory that ``ensure_poses`` made (it sits next to the
+    capture, in ``output/sfm/``), or None for a capture with its own COLMAP model."""
+    if not capture_dir:
+        return None
+    report = Path(capture_dir).parent / "sfm.json"
+    return report if report.is_file() else None
+
+
 def _link(source: Path, target: Path) -> None:
     if target.exists() or target.is_symlink():
         if target.is_dir() and not target.is_symlink():
@@ -536,7 +545,7 @@ def ensure_poses(capture_dir: str | Path, output_dir: str | Path, min_registered
     for name in ("flash.yaml", "capture.yaml", "mesh.ply", "mesh.obj"):
         if (capture_dir / name).is_file():
             _link(capture_dir / name, out / name)
-    (work / "sfm.json").write_text(json.dumps(info, indent=1))
+    (work / "sfm.json").write_text(json.dumps(info, indent=1))   # found again by sfm_report(out)
     log.info("SfM registered %d of %d photos; unregistered (left out): %s", len(registered), result["num_images"],
              ", ".join(unregistered) or "none")
     return out
