@@ -46,8 +46,9 @@ def stages(num_basis: int):
 def fit(state, observations, num_basis: int, iterations: int):
     """The fitted state after ``iterations`` rounds of brdf -> weights -> normals."""
     state = state.replace(observations=observations)
+    pipeline = stages(num_basis)
     for _ in range(iterations):
-        for stage in stages(num_basis):
+        for stage in pipeline:
             state = stage(None, state.replace(info={}))     # the reflectance stages read only the state
     return state
 

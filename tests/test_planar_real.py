@@ -32,7 +32,7 @@ def test_grid_points_follow_the_documented_mapping():
     assert (np.cross(*edges)[:, 2] > 0).all()        # counter-clockwise seen from +z
 
 
-def synthetic_planar(root: Path, resolution: int = 24, photos: int = 5, clip: bool = False) -> dict:
+def synthetic_planar(root: Path, resolution: int = 24, photos: int = 5) -> dict:
     """A planar folder rendered with a known two-basis SVBRDF (the package's own model): a
     pattern of two materials; cameras and flashes 20-25 cm above the sample like bath_tile."""
     from svflash.brdf import make_basis, shade
@@ -47,7 +47,7 @@ def synthetic_planar(root: Path, resolution: int = 24, photos: int = 5, clip: bo
     rng = np.random.default_rng(0)
     camera = np.column_stack([rng.uniform(-4, 4, photos), rng.uniform(-4, 4, photos), rng.uniform(20, 25, photos)])
     light = camera + [1.5, 0.5, 0.0]
-    power = [1500.0 if clip else 100.0] * 3            # 100: the highlight peaks below 1 (no clipping)
+    power = [100.0] * 3                                # the highlight peaks below 1 (no clipping)
     images = []
     for k in range(photos):
         to_light = light[k] - points

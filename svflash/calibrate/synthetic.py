@@ -52,17 +52,9 @@ def look_at_pose(eye: Sequence[float], target: Sequence[float], up: Sequence[flo
     """``(4, 4)`` board-to-camera transform of a camera at ``eye`` looking at ``target``
     (board frame), OpenCV axes (x right, y down, z forward); ``up`` is the board direction
     that appears up in the image."""
-    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
-    forward = target - eye
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, up)
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    rotation = np.stack([right, down, forward])          # rows: camera axes in the board frame
-    pose = np.eye(4)
-    pose[:3, :3] = rotation
-    pose[:3, 3] = -rotation @ eye
-    return pose
+    from svflash.synth import look_at
+
+    return look_at(*(np.asarray(v, dtype=np.float64) for v in (eye, target, up)))
 
 
 def ball_centres(options: SceneOptions) -> np.ndarray:

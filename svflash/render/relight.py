@@ -27,7 +27,8 @@ import torch
 from torch import Tensor
 
 from svflash.errors import UserError
-from svflash.geometry.mesh import safe_normalize
+from svflash.geometry.mesh import face_normals, safe_normalize
+from svflash.reflectance import tangent_frames
 from svflash.render.shade import BrdfOptions, PointLight, SurfacePoints, pixel_rays, visible_surface
 from svflash.types import State
 
@@ -289,22 +290,13 @@ class ShadowCaster:
         return torch.as_tensor(visible, device=points.device)
 
 
-def _geometric_normals(state: State, surface: SurfacePoints) -> Tensor:
-    corners = state.vertices[surface.faces]
-    return safe_normalize(torch.linalg.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0], dim=-1))
-
-
 def cosine_hemisphere(normal: Tensor, uniforms: Tensor) -> Tensor:
     """Cosine-weighted directions ``(N, 3)`` about unit ``normal`` ``(N, 3)`` (density
     ``max(n·ω, 0) / π``) from ``uniforms`` ``(N, 2)`` in [0, 1)."""
     radius = uniforms[:, 0].sqrt()
     phi = 2 * math.pi * uniforms[:, 1]
     height = (1 - uniforms[:, 0]).clamp_min(0).sqrt()
-    helper = torch.zeros_like(normal)
-    helper[:, 0] = 1.0
-    helper[normal[:, 0].abs() > 0.9] = normal.new_tensor([0.0, 1.0, 0.0])
-    tangent = safe_normalize(torch.linalg.cross(helper, normal, dim=-1))
-    bitangent = torch.linalg.cross(normal, tangent, dim=-1)
+    tangent, bitangent = tangent_frames(normal)
     return (radius * phi.cos()).unsqueeze(-1) * tangent + (radius * phi.sin()).unsqueeze(-1) * bitangent + \
         height.unsqueeze(-1) * normal
 
@@ -387,7 +379,7 @@ def shade_surface(state: State, surface: SurfacePoints, lights: Sequence[Light],
     from svflash.brdf import shade
 
     normal, weights = surface.normals(state), surface.weights(state)
-    geometric = _geometric_normals(state, surface) if shadows is not None else None
+    geometric = face_normals(state.vertices, surface.faces) if shadows is not None else None
     total = torch.zeros(len(surface), state.basis.shape[1], dtype=state.dtype, device=state.device)
     samplers = {} if samplers is None else samplers
     for light in lights:

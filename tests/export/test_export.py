@@ -151,5 +151,5 @@ def test_user_errors_exit_2(tmp_path, capsys):
     assert "mesh.ply" in capsys.readouterr().err
     assert main(["export", f"result={tmp_path}", f"out={tmp_path / 'o'}", "format=fbx"]) == 2
     assert "format" in capsys.readouterr().err
-    assert main(["export", f"result={tmp_path}", f"out={tmp_path / 'o'}", "size=3"]) == 2
-    assert "resolution" in capsys.readouterr().err
+    assert main(["export", f"result={tmp_path}", f"out={tmp_path / 'o'}", "resolution=3"]) == 2
+    assert "resolution=3 is out of range" in capsys.readouterr().err
