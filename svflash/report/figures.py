@@ -3,12 +3,12 @@
 Pure functions of tensors/arrays; nothing here reads a result directory (``command.py`` does).
 
     view_error(photo, render, valid)          per-pixel error map and the view's RMSE
-    view_comparison_png(views)                photo | render | error map, one row per view
+    view_comparison_png(views, errors)        photo | render | error map, one row per view
     basis_spheres(basis, model, size)         each basis BRDF on a sphere lit by a point light
     basis_figure_png(basis, model)            spheres + tabulated NDF per channel (paper Fig. 14)
     vertex_values_image(...)                  per-vertex values interpolated into a camera's image
     weight_maps_png(maps, coverage)           one map per basis + an RGB composite
-    timings_png(metrics)                      seconds per stage and iteration (stacked bars)
+    timings_png(rows, columns, table)         seconds per stage and iteration (stacked bars)
     sweep_png(series, key, numeric)           test RMSE against a swept key (paper Fig. 13)
 """
 from __future__ import annotations
@@ -101,10 +101,10 @@ class ViewPanel:
     valid: np.ndarray
 
 
-def view_comparison_png(views: Sequence[ViewPanel]) -> bytes:
-    """Photo | render | error map (one shared error scale) for each view, one row each."""
+def view_comparison_png(views: Sequence[ViewPanel], errors: Sequence[Dict[str, object]]) -> bytes:
+    """Photo | render | error map (one shared error scale) for each view, one row each;
+    ``errors`` are the views' ``view_error`` results."""
     plt = _pyplot()
-    errors = [view_error(v.photo, v.render, v.valid) for v in views]
     top = max([float(np.percentile(e["map"][v.valid], 99)) for e, v in zip(errors, views) if v.valid.any()]
               or [1.0]) or 1.0
     figure, axes = plt.subplots(len(views), 3, figsize=(8.8, 2.7 * len(views)), squeeze=False)
@@ -256,10 +256,9 @@ def stage_seconds(metrics: dict) -> tuple[List[str], List[str], np.ndarray]:
     return [label for label, _ in records], columns, table.reshape(len(records), len(columns))
 
 
-def timings_png(metrics: dict) -> bytes:
-    """Horizontal stacked bars: seconds per stage for init and each iteration."""
+def timings_png(rows: List[str], columns: List[str], table: np.ndarray) -> bytes:
+    """Horizontal stacked bars: seconds per stage for init and each iteration (``stage_seconds``)."""
     plt = _pyplot()
-    rows, columns, table = stage_seconds(metrics)
     figure, axis = plt.subplots(figsize=(8.0, 0.5 * len(rows) + 1.4), constrained_layout=True)
     left = np.zeros(len(rows))
     for j, name in enumerate(columns):

@@ -110,17 +110,15 @@ def _views_section(state, capture, views: int):
     test = capture.test.nonzero().squeeze(-1).tolist()
     indices = pick_evenly(train, views) + pick_evenly(test, views)
     panels = _view_panels(state, capture, indices)
-    rows = []
-    for panel in panels:
-        error = view_error(panel.photo, panel.render, panel.valid)
-        rows.append((panel.name, panel.split, error["rmse"], error["pixels"]))
+    errors = [view_error(panel.photo, panel.render, panel.valid) for panel in panels]
+    rows = [(panel.name, panel.split, error["rmse"], error["pixels"]) for panel, error in zip(panels, errors)]
     body = paragraph(f"{len([p for p in panels if p.split == 'train'])} of {len(train)} training and "
                      f"{len([p for p in panels if p.split == 'test'])} of {len(test)} held-out photos, "
                      "re-rendered with the saved result lit by their flash; error = per-pixel RMS over "
                      "channels inside the mask.")
     body += table_html(("view", "split", "RMSE", "pixels"), rows, "view-errors")
     if panels:
-        body += image_tag(view_comparison_png(panels), "photos, renders and error maps")
+        body += image_tag(view_comparison_png(panels, errors), "photos, renders and error maps")
     return Section("views", "Photos and renders", body), rows
 
 
@@ -176,7 +174,7 @@ def _timings_section(metrics: dict):
                       [[label] + values.tolist() + [float(values.sum())] for label, values in zip(rows, table)],
                       "timings-table")
     body += paragraph(f"whole run: {metrics.get('seconds_total', float('nan')):.1f} s")
-    body += image_tag(timings_png(metrics), "seconds per stage")
+    body += image_tag(timings_png(rows, columns, table), "seconds per stage")
     return Section("timings", "Timings", body)
 
 
