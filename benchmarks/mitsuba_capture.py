@@ -410,10 +410,6 @@ def radiance_statistics(images: Sequence[np.ndarray], masks: Sequence[np.ndarray
     return stats
 
 
-def _names(count: int) -> List[str]:
-    return [f"view_{k:03d}" for k in range(count)]
-
-
 def render_capture(out, mesh: str = "bumpy_sphere", photos: int = 24, resolution: int = 256, spp: int = 64,
                    materials: int = 3, seed: int = 0, relief: float = 0.0, variant: str = "scalar_rgb",
                    progress: bool = True, test_photos: int = 0, label_cells: int = 0) -> dict:
@@ -421,7 +417,7 @@ def render_capture(out, mesh: str = "bumpy_sphere", photos: int = 24, resolution
     import torch
 
     from svflash.io.result import save_mesh
-    from svflash.synth import orbit_cameras
+    from svflash.synth import orbit_cameras, view_names
 
     if photos < 1 or resolution < 1 or spp < 1 or materials < 1 or test_photos < 0 or relief < 0:
         raise ValueError("photos, resolution, spp and materials must be positive; test_photos and relief >= 0")
@@ -456,7 +452,7 @@ def render_capture(out, mesh: str = "bumpy_sphere", photos: int = 24, resolution
             render_seconds = time.perf_counter() - tick
             train_images, train_masks = images, masks
         directory = out / subdirectory if subdirectory else out
-        write_views(directory, _names(len(images)), images, masks, intrinsics, poses, resolution, resolution)
+        write_views(directory, view_names(len(images)), images, masks, intrinsics, poses, resolution, resolution)
         write_capture_files(directory, intensity)
 
     vertices_t, faces_t = torch.as_tensor(vertices), torch.as_tensor(faces)

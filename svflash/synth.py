@@ -19,7 +19,7 @@ import yaml
 from svflash.geometry.mesh import vertex_normals
 from svflash.types import Cameras, Capture, Flash, State
 
-__all__ = ["SynthOptions", "procedural_mesh", "load_synth_mesh", "ground_truth_state", "orbit_cameras",
+__all__ = ["SynthOptions", "procedural_mesh", "load_synth_mesh", "ground_truth_state", "orbit_cameras", "view_names",
            "make_capture", "PROCEDURAL_SHAPES"]
 
 PROCEDURAL_SHAPES = ("sphere", "bumpy_sphere", "torus", "twisted_box")
@@ -152,7 +152,8 @@ def orbit_cameras(count: int, distance: float, resolution: int, fov_degrees: flo
                    resolution, resolution)
 
 
-def _names(count: int) -> List[str]:
+def view_names(count: int) -> List[str]:
+    """The photo stems of a synthetic capture: ``view_000``, ``view_001``, ..."""
     return [f"view_{k:03d}" for k in range(count)]
 
 
@@ -176,7 +177,7 @@ def make_capture(options: SynthOptions, progress: bool = True) -> dict:
     count = options.num_photos
     flash = Flash(torch.tensor(options.flash_offset, dtype=torch.float64).expand(count, 3).clone(),
                   torch.full((count, 3), options.flash_intensity, dtype=torch.float64))
-    names = _names(count)
+    names = view_names(count)
     blank = torch.zeros(count, 3, options.resolution, options.resolution, dtype=torch.float64)
     capture = Capture(names=tuple(names), photos=blank, masks=blank[:, 0] > 0, cameras=cameras, flash=flash,
                       train=torch.ones(count, dtype=torch.bool), units="m")
