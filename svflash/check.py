@@ -28,7 +28,6 @@ directions). Exit status 0 when nothing is wrong, 1 when the report lists errors
 from __future__ import annotations
 
 import json
-import logging
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -36,10 +35,8 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-__all__ = ["CheckOptions", "command_check", "check_capture", "half_angles", "vertex_theta_h_range",
+__all__ = ["CheckOptions", "command_check", "check_capture", "vertex_theta_h_range",
            "suggest_directions", "flash_snr_db", "fibonacci_sphere"]
-
-log = logging.getLogger("svflash")
 
 
 @dataclass
@@ -67,19 +64,6 @@ def flash_snr_db(flash: np.ndarray, no_flash: np.ndarray) -> float:
     if ambient == 0.0:
         return math.inf
     return 20.0 * math.log10(max(signal, 1e-300) / ambient)
-
-
-def half_angles(normals: np.ndarray, light: np.ndarray, view: np.ndarray) -> np.ndarray:
-    """θh in degrees: the angle between each normal and the half vector of light and view.
-
-    Args:
-        normals, light, view: ``(N, 3)`` unit vectors.
-    Returns:
-        ``(N,)`` degrees.
-    """
-    half = light + view
-    half = half / np.maximum(np.linalg.norm(half, axis=-1, keepdims=True), 1e-12)
-    return np.degrees(np.arccos(np.clip((normals * half).sum(-1), -1.0, 1.0)))
 
 
 def vertex_theta_h_range(vertex: np.ndarray, theta_h: np.ndarray, num_vertices: int) -> tuple[np.ndarray, np.ndarray,
@@ -216,17 +200,19 @@ def _coverage(capture, mesh: dict, threshold_deg: float, count: int) -> dict:
     """Observe the mesh in every photo and measure the θh range per vertex (see the module docstring)."""
     import torch
 
-    from svflash.geometry.mesh import vertex_normals
+    from svflash.brdf import half_vector_angles
+    from svflash.geometry.mesh import safe_normalize, vertex_normals
     from svflash.render.observe import observe
 
     vertices = torch.as_tensor(mesh["vertices"], dtype=capture.dtype)
     faces = torch.as_tensor(mesh["faces"], dtype=torch.long)
     observations = observe(capture, vertices, faces, progress=True)
     normals = mesh.get("normals")
-    normals = vertex_normals(vertices, faces).double().numpy() if normals is None else \
-        normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-    vertex = observations.vertex.numpy()
-    theta_h = half_angles(normals[vertex], observations.light.double().numpy(), observations.view.double().numpy())
+    normals = vertex_normals(vertices, faces).double() if normals is None else \
+        safe_normalize(torch.as_tensor(normals, dtype=torch.float64))
+    theta_h = np.degrees(half_vector_angles(observations.light.double(), observations.view.double(),
+                                            normals[observations.vertex]).theta_h.numpy())
+    vertex, normals = observations.vertex.numpy(), normals.numpy()
     minimum, maximum, counts = vertex_theta_h_range(vertex, theta_h, len(normals))
     lacking = minimum > threshold_deg
     centre = 0.5 * (mesh["vertices"].min(0) + mesh["vertices"].max(0))
@@ -399,23 +385,17 @@ def _print_report(report: dict) -> None:
 
 def command_check(arguments: List[str]) -> int:
     from svflash.cli import parse_options
+    from svflash.pipeline import _json_ready
 
     options = parse_options(CheckOptions, arguments, "check")
     report, _ = check_capture(options)
     _print_report(report)
     if options.json:
         Path(options.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(options.json).write_text(json.dumps(report, indent=1, default=_json_default))
+        Path(options.json).write_text(json.dumps(_json_ready(report), indent=1))
     return 1 if report["errors"] else 0
 
 
 def _finite(value: float) -> Optional[float]:
     return value if math.isfinite(value) else None
 
-
-def _json_default(value):
-    if isinstance(value, (np.floating, np.integer)):
-        return value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    raise TypeError(f"{type(value).__name__} is not JSON serialisable")

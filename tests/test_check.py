@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from svflash.check import (CheckOptions, check_capture, command_check, fibonacci_sphere, flash_snr_db, half_angles,
+from svflash.brdf import half_vector_angles
+from svflash.check import (CheckOptions, _coverage, check_capture, command_check, fibonacci_sphere, flash_snr_db,
                            suggest_directions, vertex_theta_h_range)
 from svflash.io.capture import load_capture
 from svflash.io.colmap import read_model, write_model
@@ -18,12 +19,14 @@ from svflash.io.images import read_image, write_exr
 
 
 def test_half_angle_closed_forms():
-    normal = np.array([[0.0, 0.0, 1.0]])
+    degrees = lambda light, view, normal: math.degrees(float(half_vector_angles(
+        torch.tensor(light), torch.tensor(view), torch.tensor(normal)).theta_h[0]))
+    normal = [[0.0, 0.0, 1.0]]
     for angle in (0.0, 0.3, 1.0):
-        light = np.array([[math.sin(angle), 0, math.cos(angle)]])
-        mirror = np.array([[-math.sin(angle), 0, math.cos(angle)]])
-        assert half_angles(normal, light, mirror)[0] == pytest.approx(0.0, abs=1e-6)  # mirror configuration
-        assert half_angles(normal, light, light)[0] == pytest.approx(math.degrees(angle))  # co-located
+        light = [[math.sin(angle), 0, math.cos(angle)]]
+        mirror = [[-math.sin(angle), 0, math.cos(angle)]]
+        assert degrees(light, mirror, normal) == pytest.approx(0.0, abs=1e-6)  # mirror configuration
+        assert degrees(light, light, normal) == pytest.approx(math.degrees(angle))  # co-located
 
 
 def test_theta_h_range_matches_a_loop():
@@ -56,12 +59,15 @@ def test_suggestions_cover_what_a_brute_force_count_says():
     assert suggestions[0]["direction"][2] < -0.9  # the unobserved side first
     assert suggestions[1]["direction"][1] > 0.9
     lacking = normals[40:]
-    for s in suggestions[:1]:
+    covered = np.zeros(len(lacking), bool)
+    for s in suggestions:
+        assert np.dot(s["direction"], [1.0, 0, 0]) < 0.5  # toward a lacking side, never the covered +x group
         inside = np.degrees(np.arccos(np.clip(lacking @ s["direction"], -1, 1))) <= 20.0
-        assert s["covers"] == pytest.approx(inside.mean())
+        assert s["covers"] > 0 and s["covers"] == pytest.approx((inside & ~covered).mean())  # newly covered only
+        covered |= inside
         assert np.allclose(s["camera_position"], 2.0 * np.array(s["direction"]))
+    assert sum(s["covers"] for s in suggestions) == pytest.approx(covered.mean())  # disjoint shares of the union
     assert suggestions[0]["covers_unobserved"] > 0.8
-    assert sum(s["covers"] for s in suggestions) <= 1.0 + 1e-9
     assert np.allclose(np.linalg.norm(fibonacci_sphere(50), axis=1), 1)
     assert suggest_directions(normals, np.zeros(100), 20.0, 3, np.zeros(3), 2.0) == []
 
@@ -79,27 +85,35 @@ def one_sided(source: Path, target: Path) -> Path:
     return target
 
 
-def test_theta_h_of_observations_against_camera_geometry(synthetic_capture):
-    from svflash.render.observe import observe
+def test_coverage_theta_h_against_camera_geometry(synthetic_capture):
+    from svflash.geometry.mesh import vertex_normals
     from svflash.io.result import load_mesh
+    from svflash.render.observe import observe
 
     capture = load_capture(synthetic_capture, dtype=torch.float64)
     mesh = load_mesh(synthetic_capture / "mesh.ply")
     vertices, faces = torch.as_tensor(mesh["vertices"]), torch.as_tensor(mesh["faces"])
     rows = observe(capture, vertices, faces)
-    from svflash.geometry.mesh import vertex_normals
     normals = vertex_normals(vertices, faces).numpy()
-    theta = half_angles(normals[rows.vertex.numpy()], rows.light.numpy(), rows.view.numpy())
-    for n in range(0, len(rows), max(1, len(rows) // 25)):
-        k, p = int(rows.photo[n]), int(rows.vertex[n])
-        pose = capture.cameras.world_to_camera[k].numpy()
-        rotation, translation = pose[:3, :3], pose[:3, 3]
-        camera = -rotation.T @ translation
-        flash = rotation.T @ (capture.flash.position[k].numpy() - translation)
-        light = (flash - mesh["vertices"][p]) / np.linalg.norm(flash - mesh["vertices"][p])
-        view = (camera - mesh["vertices"][p]) / np.linalg.norm(camera - mesh["vertices"][p])
-        half = (light + view) / np.linalg.norm(light + view)
-        assert theta[n] == pytest.approx(math.degrees(math.acos(np.clip(normals[p] @ half, -1, 1))), abs=1e-6)
+    pose = capture.cameras.world_to_camera[rows.photo].numpy()
+    rotation, translation = pose[:, :3, :3], pose[:, :3, 3]
+    camera = -np.einsum("nji,nj->ni", rotation, translation)
+    flash = np.einsum("nji,nj->ni", rotation, capture.flash.position[rows.photo].numpy() - translation)
+    points = mesh["vertices"][rows.vertex.numpy()]
+    unit = lambda v: v / np.linalg.norm(v, axis=-1, keepdims=True)
+    half = unit(unit(flash - points) + unit(camera - points))
+    normal = normals[rows.vertex.numpy()]
+    theta = np.degrees(np.arctan2(np.linalg.norm(np.cross(normal, half), axis=-1), (normal * half).sum(-1)))
+    expected = np.full(len(normals), np.inf)
+    np.minimum.at(expected, rows.vertex.numpy(), theta)
+    assert np.isfinite(expected).any() and np.ptp(expected[np.isfinite(expected)]) > 5
+    for given in (None, 3.0 * normals):  # the mesh's normals, when it has them, are normalised first
+        coverage = _coverage(capture, mesh if given is None else {**mesh, "normals": given}, 20.0, 1)
+        assert np.allclose(coverage["normals"], normals, atol=1e-12)
+        seen = np.isfinite(expected)
+        assert (np.isfinite(coverage["min_theta_h_deg"]) == seen).all()
+        assert np.allclose(coverage["min_theta_h_deg"][seen], expected[seen], atol=1e-6)
+        assert coverage["lacking_fraction"] == pytest.approx((~(expected <= 20.0)).mean())
 
 
 def test_one_sided_capture_lacks_the_back_and_suggests_it(tmp_path, synthetic_capture):

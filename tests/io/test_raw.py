@@ -282,7 +282,16 @@ def test_mosaiced_capture_reads_back_the_radiance(tmp_path, synthetic_capture):
     error = (raw.photos - reference.photos)[inside]
     assert error.mean().abs() < 0.02 * reference.photos[inside].mean()  # no bias: exposure divided out right
     assert error.abs().mean() < 0.1 * reference.photos[inside].mean()  # bilinear demosaic of a smooth image
-    assert torch.equal(raw.confidence == 0, raw.confidence < 1)
+    import rawpy
+    from scipy.ndimage import binary_dilation
+
+    clipped = 0
+    for k, name in enumerate(raw.names):  # confidence 0 exactly on the clipped samples' 3x3 demosaic footprint
+        with rawpy.imread(str(tmp_path / "dng" / "images" / name)) as file:
+            footprint = binary_dilation(file.raw_image_visible >= file.white_level, structure=np.ones((3, 3), bool))
+        clipped += int(footprint.sum())
+        assert torch.equal(raw.confidence[k], torch.from_numpy(np.where(footprint, 0.0, 1.0)).to(raw.confidence.dtype))
+    assert 0 < clipped < 0.5 * raw.confidence.numel()  # the gain clips some highlights, not most of the photos
 
 
 @pytest.mark.slow
