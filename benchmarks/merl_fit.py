@@ -110,6 +110,7 @@ from torch import Tensor
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from svflash.brdf import cutoff_index, design_rows, evaluate_brdf  # noqa: E402
+from svflash.io.images import linear_to_srgb, read_image  # noqa: E402
 from svflash.solvers import accumulate_normal_equations, basis_least_squares  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -379,11 +380,8 @@ def sphere_normals(resolution: int, dtype: torch.dtype = torch.float32) -> Tuple
 
 
 def read_envmap(path: Path) -> np.ndarray:
-    """``(H, W, 3)`` float32 linear RGB of a lat-long EXR (OpenEXR)."""
-    import OpenEXR
-
-    pixels = np.asarray(OpenEXR.File(str(path)).channels()["RGB"].pixels, dtype=np.float32)
-    return np.clip(pixels, 0.0, None)
+    """``(H, W, 3)`` float32 linear RGB of a lat-long EXR, negative values clipped to 0."""
+    return np.clip(read_image(path), 0.0, None)
 
 
 def envmap_directions(envmap: np.ndarray, count: int, seed: int) -> Tuple[np.ndarray, np.ndarray]:
@@ -447,8 +445,8 @@ def render(scene: Scene, brdf: VectorBRDF, chunk_size: int = 1 << 19) -> Tensor:
 
 
 def srgb(x: Tensor) -> Tensor:
-    """IEC 61966-2-1 sRGB encoding of linear values in [0, 1]."""
-    return torch.where(x <= 0.0031308, 12.92 * x, 1.055 * x.clamp_min(0.0031308) ** (1.0 / 2.4) - 0.055)
+    """IEC 61966-2-1 sRGB encoding of linear values in [0, 1] (``svflash.io.images.linear_to_srgb``)."""
+    return torch.as_tensor(linear_to_srgb(x.detach().cpu().numpy()), device=x.device)
 
 
 def exposure(reference: Tensor) -> float:
@@ -474,14 +472,6 @@ def psnr_linear_max(reference: Tensor, test: Tensor) -> float:
     return 10.0 * math.log10(max(peak, 1e-30) ** 2 / max(mse, 1e-30))
 
 
-def to_image(scene: Scene, values: Tensor, scale: float) -> np.ndarray:
-    """Tone-mapped ``(R, R, 3)`` image of sphere pixel values (black background)."""
-    _, index = sphere_normals(scene.resolution)
-    image = torch.zeros(scene.resolution * scene.resolution, 3, dtype=torch.float64)
-    image[index] = srgb((values.to(torch.float64) * scale).clamp(0.0, 1.0))
-    return image.reshape(scene.resolution, scene.resolution, 3).numpy()
-
-
 # ----------------------------------------------------------------------------------------
 # The benchmark
 # ----------------------------------------------------------------------------------------
@@ -503,11 +493,6 @@ def score_material(reference: VectorBRDF, fits: Dict[str, VectorBRDF], scenes: S
         out[key]["headline"] = float(np.mean(list(out[key]["srgb_p99"].values())))
         out[key]["headline_linear_max"] = float(np.mean(list(out[key]["linear_max"].values())))
     return out
-
-
-def summary(values: Sequence[float]) -> Dict[str, float]:
-    array = np.asarray(values, dtype=np.float64)
-    return {"mean": float(array.mean()), "median": float(np.median(array)), "min": float(array.min())}
 
 
 def run(set_name: str = "merl", materials: Optional[int] = None, seed: int = 0, resolution: int = 128,
@@ -599,8 +584,8 @@ def print_table(result: dict) -> None:
           f"(mean of the per-image PSNRs over {list(result['per_lighting_mean_psnr_db']['constant_f'])})")
     header = f"{'':28s}{'constant F':>12s}{'fixed IOR':>12s}"
     print(header)
-    for label, key in (("mean", "mean"), ("median", "median")):
-        values = {v: summary([r[f'psnr_{v}'] for r in records])[key] for v, _ in VARIANTS}
+    for label, key in (("mean", "mean_psnr_db"), ("median", "median_psnr_db")):
+        values = result[key]
         print(f"{label:28s}{values['constant_f']:12.2f}{values['fixed_ior']:12.2f}")
     for lighting in result["per_lighting_mean_psnr_db"]["constant_f"]:
         values = {v: result["per_lighting_mean_psnr_db"][v][lighting] for v, _ in VARIANTS}

@@ -118,9 +118,10 @@ def lipschitz_bound(gram: Tensor, metric: Optional[Tensor] = None, *, power_iter
                     safety: float = 1.1) -> Tensor:
     """Step constant ``L >= lambda_max(D^-1/2 A D^-1/2)`` (approximately), ``(P,)``.
 
-    ``min(safety * power-iteration estimate, Gershgorin bound)``; the power iteration starts
-    from ``D^1/2 1`` (positive, close to the Perron vector of the non-negative Gram matrices of
-    reflectance designs). The solver's curvature test catches an underestimate.
+    ``min(safety * power-iteration estimate, Gershgorin bound)``; the power iteration on
+    ``D^-1/2 A D^-1/2`` starts from the normalised all-ones vector (positive, close to the Perron
+    vector of the non-negative Gram matrices of reflectance designs). The solver's curvature
+    test catches an underestimate.
     A problem with a zero matrix gets ``L = 1``.
     """
     dtype = gram.dtype
@@ -399,9 +400,7 @@ def _iterate(work: _Working, project: Projection) -> None:
     # Rounding in gram_step = A c - A y is about eps * (|A c| + |A y|) * |step|: ignore below it.
     noise = 16 * eps * step.abs().mul(gram_candidate.abs() + gram_y.abs()).sum(-1)
     too_curved = curvature - work.lipschitz * step_norm > noise
-    objective = ((0.5 * gram_candidate - work.linear) * candidate).sum(-1)
-    if work.constant is not None:
-        objective = objective + work.constant
+    objective = quadratic_objective(work.gram, work.linear, candidate, work.constant, gram_candidate)
     increased = objective > work.objective
     reject = too_curved | increased
     accept = ~reject
@@ -434,9 +433,7 @@ def _apply_polish(work: _Working, project: Projection, polish: Polisher) -> None
     candidate = choose_rows(finite, candidate, work.x)
     candidate = _call_projection(project, candidate, None)
     gram_candidate = batched_matvec(work.gram, candidate)
-    objective = ((0.5 * gram_candidate - work.linear) * candidate).sum(-1)
-    if work.constant is not None:
-        objective = objective + work.constant
+    objective = quadratic_objective(work.gram, work.linear, candidate, work.constant, gram_candidate)
     eps = torch.finfo(candidate.dtype).eps
     allowance = 4 * eps * _objective_scale(work)
     better = finite & (objective <= work.objective + allowance)

@@ -98,9 +98,16 @@ def test_underestimated_lipschitz_is_caught_by_curvature_test():
     tiny = torch.full((30,), 1e-3, dtype=torch.float64)
     result = accelerated_projected_gradient(gram, linear, project_simplex, constant=constant, lipschitz=tiny,
                                             metric=None, max_iter=20000)
-    # L was raised by orders of magnitude (on the simplex only the curvature along feasible
-    # steps, sum d = 0, matters, so it may stay below lambda_max(A)).
-    assert torch.all(result.lipschitz > 1000 * tiny)
+    # On the simplex only the curvature along feasible steps (sum d = 0) matters, so L may stay
+    # below lambda_max(A); the test compares it with lambda_max(P A P), P = I - 11^T/n, the
+    # largest curvature d^T A d / d^T d over those steps. A raise sets L = max(2 L, 1.1 d^T A d / d^T d)
+    # only while L < d^T A d / d^T d <= lambda_max(P A P), so L ends below 2 lambda_max(P A P); it
+    # must also have been raised to the order of that curvature, not left far below it.
+    size = gram.shape[-1]
+    centring = torch.eye(size, dtype=gram.dtype) - torch.ones(size, size, dtype=gram.dtype) / size
+    feasible_curvature = torch.linalg.eigvalsh(centring @ gram @ centring)[:, -1]
+    assert torch.all(result.lipschitz >= 0.5 * feasible_curvature)
+    assert torch.all(result.lipschitz <= 2 * feasible_curvature * (1 + 1e-9))
     check_simplex_feasible(result.solution)
     check_against_reference(design, target, weights, result)
 
