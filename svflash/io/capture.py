@@ -328,15 +328,15 @@ def _read_file(path: Path, options: CaptureOptions, response: Optional[np.ndarra
     return read_image(path, options.colour_space), None
 
 
-def _load_photo(members: List[Path], options: CaptureOptions, options_path: Path,
-                exposures: Optional[Dict[str, float]] = None, response: Optional[np.ndarray] = None):
+def _load_photo(members: List[Path], options: CaptureOptions, exposures: Dict[str, float],
+                response: Optional[np.ndarray] = None):
+    """One photo's radiance and confidence from its files (``exposures``: the plan's, per file)."""
     read = [_read_file(m, options, response) for m in members]
     images = [image for image, _ in read]
     shapes = {im.shape for im in images}
     if len(shapes) > 1:
         raise CaptureError(f"bracket {[m.name for m in members]} mixes image sizes {sorted(shapes)}")
-    exposures = np.array([exposures[m.name] if exposures is not None else _exposure(m.name, options, options_path)
-                          for m in members])
+    exposures = np.array([exposures[m.name] for m in members])
     known = [mask for _, mask in read]
     if all(mask is not None for mask in known) and is_raw(members[0]):
         saturated = np.stack(known)
@@ -390,7 +390,7 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
         if pose is None:
             raise CaptureError(f"{members[0]}: has no pose in {model_dir}; remove the photo or re-run SfM with it")
         try:
-            radiance, confidence = _load_photo(members, options, options_path, plan.exposures, response)
+            radiance, confidence = _load_photo(members, options, plan.exposures, response)
         except ImageError as error:
             raise CaptureError(str(error)) from error
         height, width = radiance.shape[:2]
