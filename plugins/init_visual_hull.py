@@ -69,6 +69,9 @@ class VisualHullInit(Stage):
                                                       "photos, rounded up)")
         smoothing: float = value_range(0.5, 0.0, 3.0, help="Gaussian sigma (voxels) of the hull's distance field "
                                                            "before marching cubes")
+        mask_subpixel: float = value_range(1.0, 0.0, 4.0, help="Gaussian sigma (pixels) that places each mask's "
+                                                               "outline between pixels (its blurred 0.5 level); "
+                                                               "0: the binary staircase")
         min_component: float = value_range(0.05, 0.0, 1.0,
                                            help="drop hull pieces smaller than this fraction of the largest")
         poisson_depth: int = value_range(7, 0, 12, help="screened Poisson octree depth (0: keep the hull's "
@@ -95,7 +98,7 @@ class VisualHullInit(Stage):
             bounds = torch.tensor([float(b) for b in cfg.bounds], dtype=torch.float64).reshape(2, 3)
         min_views = cfg.min_views or max(1, math.ceil(len(capture) / 2))
         grid = carve(capture.masks, capture.cameras.intrinsics, capture.cameras.world_to_camera, bounds,
-                     cfg.resolution, min_views)
+                     cfg.resolution, min_views, subpixel_sigma=cfg.mask_subpixel)
         inside = int(grid.occupancy.sum())
         if inside == 0:
             raise VisualHullError(
@@ -123,6 +126,7 @@ class VisualHullInit(Stage):
         counts.pop("empty_names")
         info = {"vertices": int(len(vertices)), "faces": int(len(faces)), "hull_voxels": inside,
                 "grid": "x".join(map(str, grid.shape)), "voxel_size": float(grid.voxel_size),
-                "hull_vertices": int(len(hull_vertices)), "min_views": int(min_views), **counts}
+                "hull_vertices": int(len(hull_vertices)), "min_views": int(min_views),
+                "mask_subpixel": float(cfg.mask_subpixel), **counts}
         return State(vertices=torch.as_tensor(vertices, dtype=capture.dtype, device=capture.device),
                      faces=torch.as_tensor(faces, dtype=torch.long, device=capture.device), info=info)

@@ -6,8 +6,9 @@ least ``min_views`` photos see it.
 
 The carving evaluates, at every voxel centre, a signed distance estimate to the hull in
 world units (negative inside): in photo k, the signed pixel distance of the projection to
-the mask boundary (a Euclidean distance transform of the mask, bilinearly interpolated)
-times depth / focal length, which is the lateral distance to the silhouette cone; the hull
+the mask boundary (a Euclidean distance transform of the mask, refined near the outline to
+its sub-pixel position found by blurring the mask; bilinearly interpolated) times depth /
+focal length, which is the lateral distance to the silhouette cone; the hull
 is the intersection of the cones, so its field is the maximum over the photos. Occupancy is
 ``field < 0``; marching cubes runs on the (optionally Gaussian-smoothed) field, which puts
 the surface between voxel centres with sub-voxel accuracy. Voxels far from the surface are
@@ -95,6 +96,9 @@ def _check_inputs(masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor) ->
 
 
 def _signed_pixel_distance(mask: np.ndarray) -> np.ndarray:
+    """``(H, W)`` bool -> float32 signed distance in pixels to the staircase boundary half-way
+    between object and background pixel centres (negative inside; Euclidean distance
+    transforms). A mask with no boundary gets -+1e6 everywhere."""
     from scipy.ndimage import distance_transform_edt
 
     if mask.all():
@@ -113,17 +117,76 @@ def _signed_pixel_distance(mask: np.ndarray) -> np.ndarray:
     return np.where(mask, 0.5 - inside, outside - 0.5).astype(np.float32)
 
 
-def mask_distance_maps(masks: Tensor) -> Tensor:
+def subpixel_contour_points(mask: np.ndarray, sigma: float, spacing: float = 0.05) -> np.ndarray:
+    """Points ``(N, 2)`` (row, column; pixel centres at integers) every ``spacing`` pixels along
+    the 0.5 level line of the mask blurred by a Gaussian of ``sigma`` pixels.
+
+    A binary mask puts the outline on a staircase up to half a pixel off; blurring averages
+    the staircase along the outline, so the level line follows a smooth outline to a small
+    fraction of a pixel (shrinking a convex outline of radius r by only about sigma^2 / 2r).
+    """
+    from scipy.ndimage import gaussian_filter
+    from skimage.measure import find_contours
+
+    soft = gaussian_filter(mask.astype(np.float64), sigma, mode="nearest")
+    pieces = []
+    for line in find_contours(soft, 0.5):
+        steps = np.diff(line, axis=0)
+        counts = np.maximum(1, np.ceil(np.linalg.norm(steps, axis=1) / spacing)).astype(np.int64)
+        fractions = (np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)) / \
+            np.repeat(counts, counts)
+        pieces.append(np.repeat(line[:-1], counts, axis=0) + np.repeat(steps, counts, axis=0) * fractions[:, None])
+        pieces.append(line[-1:])
+    return np.concatenate(pieces) if pieces else np.zeros((0, 2))
+
+
+def subpixel_signed_distance(mask: np.ndarray, sigma: float = 1.0, band: float = 3.0,
+                             max_shift: float = 0.75) -> np.ndarray:
+    """``(H, W)`` bool -> float32 signed pixel distance (negative inside) to the mask's outline
+    located to sub-pixel accuracy (``subpixel_contour_points``).
+
+    Within ``band`` pixels of the staircase boundary the distance is measured to the smooth
+    outline, on the side the pixel's own mask value says (an object pixel's centre is on the
+    object). Where that differs from the staircase distance by more than ``max_shift`` pixels
+    (a structure thinner than the blur, which the level line drops) the staircase distance is
+    kept. Farther away, and for ``sigma <= 0``, it is the staircase distance.
+
+    Why: a point-sampled binary mask misplaces its outline by up to half a pixel, and the hull,
+    the intersection of all the silhouette cones, keeps the most eroded of them: on a 72-photo
+    capture that left the carved hull 0.03 mm (0.07 px) inside the true surface on average.
+    """
+    coarse = _signed_pixel_distance(mask)
+    if sigma <= 0 or mask.all() or not mask.any():
+        return coarse
+    points = subpixel_contour_points(mask, sigma)
+    rows, cols = np.nonzero(np.abs(coarse) < band)
+    if len(points) == 0 or len(rows) == 0:
+        return coarse
+    from scipy.spatial import cKDTree
+
+    distance, _ = cKDTree(points).query(np.stack([rows, cols], axis=1).astype(np.float64))
+    near = coarse[rows, cols].astype(np.float64)
+    signed = np.where(mask[rows, cols], -distance, distance)
+    refined = coarse.copy()
+    refined[rows, cols] = np.where(np.abs(signed - near) <= max_shift, signed, near)
+    return refined
+
+
+def mask_distance_maps(masks: Tensor, subpixel_sigma: float = 1.0) -> Tensor:
     """``(K, H, W)`` float32 signed distance in pixels to each mask's boundary (negative inside).
 
-    The boundary lies half-way between an object pixel's centre and a background pixel's
-    centre; a mask with no boundary (all True or all False) gets -+1e6 everywhere.
+    ``subpixel_sigma > 0``: the outline is the 0.5 level line of the mask blurred by that many
+    pixels (``subpixel_signed_distance``); 0: the staircase half-way between object and
+    background pixel centres. A mask with no boundary (all True or all False) gets -+1e6
+    everywhere.
     """
     from concurrent.futures import ThreadPoolExecutor
+    from functools import partial
 
     array = masks.detach().cpu().numpy().astype(bool)
+    distance = partial(subpixel_signed_distance, sigma=float(subpixel_sigma))
     with ThreadPoolExecutor(max_workers=min(4, max(1, len(array)))) as pool:     # scipy releases the GIL
-        maps = list(pool.map(_signed_pixel_distance, array))
+        maps = list(pool.map(distance, array))
     return torch.from_numpy(np.stack(maps)).to(masks.device)
 
 
@@ -136,12 +199,12 @@ class _Projector:
     """
 
     def __init__(self, masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor, min_views: int,
-                 centre: Optional[Tensor] = None):
+                 centre: Optional[Tensor] = None, subpixel_sigma: float = 1.0):
         _check_inputs(masks, intrinsics, world_to_camera)
         self.device = masks.device
         self.count, self.height, self.width = masks.shape
         self.min_views = int(min_views)
-        self.maps = mask_distance_maps(masks).to(self.device, torch.float32).unsqueeze(1)   # (K, 1, H, W)
+        self.maps = mask_distance_maps(masks, subpixel_sigma).to(self.device, torch.float32).unsqueeze(1)   # (K, 1, H, W)
         self._intrinsics = intrinsics.detach().to(self.device, torch.float64)
         self._pose = world_to_camera.detach().to(self.device, torch.float64)
         self.chunk = max(1024, _MAX_PAIRS // max(1, self.count))
@@ -268,7 +331,7 @@ def _carve_grid(projector: _Projector, bounds: Tensor, resolution: int, hierarch
 
 def carve(masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor, bounds: Optional[Tensor] = None,
           resolution: int = 128, min_views: int = 1, coarse_resolution: int = 32,
-          narrow_band: bool = True) -> HullGrid:
+          narrow_band: bool = True, subpixel_sigma: float = 1.0) -> HullGrid:
     """The visual hull of ``masks`` on a voxel grid.
 
     Args:
@@ -283,6 +346,8 @@ def carve(masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor, bounds: Op
         narrow_band: settle the voxels far from the surface on coarser grids (octree-like,
             from ~16^3 up) and evaluate only a narrow band around the surface at full
             resolution: the same grid up to the field's clamping, much faster at 256^3.
+        subpixel_sigma: blur (pixels) that locates the masks' outlines to sub-pixel accuracy
+            (``mask_distance_maps``); 0 keeps the binary staircase.
     Returns:
         a ``HullGrid`` (occupancy, signed field, view counts, origin, voxel size, bounds).
     """
@@ -290,7 +355,7 @@ def carve(masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor, bounds: Op
     intrinsics, world_to_camera = intrinsics.to(masks.device), world_to_camera.to(masks.device)
     if resolution < 2:
         raise ValueError(f"resolution must be at least 2, got {resolution}")
-    projector = _Projector(masks, intrinsics, world_to_camera, min_views)
+    projector = _Projector(masks, intrinsics, world_to_camera, min_views, subpixel_sigma=subpixel_sigma)
     if bounds is None:
         bounds = _estimate_bounds(projector, masks, intrinsics, world_to_camera, coarse_resolution, resolution)
     bounds = torch.as_tensor(bounds, dtype=torch.float64).reshape(2, 3).cpu()
@@ -405,7 +470,7 @@ def _estimate_bounds(projector: _Projector, masks: Tensor, intrinsics: Tensor, w
 
 
 def estimate_bounds(masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor, coarse_resolution: int = 32,
-                    resolution: int = 128, min_views: int = 1) -> Tensor:
+                    resolution: int = 128, min_views: int = 1, subpixel_sigma: float = 1.0) -> Tensor:
     """``(2, 3)`` float64 box around the visual hull, padded by 2 voxels of a ``resolution`` grid.
 
     The rays through the mask centroids meet (least squares) near the object; the masks'
@@ -415,7 +480,7 @@ def estimate_bounds(masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor, 
     at most).
     """
     intrinsics, world_to_camera = intrinsics.to(masks.device), world_to_camera.to(masks.device)
-    projector = _Projector(masks, intrinsics, world_to_camera, min_views)
+    projector = _Projector(masks, intrinsics, world_to_camera, min_views, subpixel_sigma=subpixel_sigma)
     return _estimate_bounds(projector, masks, intrinsics, world_to_camera, coarse_resolution, resolution)
 
 

@@ -127,12 +127,14 @@ def test_photos_do_not_carve_outside_their_frame(sphere_views):
     assert not grid.occupancy.any()
 
 
-@pytest.mark.parametrize("narrow_band", [True, False])
-def test_carving_rule_and_pixel_convention(narrow_band):
+@pytest.mark.parametrize("narrow_band, subpixel_sigma, corner_pixels", [(True, 1.0, 2.5), (False, 1.0, 2.5),
+                                                                        (True, 0.0, 1.0)])
+def test_carving_rule_and_pixel_convention(narrow_band, subpixel_sigma, corner_pixels):
     """Photo B (non-square, fx != fy, off-centre principal point) holds a block of object
     pixels; photo A sees the whole box and says "all object". Inside B's frame a voxel is
     inside iff it projects into the block (pixel j covers [j, j + 1)); outside B's frame
-    only A decides, so everything is inside."""
+    only A decides, so everything is inside. The sub-pixel outline (a blurred level line)
+    keeps straight edges exactly and rounds the corners within about 2 sigma."""
     width, height = 80, 60
     intrinsics_b = np.array([[100.0, 0, 37.3], [0, 120.0, 28.1], [0, 0, 1]])
     intrinsics_a = np.array([[20.0, 0, 40.0], [0, 20.0, 30.0], [0, 0, 1]])
@@ -143,7 +145,8 @@ def test_carving_rule_and_pixel_convention(narrow_band):
     masks[0] = True
     masks[1, 20:32, 30:45] = True
     bounds = torch.tensor([[-1.0, -0.6, 1.0], [1.0, 0.6, 2.0]])
-    grid = carve_views(masks, cameras, bounds=bounds, resolution=96, narrow_band=narrow_band)
+    grid = carve_views(masks, cameras, bounds=bounds, resolution=96, narrow_band=narrow_band,
+                       subpixel_sigma=subpixel_sigma)
     centres = grid.origin.numpy() + grid.voxel_size * np.stack(
         np.meshgrid(*[np.arange(n) for n in grid.shape], indexing="ij"), -1).reshape(-1, 3)
     occupied = grid.occupancy.numpy().reshape(-1)
@@ -163,10 +166,62 @@ def test_carving_rule_and_pixel_convention(narrow_band):
     tolerance = 0.05   # pixels; the corners of the block are rounded by the distance transform
     inside = (u > 30 + tolerance) & (u < 45 - tolerance) & (v > 20 + tolerance) & (v < 32 - tolerance)
     outside = (u < 30 - tolerance) | (u > 45 + tolerance) | (v < 20 - tolerance) | (v > 32 + tolerance)
-    corner = (np.minimum(np.abs(u - 30), np.abs(u - 45)) < 1) & (np.minimum(np.abs(v - 20), np.abs(v - 32)) < 1)
+    corner = (np.minimum(np.abs(u - 30), np.abs(u - 45)) < corner_pixels) & \
+        (np.minimum(np.abs(v - 20), np.abs(v - 32)) < corner_pixels)
     assert occupied[in_frame & inside & ~corner].all()
     assert not occupied[in_frame & outside & ~corner].any()
     assert (in_frame & inside).sum() > 1000
+
+
+def _disc_mask(size: int = 200, centre=(100.27, 90.61), radius: float = 40.3):
+    """A point-sampled disc (pixel (i, j) is object iff its centre is inside) and the exact
+    signed distance of every pixel centre to the circle."""
+    rows, cols = np.mgrid[:size, :size]
+    exact = np.hypot(rows - centre[0], cols - centre[1]) - radius
+    return exact < 0, exact
+
+
+def test_subpixel_outline_is_closer_to_a_circle_than_the_staircase():
+    mask, exact = _disc_mask()
+    band = np.abs(exact) < 2
+    staircase = vh.subpixel_signed_distance(mask, sigma=0.0)[band] - exact[band]
+    refined = vh.subpixel_signed_distance(mask, sigma=1.0)[band] - exact[band]
+    rms = lambda error: float(np.sqrt(np.mean(error ** 2)))   # noqa: E731
+    assert rms(refined) < 0.7 * rms(staircase), (rms(refined), rms(staircase))
+    assert abs(refined.mean()) < 0.05 and np.abs(refined).max() < 0.5
+    # far from the outline both are the Euclidean distance transform of the staircase
+    far = np.abs(exact) > 5
+    assert np.allclose(vh.subpixel_signed_distance(mask, 1.0)[far], vh.subpixel_signed_distance(mask, 0.0)[far])
+    # sides: object pixels stay inside, background pixels outside
+    refined_map = vh.subpixel_signed_distance(mask, sigma=1.0)
+    assert (refined_map[mask] <= 0).all() and (refined_map[~mask] >= 0).all()
+
+
+def test_subpixel_outline_keeps_a_line_thinner_than_the_blur():
+    mask = np.zeros((60, 120), bool)
+    mask[30, 10:110] = True                          # one pixel wide: the blurred 0.5 level drops it
+    refined = vh.subpixel_signed_distance(mask, sigma=1.0)
+    assert np.allclose(refined[30, 15:105], -0.5)
+    assert (refined[~mask] > 0).all()
+
+
+def test_subpixel_outlines_reduce_the_hulls_shrink():
+    """The hull is the intersection of the silhouette cones, so it keeps the most eroded of the
+    staircase outlines and lies inside the object on average; the sub-pixel outlines leave it
+    nearer the true surface (signed distances to the rendered mesh itself, not the sphere)."""
+    mesh = trimesh.creation.icosphere(subdivisions=5, radius=RADIUS)
+    cameras = orbit_cameras(24, 0.35, 256, 30.0, seed=0)
+    masks = render_masks(mesh.vertices, mesh.faces, cameras)
+    bounds = torch.tensor([[-0.06, -0.06, -0.06], [0.06, 0.06, 0.06]])
+    signed = {}
+    for sigma in (0.0, 1.0):
+        grid = carve_views(masks, cameras, bounds=bounds, resolution=128, subpixel_sigma=sigma)
+        vertices, _ = vh.hull_surface(grid, sigma=1.0)
+        signed[sigma] = float(np.mean(-trimesh.proximity.signed_distance(mesh, vertices)))   # + outside
+    pixel = 0.35 * math.tan(math.radians(15.0)) / 128          # metres per pixel at the sphere's centre
+    assert signed[0.0] < 0, f"the staircase hull should lie inside on average: {signed}"
+    assert signed[1.0] - signed[0.0] > 0.02 * pixel, signed
+    assert abs(signed[1.0]) < abs(signed[0.0]), signed
 
 
 def test_min_views(sphere_views):
