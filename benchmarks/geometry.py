@@ -1,12 +1,12 @@
 """Geometry refinement from the visual hull on a Mitsuba 3 capture with fine relief.
 
     python benchmarks/geometry.py [--photos 72] [--test-photos 8] [--resolution 512]
-        [--relief 0.0005] [--iterations 6] [--plugins poisson,nehab] [--spp 64]
+        [--relief 0.0005] [--mesh sphere|bumpy_sphere|...] [--seed 0] [--iterations 6] [--plugins poisson,nehab] [--spp 64]
         [--variant scalar_rgb|llvm_ad_rgb] [--poses true,sfm] [--stop rule,none] [--silhouettes false] [--sfm-label-cells 12000] [--sfm-materials 6]
         [--json FILE] [--keep DIR]
 
-A ~10 cm sphere with bumps and ridges of ``--relief`` metres (0.5 mm) and three rough-plastic
-materials is rendered by Mitsuba 3 (benchmarks/mitsuba_capture.py: an independent renderer)
+A ~10 cm sphere (``--mesh``) with bumps and ridges of ``--relief`` metres (0.5 mm) and three
+rough-plastic materials is rendered by Mitsuba 3 (benchmarks/mitsuba_capture.py: an independent renderer)
 from ``--photos`` flash views plus ``--test-photos`` held-out views. For each geometry plugin,
 ``svflash run`` starts from the visual hull of the masks (``init=visual_hull``) and alternates
 observe -> brdf -> weights -> normals -> geometry until the test RMSE rises or
@@ -164,7 +164,7 @@ def sfm_capture(root: Path, args) -> Path:
 
     textured = root / "capture_textured"
     if not (textured / "sparse").is_dir():
-        render_capture(textured, mesh="sphere", photos=args.photos, resolution=args.resolution, spp=args.spp,
+        render_capture(textured, mesh=args.mesh, seed=args.seed, photos=args.photos, resolution=args.resolution, spp=args.spp,
                        relief=args.relief, variant=args.variant, test_photos=args.test_photos, progress=True,
                        label_cells=args.sfm_label_cells, materials=args.sfm_materials)
     capture = root / "capture_sfm"
@@ -183,6 +183,9 @@ def main() -> None:
     parser.add_argument("--test-photos", type=int, default=8)
     parser.add_argument("--resolution", type=int, default=512)
     parser.add_argument("--relief", type=float, default=0.0005)
+    parser.add_argument("--mesh", default="sphere", help="the shape under the relief: sphere, bumpy_sphere, torus, "
+                                                         "twisted_box or a mesh file")
+    parser.add_argument("--seed", type=int, default=0, help="relief, materials and cameras")
     parser.add_argument("--iterations", type=int, default=6)
     parser.add_argument("--plugins", default="poisson,nehab")
     parser.add_argument("--spp", type=int, default=64)
@@ -203,8 +206,9 @@ def main() -> None:
     capture = root / "capture"
     tick = time.perf_counter()
     if not (capture / "sparse").is_dir():
-        render_capture(capture, mesh="sphere", photos=args.photos, resolution=args.resolution, spp=args.spp,
-                       relief=args.relief, variant=args.variant, test_photos=args.test_photos, progress=True)
+        render_capture(capture, mesh=args.mesh, photos=args.photos, resolution=args.resolution, spp=args.spp,
+                       relief=args.relief, variant=args.variant, test_photos=args.test_photos, progress=True,
+                       seed=args.seed)
     render_seconds = time.perf_counter() - tick
     results = []
     poses = args.poses.split(",")
@@ -223,7 +227,8 @@ def main() -> None:
             result["held_out_psnr_db"] = held_out_psnr(scored, source / "test_views", scored) \
                 if (source / "test_views").is_dir() else None
             results.append(result)
-    print(f"capture: {args.photos} photos {args.resolution}x{args.resolution}, relief {args.relief * 1000:.2f} mm, "
+    print(f"capture: {args.mesh} (seed {args.seed}), {args.photos} photos {args.resolution}x{args.resolution}, "
+          f"relief {args.relief * 1000:.2f} mm, "
           f"rendered in {render_seconds:.0f} s")
     print(f"{'run':<12} {'init mean/max (mm)':>20} {'final mean/max (mm)':>20} {'ratio':>6} {'PSNR':>7} "
           f"{'iters':>5} {'seconds':>8}")
@@ -234,7 +239,8 @@ def main() -> None:
         print("             seconds per stage: " + ", ".join(f"{k} {v:.0f}" for k, v in r["stage_seconds"].items()))
     if args.json:
         Path(args.json).write_text(json.dumps({
-            "capture": {"photos": args.photos, "test_photos": args.test_photos, "resolution": args.resolution,
+            "capture": {"mesh": args.mesh, "seed": args.seed, "photos": args.photos, "test_photos": args.test_photos,
+                        "resolution": args.resolution,
                         "relief_m": args.relief, "render_seconds": render_seconds},
             **{r["name"]: r for r in results}}, indent=1))
     if not args.keep:

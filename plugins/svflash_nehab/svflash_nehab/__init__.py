@@ -64,6 +64,9 @@ __all__ = [
 ]
 
 MIN_EDGE_FRACTION = 0.1  # edge lengths l_ij are clamped to at least this x h
+# lam: on two Mitsuba captures (benchmarks/geometry.py's sphere with 0.5 mm relief, and a bumpy
+# sphere) both the held-out PSNR and the distance to the truth were better at 0.03 than at 0.1
+DEFAULT_POSITION_WEIGHT = 0.03
 
 
 def _numpy(array, dtype=np.float64) -> np.ndarray:
@@ -176,7 +179,7 @@ def _edge_cosine_rms(positions: np.ndarray, edges: np.ndarray, normals_e: np.nda
     return float(np.sqrt(np.mean(cosines ** 2)))
 
 
-def nehab_solve(vertices, faces, target_normals, position_weight: float = 0.1, iterations: int = 2,
+def nehab_solve(vertices, faces, target_normals, position_weight: float = DEFAULT_POSITION_WEIGHT, iterations: int = 2,
                 max_displacement: float | None = None, solver: str = "direct",
                 motion: str = "free", tolerance: float = 1e-10) -> tuple[np.ndarray, dict]:
     """New positions ``(P, 3)`` (float64 numpy) and facts about the solve.
@@ -256,7 +259,7 @@ def nehab_solve(vertices, faces, target_normals, position_weight: float = 0.1, i
     return positions, info
 
 
-def nehab_positions(vertices, faces, target_normals, position_weight: float = 0.1, iterations: int = 2,
+def nehab_positions(vertices, faces, target_normals, position_weight: float = DEFAULT_POSITION_WEIGHT, iterations: int = 2,
                     max_displacement: float | None = None, solver: str = "direct",
                     motion: str = "free") -> np.ndarray:
     """``(P, 3)`` positions combining ``vertices`` and ``target_normals`` (see ``nehab_solve``)."""
@@ -270,7 +273,7 @@ class NehabGeometry(Stage):
 
     @dataclass
     class Config:
-        position_weight: float = value_range(0.1, 1e-6, 1.0,
+        position_weight: float = value_range(DEFAULT_POSITION_WEIGHT, 1e-6, 1.0,
                                              help="lam: share of the position term (displacements in mean edge "
                                                   "lengths vs edge-normal cosines, both as means)")
         iterations: int = value_range(2, 1, 10, help="linear solves; each after the first re-linearises edge lengths")
