@@ -359,6 +359,18 @@ def test_stage_on_small_scene(small_scene):
     assert distance.mean() < 0.04 * RADIUS and distance.max() < 0.3 * RADIUS
 
 
+def test_stage_mask_subpixel_reaches_the_carving(small_scene):
+    """init.mask_subpixel=0 gives the staircase hull, the default the sub-pixel one (a different
+    hull); the setting is recorded in the stage's info."""
+    capture, _ = small_scene
+    staircase = VisualHullInit(dataclasses.replace(SMALL, mask_subpixel=0.0))(capture)
+    refined = VisualHullInit(SMALL)(capture)
+    assert staircase.info["mask_subpixel"] == 0.0 and refined.info["mask_subpixel"] == 1.0
+    volume = {name: vh.signed_volume(state.vertices.numpy(), state.faces.numpy())
+              for name, state in (("staircase", staircase), ("refined", refined))}
+    assert volume["refined"] != volume["staircase"], volume
+
+
 def _with_masks(capture, masks):
     return dataclasses.replace(capture, masks=masks)
 
