@@ -19,9 +19,14 @@ Targets: distance_ratio <= 0.5; held-out PSNR >= 30 dB; a whole run <= 10 minute
 
 ``--stop rule`` is METHOD.md's loop (stop when the held-out RMSE rises, keep the best
 iteration); ``--stop none`` runs all ``--iterations`` and keeps the last
-(``pipeline.stop_when_test_rises=false pipeline.keep=last``), reported as ``"<plugin>_all"``:
-on this capture the held-out RMSE is dominated by the model mismatch against Mitsuba's
-roughplastic and stops the rule after one or two iterations while the geometry still improves.
+(``pipeline.stop_when_test_rises=false pipeline.keep=last``), reported as ``"<plugin>_all"``.
+On this capture the held-out RMSE is dominated by the model mismatch against Mitsuba's
+roughplastic and the rule stops after one to three iterations; with nehab's default
+``position_weight`` (0.03) that is also near the best geometry (seed 0: ratio 0.49 at the
+rule's iteration 1, 0.55 after all 6, where small errors accumulate).
+
+``--mesh bumpy_sphere --seed 1`` gives a second, different capture (large bumps whose hollows
+the hull bridges, plus the relief) for checking that a setting is not tuned to the first.
 
 ``--poses sfm`` repeats each plugin with poses from structure from motion instead of the true
 ones: SIFT needs texture, which the few large material regions of the first capture lack
