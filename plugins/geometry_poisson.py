@@ -34,8 +34,9 @@ class PoissonGeometry(Stage):
         target_vertices: int = value_range(-1, -1, 10_000_000, help="remesh to about this many vertices "
                                            "(-1: as many as the current mesh; 0: as Poisson gives)")
         remesh: str = choices("isotropic", "loop", "none", help="how to reach target_vertices")
-        silhouettes: bool = False  # then a uniform offset along the normals matching the masks' areas: helps
-        #                            with exact poses, hurts with SfM poses (benchmarks/geometry.py)
+        silhouettes: bool = False  # then a uniform offset along the normals matching the masks' areas; with
+        #                            the sub-pixel hull it no longer helps with exact poses, and hurts with SfM
+        #                            poses (benchmarks/geometry.py --silhouettes true)
 
     outputs = ("vertices", "faces", "normals", "weights", "observations", "info")
 

@@ -282,8 +282,9 @@ class NehabGeometry(Stage):
         solver: str = choices("direct", "cg", help="SuperLU on the normal equations, or preconditioned CG")
         motion: str = choices("free", "normal", help="free: 3 unknowns per vertex; normal: move only along "
                                                      "the vertex normal (no tangential drift)")
-        silhouettes: bool = False  # then a uniform offset along the normals matching the masks' areas: helps
-        #                            with exact poses, hurts with SfM poses (benchmarks/geometry.py)
+        silhouettes: bool = False  # then a uniform offset along the normals matching the masks' areas; with
+        #                            the sub-pixel hull it no longer helps with exact poses, and hurts with SfM
+        #                            poses (benchmarks/geometry.py --silhouettes true)
 
     # the connectivity is fixed, so faces, normals and weights carry over unchanged; the
     # observations belong to the old positions and are dropped (the next observe remakes them)
