@@ -2,7 +2,7 @@
 
     python benchmarks/geometry.py [--photos 72] [--test-photos 8] [--resolution 512]
         [--relief 0.0005] [--mesh sphere|bumpy_sphere|...] [--seed 0] [--iterations 6] [--plugins poisson,nehab] [--spp 64]
-        [--variant scalar_rgb|llvm_ad_rgb] [--poses true,sfm] [--stop rule,none] [--silhouettes false] [--sfm-label-cells 12000] [--sfm-materials 6]
+        [--variant scalar_rgb|llvm_ad_rgb] [--poses true,sfm,sfm_calibrated] [--stop rule,none] [--silhouettes false] [--sfm-label-cells 12000] [--sfm-materials 6]
         [--json FILE] [--keep DIR]
 
 A ~10 cm sphere (``--mesh``) with bumps and ridges of ``--relief`` metres (0.5 mm) and three
@@ -38,7 +38,11 @@ and ``svflash run init=colmap init.camera_distance=0.35`` (the rig's camera dist
 user would measure it, fixing SfM's scale) poses it. To compare with the truth, the SfM frame
 is mapped onto the true one by the similarity of the camera centres (Umeyama; its residual
 is reported), applied to the initial and final meshes; the held-out views are rendered from
-the aligned result. Reported under ``"<plugin>_sfm"`` in the JSON.
+the aligned result. Reported under ``"<plugin>_sfm"`` in the JSON. ``--poses sfm_calibrated``
+runs the same SfM with the true intrinsics given and fixed (``init.camera_params=[fx,fy,cx,cy]
+init.refine_intrinsics=false``, what a user with ``svflash calibrate`` intrinsics does),
+reported as ``"<plugin>_sfm_calibrated"``: it separates the focal/depth ambiguity from the
+rest of the pose error.
 """
 from __future__ import annotations
 
@@ -128,14 +132,25 @@ def align_result(result: Path, alignment: dict, out: Path) -> Path:
     return out
 
 
+def true_intrinsics(model_dir: Path) -> list:
+    """``[fx, fy, cx, cy]`` of the first camera of a PINHOLE COLMAP model (what a calibrated user knows)."""
+    import pycolmap
+
+    camera = next(iter(pycolmap.Reconstruction(str(model_dir)).cameras.values()))
+    return [float(value) for value in camera.params[:4]]
+
+
 def run_plugin(plugin: str, capture: Path, output: Path, iterations: int, sfm: bool = False,
                camera_distance: float = 0.35, stop_rule: bool = True,
-               silhouettes: str = "false") -> tuple[dict, Optional[dict]]:
-    """One ``svflash run`` scored against the truth; returns the row and the SfM alignment (or None)."""
+               silhouettes: str = "false", intrinsics: Optional[list] = None) -> tuple[dict, Optional[dict]]:
+    """One ``svflash run`` scored against the truth; returns the row and the SfM alignment (or None).
+    ``intrinsics`` (SfM only): known ``[fx, fy, cx, cy]``, kept fixed in bundle adjustment."""
     from svflash.api import run
     from svflash.io.result import load_mesh
 
     init = ["init=colmap", f"init.camera_distance={camera_distance}"] if sfm else ["init=visual_hull"]
+    if sfm and intrinsics is not None:
+        init += [f"init.camera_params=[{','.join(repr(v) for v in intrinsics)}]", "init.refine_intrinsics=false"]
     tick = time.perf_counter()
     stop = [] if stop_rule else ["pipeline.stop_when_test_rises=false", "pipeline.keep=last"]
     metrics = run(capture, output, [*init, f"geometry={plugin}", f"pipeline.max_iterations={iterations}",
@@ -195,7 +210,8 @@ def main() -> None:
     parser.add_argument("--plugins", default="poisson,nehab")
     parser.add_argument("--spp", type=int, default=64)
     parser.add_argument("--variant", default="scalar_rgb")
-    parser.add_argument("--poses", default="true,sfm", help="true, sfm or both (true,sfm)")
+    parser.add_argument("--poses", default="true,sfm", help="comma-separated: true, sfm (SfM estimates the "
+                        "intrinsics), sfm_calibrated (SfM with the true intrinsics fixed, as after svflash calibrate)")
     parser.add_argument("--stop", default="rule,none", help="rule (METHOD.md's stop), none (all iterations) or both")
     parser.add_argument("--silhouettes", default="false", choices=("true", "false"),
                         help="geometry.silhouettes: the uniform silhouette offset after each geometry step")
@@ -218,15 +234,21 @@ def main() -> None:
     results = []
     poses = args.poses.split(",")
     rules = args.stop.split(",")
-    variants = [(sfm, rule) for sfm in [False] * ("true" in poses) + [True] * ("sfm" in poses)
+    unknown = set(poses) - {"true", "sfm", "sfm_calibrated"}
+    if unknown:
+        parser.error(f"--poses {args.poses}: choose from true, sfm, sfm_calibrated")
+    variants = [(kind, rule) for kind in [k for k in ("true", "sfm", "sfm_calibrated") if k in poses]
                 for rule in [True] * ("rule" in rules) + [False] * ("none" in rules)]
-    for use_sfm, stop_rule in variants:
+    for kind, stop_rule in variants:
+        use_sfm = kind != "true"
         source = sfm_capture(root, args) if use_sfm else capture
+        intrinsics = true_intrinsics(source / "true_sparse") if kind == "sfm_calibrated" else None
         for plugin in args.plugins.split(","):
-            name = plugin + ("_sfm" if use_sfm else "") + ("" if stop_rule else "_all")
+            name = plugin + ("" if kind == "true" else f"_{kind}") + ("" if stop_rule else "_all")
             output = root / f"output_{name}"
             result, alignment = run_plugin(plugin, source, output, args.iterations, sfm=use_sfm,
-                                           stop_rule=stop_rule, silhouettes=args.silhouettes)
+                                           stop_rule=stop_rule, silhouettes=args.silhouettes, intrinsics=intrinsics)
+            result["poses"] = kind
             result["name"] = name
             scored = output if alignment is None else align_result(output, alignment, root / f"aligned_{name}")
             result["held_out_psnr_db"] = held_out_psnr(scored, source / "test_views", scored) \
@@ -235,10 +257,10 @@ def main() -> None:
     print(f"capture: {args.mesh} (seed {args.seed}), {args.photos} photos {args.resolution}x{args.resolution}, "
           f"relief {args.relief * 1000:.2f} mm, "
           f"rendered in {render_seconds:.0f} s")
-    print(f"{'run':<12} {'init mean/max (mm)':>20} {'final mean/max (mm)':>20} {'ratio':>6} {'PSNR':>7} "
+    print(f"{'run':<22} {'init mean/max (mm)':>20} {'final mean/max (mm)':>20} {'ratio':>6} {'PSNR':>7} "
           f"{'iters':>5} {'seconds':>8}")
     for r in results:
-        print(f"{r['name']:<12} {r['initial_mean_distance'] * 1e3:>9.4f}/{r['initial_max_distance'] * 1e3:<9.3f} "
+        print(f"{r['name']:<22} {r['initial_mean_distance'] * 1e3:>9.4f}/{r['initial_max_distance'] * 1e3:<9.3f} "
               f"{r['final_mean_distance'] * 1e3:>9.4f}/{r['final_max_distance'] * 1e3:<9.3f} {r['distance_ratio']:>6.3f} "
               f"{(r['held_out_psnr_db'] or float('nan')):>7.2f} {r['iterations']:>5} {r['seconds']:>8.0f}")
         print("             seconds per stage: " + ", ".join(f"{k} {v:.0f}" for k, v in r["stage_seconds"].items()))

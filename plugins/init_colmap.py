@@ -15,8 +15,9 @@ from __future__ import annotations
 import json
 import logging
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import List
 
 from svflash.config import choices, value_range
 from svflash.errors import UserError
@@ -42,6 +43,11 @@ class ColmapInit(Stage):
                                     help="SfM camera model (distorted models are undistorted to PINHOLE)")
         mapper: str = choices(*MAPPERS, help="incremental (COLMAP) or global (GLOMAP)")
         refine_focal_per_image: bool = True
+        camera_params: List[float] = field(default_factory=list,
+                                           metadata={"help": "known intrinsics [fx, fy, cx, cy] for PINHOLE (COLMAP's "
+                                                             "parameters of camera_model, pixels), e.g. from svflash "
+                                                             "calibrate; empty: estimated"})
+        refine_intrinsics: bool = True  # false: camera_params stay fixed in bundle adjustment
         min_registered: int = value_range(3, 1, None, help="fewer registered photos stop with an error")
         use_masks: bool = True
         camera_distance: float = value_range(0.0, 0.0, None, help="typical camera-to-object distance in capture "
@@ -62,7 +68,8 @@ class ColmapInit(Stage):
         return ensure_poses(capture_dir, output_dir, min_registered=cfg.min_registered,
                             camera_model=cfg.camera_model, mapper=cfg.mapper,
                             refine_focal_per_image=cfg.refine_focal_per_image, use_masks=cfg.use_masks,
-                            progress=progress, seed=cfg.seed, camera_distance=cfg.camera_distance)
+                            progress=progress, seed=cfg.seed, camera_distance=cfg.camera_distance,
+                            camera_params=list(cfg.camera_params), refine_intrinsics=cfg.refine_intrinsics)
 
     @staticmethod
     def _sfm_counts(capture: Capture) -> dict:

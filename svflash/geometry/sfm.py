@@ -22,6 +22,14 @@ moved the camera centres by 4% of the distance, for a 0.4% lower error). Giving 
 ``CameraMode.PER_IMAGE``) lets the incremental mapper drift into the focal/depth ambiguity
 of a small object: on the 40-view test scene the camera centres were off by 10% of the
 camera distance (0.3% with the shared start), so it is not the default.
+
+Known intrinsics (``camera_params``, e.g. from ``svflash calibrate`` or the lens data): the
+shared camera starts from them, and with ``refine_intrinsics=False`` bundle adjustment keeps
+them fixed (no per-image focal lengths either), which takes the focal length out of the
+focal/depth ambiguity. On the geometry benchmark's SfM capture (72 photos of 512², 10 cm
+object at 35 cm) the estimated focal was 0.8% short, yet fixing the true one did not bring
+the camera centres nearer the truth (RMS 2.7 mm against 2.0 mm estimated): there the pose
+error is not the focal length's.
 """
 from __future__ import annotations
 
@@ -39,7 +47,7 @@ import numpy as np
 
 from svflash.errors import UserError
 
-__all__ = ["SfMError", "CAMERA_MODELS", "MAPPERS", "run_sfm", "undistort_to_pinhole", "ensure_poses",
+__all__ = ["SfMError", "CAMERA_MODELS", "CAMERA_PARAMETERS", "MAPPERS", "parse_camera_params", "run_sfm", "undistort_to_pinhole", "ensure_poses",
            "cuda_mvs_available", "sfm_images", "split_cameras",
            "refine_focal_lengths"]
 
@@ -47,6 +55,9 @@ log = logging.getLogger(__name__)
 
 CAMERA_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 MAPPERS = ("incremental", "global")
+# parameters of each camera model, in COLMAP's order (its ``camera_params`` string)
+CAMERA_PARAMETERS = {"PINHOLE": "fx,fy,cx,cy", "SIMPLE_PINHOLE": "f,cx,cy", "SIMPLE_RADIAL": "f,cx,cy,k",
+                     "RADIAL": "f,cx,cy,k1,k2", "OPENCV": "fx,fy,cx,cy,k1,k2,p1,p2"}
 SFM_SUFFIXES = (".png", ".jpg", ".jpeg")  # what COLMAP's reader takes as is; others are converted
 MIN_RECOMMENDED = 60
 
@@ -117,11 +128,37 @@ def _largest(reconstructions: dict):
     return max(reconstructions.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
 
 
+def parse_camera_params(text, camera_model: str) -> Optional[List[float]]:
+    """``[fx, fy, cx, cy]`` (or the string ``"fx,fy,cx,cy"``) -> floats checked against
+    ``camera_model``'s parameter count (``CAMERA_PARAMETERS``); None or empty -> None (estimate them)."""
+    if text is None or (isinstance(text, str) and not text.strip()) or (not isinstance(text, str) and len(text) == 0):
+        return None
+    expected = CAMERA_PARAMETERS[camera_model]
+    items = text.split(",") if isinstance(text, str) else list(text)
+    try:
+        values = [float(item) for item in items]
+    except (TypeError, ValueError):
+        raise SfMError(f"init.camera_params={text!r} must be numbers {expected} (camera_model={camera_model})") \
+            from None
+    if len(values) != len(expected.split(",")) or not all(np.isfinite(values)) or values[0] <= 0:
+        raise SfMError(f"init.camera_params={text!r} must be the {len(expected.split(','))} numbers {expected} of "
+                       f"camera_model={camera_model}, in pixels of the photos, with a positive focal length")
+    return values
+
+
+def intrinsics_source(camera_params, refine_intrinsics: bool = True) -> str:
+    """How SfM got its intrinsics, for reports: ``estimated``, ``given, refined`` or ``given, fixed``."""
+    if camera_params is None or len(camera_params) == 0:
+        return "estimated"
+    return "given, refined" if refine_intrinsics else "given, fixed"
+
+
 def run_sfm(image_dir: str | Path, work_dir: str | Path, mask_dir: str | Path | None = None,
             camera_model: str = "SIMPLE_RADIAL", single_camera: bool = True, refine_focal_per_image: bool = True,
             mapper: str = "incremental", progress: bool = True, image_names: Optional[Sequence[str]] = None,
             colour_space: str = "srgb", max_image_size: int = -1, num_threads: int = -1,
-            seed: int = 0, min_focal_gain: float = 0.05) -> dict:
+            seed: int = 0, min_focal_gain: float = 0.05, camera_params: Optional[Sequence[float]] = None,
+            refine_intrinsics: bool = True) -> dict:
     """Structure from motion on the photos of ``image_dir`` (pycolmap, CPU).
 
     Args:
@@ -135,6 +172,11 @@ def run_sfm(image_dir: str | Path, work_dir: str | Path, mask_dir: str | Path | 
         seed: the mappers' random seed (reproducible runs).
         min_focal_gain: per-image focal lengths are kept only if they lower the mean
             reprojection error by at least this fraction (else the shared camera stays).
+        camera_params: known intrinsics, COLMAP's parameters of ``camera_model`` in its order
+            (``CAMERA_PARAMETERS``; pixels of the photos as they are), or None / empty to
+            estimate them.
+        refine_intrinsics: False keeps ``camera_params`` fixed in bundle adjustment (the
+            incremental mapper; per-image focal lengths are then skipped too).
 
     Returns a dict: ``model_dir`` (``work_dir/sparse/0``, text), ``registered`` and
     ``unregistered`` (photo file names of ``image_dir``), ``num_images``,
@@ -150,6 +192,13 @@ def run_sfm(image_dir: str | Path, work_dir: str | Path, mask_dir: str | Path | 
     if mapper == "global" and not hasattr(pycolmap, "global_mapping"):
         raise SfMError(f"mapper=global needs pycolmap.global_mapping (GLOMAP), missing in pycolmap "
                        f"{pycolmap.__version__}; use mapper=incremental")
+    camera_params = parse_camera_params(camera_params, camera_model)
+    if mapper == "global" and not refine_intrinsics:
+        raise SfMError("init.refine_intrinsics=false works with init.mapper=incremental (GLOMAP's global mapper "
+                       "always refines the intrinsics)")
+    if camera_params is None and not refine_intrinsics:
+        raise SfMError("init.refine_intrinsics=false needs the known intrinsics: init.camera_params="
+                       f"[{CAMERA_PARAMETERS[camera_model]}] (for camera_model={camera_model})")
     image_dir, work_dir = Path(image_dir), Path(work_dir)
     files = _image_files(image_dir)
     if image_names is not None:
@@ -171,6 +220,8 @@ def run_sfm(image_dir: str | Path, work_dir: str | Path, mask_dir: str | Path | 
     camera_mode = pycolmap.CameraMode.SINGLE if single_camera else pycolmap.CameraMode.PER_IMAGE
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = camera_model
+    if camera_params is not None:
+        reader.camera_params = ",".join(repr(float(value)) for value in camera_params)
     if colmap_masks is not None:
         reader.mask_path = str(colmap_masks)
     extraction = pycolmap.FeatureExtractionOptions()
@@ -183,15 +234,16 @@ def run_sfm(image_dir: str | Path, work_dir: str | Path, mask_dir: str | Path | 
         pycolmap.logging.minloglevel = 2  # errors only
     try:
         return _run(pycolmap, database, sfm_dir, names, camera_mode, reader, extraction, num_threads, work_dir,
-                    mapper, camera_model, seed, seconds, progress, refine_focal_per_image,
-                    min_focal_gain)
+                    mapper, camera_model, seed, seconds, progress, refine_focal_per_image and refine_intrinsics,
+                    min_focal_gain, refine_intrinsics)
     finally:
         if quiet:
             pycolmap.logging.minloglevel = previous_level
 
 
 def _run(pycolmap, database, sfm_dir, names, camera_mode, reader, extraction, num_threads, work_dir, mapper,
-         camera_model, seed, seconds, progress, refine_focal_per_image, min_focal_gain) -> dict:
+         camera_model, seed, seconds, progress, refine_focal_per_image, min_focal_gain,
+         refine_intrinsics=True) -> dict:
     start = time.perf_counter()
     pycolmap.extract_features(database, sfm_dir, image_names=sorted(names), camera_mode=camera_mode,
                               reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
@@ -210,9 +262,9 @@ def _run(pycolmap, database, sfm_dir, names, camera_mode, reader, extraction, nu
     start = time.perf_counter()
     if mapper == "incremental":
         options = pycolmap.IncrementalPipelineOptions()
-        options.ba_refine_focal_length = True
+        options.ba_refine_focal_length = bool(refine_intrinsics)
         options.ba_refine_principal_point = False
-        options.ba_refine_extra_params = camera_model not in ("PINHOLE", "SIMPLE_PINHOLE")
+        options.ba_refine_extra_params = bool(refine_intrinsics) and camera_model not in ("PINHOLE", "SIMPLE_PINHOLE")
         options.min_model_size = 3
         options.num_threads = int(num_threads)
         options.random_seed = int(seed)
@@ -496,7 +548,8 @@ def ensure_poses(capture_dir: str | Path, output_dir: str | Path, min_registered
     info.update({"sfm": True, "sfm_registered": len(registered), "sfm_unregistered": len(unregistered),
             "registered": registered, "unregistered": unregistered,
             "mean_reprojection_error": result["mean_reprojection_error"], "num_points3D": result["num_points3D"],
-            "seconds": result["seconds"], "camera_model": camera_model, "mapper": mapper})
+            "seconds": result["seconds"], "camera_model": camera_model, "mapper": mapper,
+            "intrinsics": intrinsics_source(options.get("camera_params"), options.get("refine_intrinsics", True))})
     if len(registered) < max(int(min_registered), 1):
         shown = ", ".join(unregistered[:5]) + (f" and {len(unregistered) - 5} more" if len(unregistered) > 5 else "")
         raise SfMError(

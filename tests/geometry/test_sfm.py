@@ -103,6 +103,40 @@ def test_scale_to_camera_distance_gives_capture_units(scene, sfm_result, tmp_pat
         sfm.scale_to_camera_distance(model, 0.0)
 
 
+def test_known_intrinsics_stay_fixed(scene, tmp_path):
+    """Given the true intrinsics with refine_intrinsics=False, every camera keeps them exactly
+    (no per-image focal lengths) and the poses are as good as with estimated intrinsics."""
+    from svflash.io.colmap import read_model
+
+    root, cameras = scene
+    known = [float(v) for v in (cameras.intrinsics[0, 0, 0], cameras.intrinsics[0, 1, 1],
+                                cameras.intrinsics[0, 0, 2], cameras.intrinsics[0, 1, 2])]
+    result = sfm.run_sfm(root / "images", tmp_path, camera_model="PINHOLE", progress=False,
+                         camera_params=known, refine_intrinsics=False)
+    assert len(result["registered"]) >= 0.9 * COUNT, result
+    assert result["per_image_focal_gain"] is None and not result["per_image_focal"]
+    poses = read_model(result["model_dir"])
+    for pose in poses.values():
+        assert np.allclose(pose.intrinsics[[0, 1, 0, 1], [0, 1, 2, 2]], known, rtol=0, atol=1e-9)
+    names = sorted(poses)
+    recovered = np.stack([-poses[n].world_to_camera[:3, :3].T @ poses[n].world_to_camera[:3, 3] for n in names])
+    true_centres = cameras.centres.numpy()[[int(n[5:8]) for n in names]]
+    scale, rotation, shift = sfm.similarity_transform(recovered, true_centres)
+    residual = np.linalg.norm(scale * recovered @ rotation.T + shift - true_centres, axis=1)
+    assert np.sqrt((residual ** 2).mean()) < 0.02 * DISTANCE
+
+
+@pytest.mark.parametrize("params, refine, message", [([1.0, 2.0, 3.0], True, "4 numbers fx,fy,cx,cy"),
+                                                     (["a", 1, 1, 1], True, "must be numbers"),
+                                                     (None, False, "needs the known intrinsics")])
+def test_bad_camera_params_are_refused_before_any_work(scene, tmp_path, params, refine, message):
+    root, _ = scene
+    with pytest.raises(UserError, match=message):
+        sfm.run_sfm(root / "images", tmp_path / "work", camera_model="PINHOLE", progress=False,
+                    camera_params=params, refine_intrinsics=refine)
+    assert not (tmp_path / "work").exists()
+
+
 def test_noise_images_are_unregistered_and_left_out(scene, tmp_path):
     """ensure_poses: 2 pure-noise photos are listed as unregistered and not linked; the result
     loads with load_capture."""
