@@ -226,10 +226,20 @@ def main() -> None:
     root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="svflash_geometry_"))
     capture = root / "capture"
     tick = time.perf_counter()
+    stamp = {"mesh": args.mesh, "seed": args.seed, "photos": args.photos, "test_photos": args.test_photos,
+             "resolution": args.resolution, "relief": args.relief, "spp": args.spp}
+    stamp_path = root / "capture_parameters.json"
     if not (capture / "sparse").is_dir():
         render_capture(capture, mesh=args.mesh, photos=args.photos, resolution=args.resolution, spp=args.spp,
                        relief=args.relief, variant=args.variant, test_photos=args.test_photos, progress=True,
                        seed=args.seed)
+        stamp_path.write_text(json.dumps(stamp, indent=1))
+    elif stamp_path.is_file() and json.loads(stamp_path.read_text()) != stamp:
+        parser.error(f"--keep {root} holds a capture rendered with {stamp_path.read_text()}, not {stamp}: "
+                     "use another --keep directory (or delete its capture/)")
+    elif not stamp_path.is_file():
+        print(f"warning: reusing {capture} without {stamp_path.name}; its render parameters are not checked",
+              file=sys.stderr)
     render_seconds = time.perf_counter() - tick
     results = []
     poses = args.poses.split(",")

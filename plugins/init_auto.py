@@ -13,8 +13,9 @@ stages by name to force it.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import List
 
 from svflash.config import value_range
 from svflash.registry import get_stage, register
@@ -48,6 +49,11 @@ class AutoInit(Stage):
         resolution: int = value_range(128, 16, 512, help="visual hull voxels along the longest side")
         camera_distance: float = value_range(0.0, 0.0, None, help="SfM only: typical camera-to-object distance "
                                              "in capture units, to scale the SfM model")
+        camera_params: List[float] = field(default_factory=list,
+                                           metadata={"help": "SfM only: known intrinsics (init=colmap's camera_params)"})
+        refine_intrinsics: bool = True  # SfM only: false keeps camera_params fixed
+        mask_subpixel: float = value_range(1.0, 0.0, 4.0, help="visual hull: blur (pixels) placing the masks' "
+                                                               "outlines between pixels; 0: binary")
 
     outputs = ("vertices", "faces", "normals", "basis", "weights", "observations", "iteration", "info")
 
@@ -60,7 +66,9 @@ class AutoInit(Stage):
             return Path(capture_dir)
         colmap = get_stage("init", "colmap")
         log.info("init=auto: %s has no COLMAP model; running SfM (init=colmap)", capture_dir)
-        return colmap.prepare(capture_dir, output_dir, {"camera_distance": cfg.camera_distance}, progress)
+        return colmap.prepare(capture_dir, output_dir, {"camera_distance": cfg.camera_distance,
+                                                        "camera_params": list(cfg.camera_params),
+                                                        "refine_intrinsics": cfg.refine_intrinsics}, progress)
 
     def __call__(self, capture: Capture, state=None) -> State:
         root = Path(capture.source) if capture.source else Path.cwd()
@@ -69,9 +77,9 @@ class AutoInit(Stage):
         choice = "mesh" if self.cfg.path else choose_init(root, sfm_report(root) is not None)
         options = {"mesh": {"path": self.cfg.path, "subdivisions": self.cfg.subdivisions},
                    "colmap": {"target_vertices": self.cfg.target_vertices, "resolution": self.cfg.resolution,
-                              "camera_distance": self.cfg.camera_distance},
+                              "camera_distance": self.cfg.camera_distance, "mask_subpixel": self.cfg.mask_subpixel},
                    "visual_hull": {"target_vertices": self.cfg.target_vertices,
-                                   "resolution": self.cfg.resolution}}[choice]
+                                   "resolution": self.cfg.resolution, "mask_subpixel": self.cfg.mask_subpixel}}[choice]
         log.info("init=auto: starting with init=%s", choice)
         result = get_stage("init", choice)(options)(capture, None)
         return result.replace(info={**result.info, "init_choice": choice})

@@ -45,8 +45,9 @@ class ColmapInit(Stage):
         refine_focal_per_image: bool = True
         camera_params: List[float] = field(default_factory=list,
                                            metadata={"help": "known intrinsics [fx, fy, cx, cy] for PINHOLE (COLMAP's "
-                                                             "parameters of camera_model, pixels), e.g. from svflash "
-                                                             "calibrate; empty: estimated"})
+                                                             "parameters of camera_model, pixels, COLMAP's convention: "
+                                                             "svflash calibrate's calibration.json matrix_colmap); "
+                                                             "empty: estimated"})
         refine_intrinsics: bool = True  # false: camera_params stay fixed in bundle adjustment
         min_registered: int = value_range(3, 1, None, help="fewer registered photos stop with an error")
         use_masks: bool = True
@@ -55,6 +56,8 @@ class ColmapInit(Stage):
         seed: int = 0
         resolution: int = value_range(128, 16, 512, help="visual hull voxels along the longest side")
         target_vertices: int = value_range(40000, 0, 10_000_000, help="about how many vertices")
+        mask_subpixel: float = value_range(1.0, 0.0, 4.0, help="visual hull fallback: blur (pixels) placing the "
+                                                               "masks' outlines between pixels; 0: binary")
         mvs: bool = True
         mvs_depth: int = value_range(7, 4, 12, help="screened Poisson depth of the MVS points")
 
@@ -129,6 +132,7 @@ class ColmapInit(Stage):
                 raise UserError(f"init=colmap needs init=visual_hull for its starting mesh (no dense MVS without "
                                 f"CUDA), and it is not available: {error}; reinstall svflash "
                                 "(pip install -e .) or use init=mesh") from error
-        hull = hull_cls({"resolution": self.cfg.resolution, "target_vertices": self.cfg.target_vertices})
+        hull = hull_cls({"resolution": self.cfg.resolution, "target_vertices": self.cfg.target_vertices,
+                         "mask_subpixel": self.cfg.mask_subpixel})
         result = hull(capture, None)
         return result.replace(info={**result.info, **info})

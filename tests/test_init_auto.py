@@ -36,6 +36,7 @@ def test_posed_capture_without_mesh_uses_the_visual_hull(synthetic_capture, tmp_
             (capture / item.name).symlink_to(item)
     output = tmp_path / "out"
     assert main(["run", f"capture={capture}", f"output={output}", "pipeline.max_iterations=1", "progress=false",
-                 "init.resolution=48", "init.target_vertices=2000"]) == 0
+                 "init.resolution=48", "init.target_vertices=2000", "init.mask_subpixel=0.5"]) == 0
     metrics = json.loads((output / "metrics.json").read_text())
     assert metrics["init"]["init_choice"] == "visual_hull" and metrics["init"]["vertices"] > 1000
+    assert metrics["init"]["mask_subpixel"] == 0.5      # init=auto passes the hull's key on

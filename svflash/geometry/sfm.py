@@ -47,7 +47,8 @@ import numpy as np
 
 from svflash.errors import UserError
 
-__all__ = ["SfMError", "CAMERA_MODELS", "CAMERA_PARAMETERS", "MAPPERS", "parse_camera_params", "run_sfm", "undistort_to_pinhole", "ensure_poses",
+__all__ = ["SfMError", "CAMERA_MODELS", "CAMERA_PARAMETERS", "MAPPERS", "parse_camera_params",
+           "check_principal_point", "run_sfm", "undistort_to_pinhole", "ensure_poses",
            "cuda_mvs_available", "sfm_images", "split_cameras",
            "refine_focal_lengths"]
 
@@ -140,10 +141,28 @@ def parse_camera_params(text, camera_model: str) -> Optional[List[float]]:
     except (TypeError, ValueError):
         raise SfMError(f"init.camera_params={text!r} must be numbers {expected} (camera_model={camera_model})") \
             from None
-    if len(values) != len(expected.split(",")) or not all(np.isfinite(values)) or values[0] <= 0:
-        raise SfMError(f"init.camera_params={text!r} must be the {len(expected.split(','))} numbers {expected} of "
-                       f"camera_model={camera_model}, in pixels of the photos, with a positive focal length")
+    names = expected.split(",")
+    if len(values) != len(names) or not all(np.isfinite(values)):
+        raise SfMError(f"init.camera_params={text!r} must be the {len(names)} numbers {expected} of "
+                       f"camera_model={camera_model}, in pixels of the photos")
+    named = dict(zip(names, values))
+    focal = [named[key] for key in ("f", "fx", "fy") if key in named]
+    distortion = {key: value for key, value in named.items() if key[0] in "kp"}
+    if min(focal) <= 0 or named["cx"] <= 0 or named["cy"] <= 0 or any(abs(v) >= 1 for v in distortion.values()):
+        raise SfMError(f"init.camera_params={text!r} read as {camera_model} {named} is not a camera: focal lengths "
+                       "and the principal point must be positive pixels and distortion coefficients below 1 in "
+                       f"magnitude; give {expected} for camera_model={camera_model}, in COLMAP's pixel convention "
+                       "(svflash calibrate's calibration.json: matrix_colmap)")
     return values
+
+
+def check_principal_point(camera_params: Sequence[float], camera_model: str, width: int, height: int) -> None:
+    """Raise ``SfMError`` unless the principal point of ``camera_params`` lies inside a
+    ``width`` x ``height`` photo."""
+    named = dict(zip(CAMERA_PARAMETERS[camera_model].split(","), camera_params))
+    if not (0 < named["cx"] < width and 0 < named["cy"] < height):
+        raise SfMError(f"init.camera_params: the principal point ({named['cx']:g}, {named['cy']:g}) lies outside the "
+                       f"{width}x{height} photos; give {CAMERA_PARAMETERS[camera_model]} in pixels of these photos")
 
 
 def intrinsics_source(camera_params, refine_intrinsics: bool = True) -> str:
@@ -211,6 +230,11 @@ def run_sfm(image_dir: str | Path, work_dir: str | Path, mask_dir: str | Path | 
     if sfm_dir.exists():
         shutil.rmtree(sfm_dir)
     names = sfm_images(files, sfm_dir, colour_space)
+    if camera_params is not None and names:
+        from PIL import Image
+
+        with Image.open(sfm_dir / sorted(names)[0]) as first:
+            check_principal_point(camera_params, camera_model, *first.size)
     colmap_masks = _mask_files(Path(mask_dir) if mask_dir else None, names, work_dir / "sfm_masks")
     seconds["convert"] = time.perf_counter() - start
 
@@ -265,6 +289,9 @@ def _run(pycolmap, database, sfm_dir, names, camera_mode, reader, extraction, nu
         options.ba_refine_focal_length = bool(refine_intrinsics)
         options.ba_refine_principal_point = False
         options.ba_refine_extra_params = bool(refine_intrinsics) and camera_model not in ("PINHOLE", "SIMPLE_PINHOLE")
+        # a camera's first registration (absolute pose) refines its focal too, unless told not to
+        options.mapper.abs_pose_refine_focal_length = bool(refine_intrinsics)
+        options.mapper.abs_pose_refine_extra_params = bool(refine_intrinsics)
         options.min_model_size = 3
         options.num_threads = int(num_threads)
         options.random_seed = int(seed)

@@ -117,18 +117,16 @@ def _signed_pixel_distance(mask: np.ndarray) -> np.ndarray:
     return np.where(mask, 0.5 - inside, outside - 0.5).astype(np.float32)
 
 
-def subpixel_contour_points(mask: np.ndarray, sigma: float, spacing: float = 0.05) -> np.ndarray:
+def subpixel_contour_points(soft: np.ndarray, spacing: float = 0.05) -> np.ndarray:
     """Points ``(N, 2)`` (row, column; pixel centres at integers) every ``spacing`` pixels along
-    the 0.5 level line of the mask blurred by a Gaussian of ``sigma`` pixels.
+    the 0.5 level line of ``soft``, a blurred mask ``(H, W)`` in [0, 1].
 
     A binary mask puts the outline on a staircase up to half a pixel off; blurring averages
     the staircase along the outline, so the level line follows a smooth outline to a small
     fraction of a pixel (shrinking a convex outline of radius r by only about sigma^2 / 2r).
     """
-    from scipy.ndimage import gaussian_filter
     from skimage.measure import find_contours
 
-    soft = gaussian_filter(mask.astype(np.float64), sigma, mode="nearest")
     pieces = []
     for line in find_contours(soft, 0.5):
         steps = np.diff(line, axis=0)
@@ -141,34 +139,41 @@ def subpixel_contour_points(mask: np.ndarray, sigma: float, spacing: float = 0.0
 
 
 def subpixel_signed_distance(mask: np.ndarray, sigma: float = 1.0, band: float = 3.0,
-                             max_shift: float = 0.75) -> np.ndarray:
+                             max_shift: float = 0.5) -> np.ndarray:
     """``(H, W)`` bool -> float32 signed pixel distance (negative inside) to the mask's outline
-    located to sub-pixel accuracy (``subpixel_contour_points``).
+    located to sub-pixel accuracy (the 0.5 level line of the mask blurred by ``sigma`` pixels,
+    ``subpixel_contour_points``).
 
-    Within ``band`` pixels of the staircase boundary the distance is measured to the smooth
-    outline, on the side the pixel's own mask value says (an object pixel's centre is on the
-    object). Where that differs from the staircase distance by more than ``max_shift`` pixels
-    (a structure thinner than the blur, which the level line drops) the staircase distance is
-    kept. Farther away, and for ``sigma <= 0``, it is the staircase distance.
+    Within ``band`` pixels of the staircase boundary, where the blurred mask is on the same
+    side of 0.5 as the pixel itself, the distance is measured to the smooth outline, on the
+    pixel's side, and moved at most ``max_shift`` pixels from the staircase distance (a
+    point-sampled outline lies within half a pixel of its staircase), so features smaller
+    than the blur are not eroded further than that. Where the blur flips a pixel's side (a
+    structure thinner than about 2 sigma), farther away, and for ``sigma <= 0``, it is the
+    staircase distance.
 
     Why: a point-sampled binary mask misplaces its outline by up to half a pixel, and the hull,
     the intersection of all the silhouette cones, keeps the most eroded of them: on a 72-photo
     capture that left the carved hull 0.03 mm (0.07 px) inside the true surface on average.
     """
+    from scipy.ndimage import gaussian_filter
+    from scipy.spatial import cKDTree
+
     coarse = _signed_pixel_distance(mask)
     if sigma <= 0 or mask.all() or not mask.any():
         return coarse
-    points = subpixel_contour_points(mask, sigma)
+    soft = gaussian_filter(mask.astype(np.float32), sigma, mode="nearest")
+    points = subpixel_contour_points(soft)
     rows, cols = np.nonzero(np.abs(coarse) < band)
     if len(points) == 0 or len(rows) == 0:
         return coarse
-    from scipy.spatial import cKDTree
-
     distance, _ = cKDTree(points).query(np.stack([rows, cols], axis=1).astype(np.float64))
     near = coarse[rows, cols].astype(np.float64)
-    signed = np.where(mask[rows, cols], -distance, distance)
+    inside = mask[rows, cols]
+    signed = np.where(inside, -distance, distance)
+    agree = (soft[rows, cols] > 0.5) == inside
     refined = coarse.copy()
-    refined[rows, cols] = np.where(np.abs(signed - near) <= max_shift, signed, near)
+    refined[rows, cols] = np.where(agree, near + np.clip(signed - near, -max_shift, max_shift), near)
     return refined
 
 

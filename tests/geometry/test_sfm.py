@@ -126,15 +126,25 @@ def test_known_intrinsics_stay_fixed(scene, tmp_path):
     assert np.sqrt((residual ** 2).mean()) < 0.02 * DISTANCE
 
 
-@pytest.mark.parametrize("params, refine, message", [([1.0, 2.0, 3.0], True, "4 numbers fx,fy,cx,cy"),
-                                                     (["a", 1, 1, 1], True, "must be numbers"),
-                                                     (None, False, "needs the known intrinsics")])
-def test_bad_camera_params_are_refused_before_any_work(scene, tmp_path, params, refine, message):
+@pytest.mark.parametrize("model, params, refine, message", [
+    ("PINHOLE", [1.0, 2.0, 3.0], True, "4 numbers fx,fy,cx,cy"),
+    ("PINHOLE", ["a", 1, 1, 1], True, "must be numbers"),
+    ("PINHOLE", [300.0, -300.0, 128.0, 128.0], True, "is not a camera"),
+    ("SIMPLE_RADIAL", [300.0, 300.0, 128.0, 128.0], True, "is not a camera"),   # fx,fy,cx,cy read as f,cx,cy,k
+    ("PINHOLE", None, False, "needs the known intrinsics")])
+def test_bad_camera_params_are_refused_before_any_work(scene, tmp_path, model, params, refine, message):
     root, _ = scene
     with pytest.raises(UserError, match=message):
-        sfm.run_sfm(root / "images", tmp_path / "work", camera_model="PINHOLE", progress=False,
+        sfm.run_sfm(root / "images", tmp_path / "work", camera_model=model, progress=False,
                     camera_params=params, refine_intrinsics=refine)
     assert not (tmp_path / "work").exists()
+
+
+def test_camera_params_principal_point_must_lie_in_the_photos(scene, tmp_path):
+    root, _ = scene
+    with pytest.raises(UserError, match="lies outside the 256x256 photos"):
+        sfm.run_sfm(root / "images", tmp_path / "work", camera_model="PINHOLE", progress=False,
+                    camera_params=[300.0, 300.0, 1000.0, 128.0], refine_intrinsics=False)
 
 
 def test_noise_images_are_unregistered_and_left_out(scene, tmp_path):

@@ -360,15 +360,18 @@ def test_stage_on_small_scene(small_scene):
 
 
 def test_stage_mask_subpixel_reaches_the_carving(small_scene):
-    """init.mask_subpixel=0 gives the staircase hull, the default the sub-pixel one (a different
-    hull); the setting is recorded in the stage's info."""
+    """init.mask_subpixel is the sigma the stage carves with (its hull equals carve()'s with the
+    same sigma, and differs between 0 and 1), and it is recorded in the stage's info."""
     capture, _ = small_scene
-    staircase = VisualHullInit(dataclasses.replace(SMALL, mask_subpixel=0.0))(capture)
-    refined = VisualHullInit(SMALL)(capture)
-    assert staircase.info["mask_subpixel"] == 0.0 and refined.info["mask_subpixel"] == 1.0
-    volume = {name: vh.signed_volume(state.vertices.numpy(), state.faces.numpy())
-              for name, state in (("staircase", staircase), ("refined", refined))}
-    assert volume["refined"] != volume["staircase"], volume
+    for sigma in (0.0, 1.0):
+        state = VisualHullInit(dataclasses.replace(SMALL, mask_subpixel=sigma))(capture)
+        assert state.info["mask_subpixel"] == sigma
+        grid = vh.carve(capture.masks, capture.cameras.intrinsics, capture.cameras.world_to_camera, None,
+                        SMALL.resolution, state.info["min_views"], subpixel_sigma=sigma)
+        assert state.info["hull_voxels"] == int(grid.occupancy.sum())
+        other = vh.carve(capture.masks, capture.cameras.intrinsics, capture.cameras.world_to_camera, None,
+                         SMALL.resolution, state.info["min_views"], subpixel_sigma=1.0 - sigma)
+        assert not torch.equal(grid.field, other.field)
 
 
 def _with_masks(capture, masks):
