@@ -23,7 +23,7 @@ iteration); ``--stop none`` runs all ``--iterations`` and keeps the last
 On this capture the held-out RMSE is dominated by the model mismatch against Mitsuba's
 roughplastic and the rule stops after one to three iterations; with nehab's default
 ``position_weight`` (0.03) that is also near the best geometry (seed 0: ratio 0.49 at the
-rule's iteration 1, 0.55 after all 6, where small errors accumulate).
+rule's iteration 1, 0.56 after all 6, where small errors accumulate).
 
 ``--mesh bumpy_sphere --seed 1`` gives a second, different capture (large bumps whose hollows
 the hull bridges, plus the relief) for checking that a setting is not tuned to the first.
