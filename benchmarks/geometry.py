@@ -92,8 +92,7 @@ def held_out_psnr(result: Path, views: Path, work: Path) -> float:
 def camera_centres(model_dir: Path) -> dict:
     from svflash.io.colmap import read_model
 
-    return {name: -pose.world_to_camera[:3, :3].T @ pose.world_to_camera[:3, 3]
-            for name, pose in read_model(model_dir).items()}
+    return {name: pose.centre for name, pose in read_model(model_dir).items()}
 
 
 def sfm_alignment(sfm_model: Path, true_model: Path) -> dict:

@@ -18,7 +18,7 @@ from typing import Optional, Sequence
 import torch
 from torch import Tensor
 
-__all__ = ["ShapeError", "Cameras", "Flash", "Capture", "Observations", "State"]
+__all__ = ["ShapeError", "camera_centres", "Cameras", "Flash", "Capture", "Observations", "State"]
 
 
 class ShapeError(ValueError):
@@ -91,6 +91,14 @@ def _convert(obj, device=None, dtype=None):
     return dataclasses.replace(obj, **changes)
 
 
+def camera_centres(world_to_camera):
+    """Camera centres ``-R^T t`` in the world frame of OpenCV poses ``(..., 4, 4)`` (or
+    ``(..., 3, 4)``), a tensor or a numpy array -> ``(..., 3)`` of the same kind."""
+    rotation = world_to_camera[..., :3, :3]
+    translation = world_to_camera[..., :3, 3:4]
+    return -(rotation.swapaxes(-1, -2) @ translation)[..., 0]
+
+
 @dataclass(frozen=True)
 class Cameras:
     """Pinhole cameras.
@@ -118,9 +126,7 @@ class Cameras:
     @property
     def centres(self) -> Tensor:
         """``(K, 3)`` camera centres in the world frame."""
-        rotation = self.world_to_camera[:, :3, :3]
-        translation = self.world_to_camera[:, :3, 3]
-        return -(rotation.transpose(1, 2) @ translation.unsqueeze(-1)).squeeze(-1)
+        return camera_centres(self.world_to_camera)
 
     def index(self, which) -> "Cameras":
         return dataclasses.replace(self, intrinsics=self.intrinsics[which],

@@ -76,7 +76,7 @@ def one_sided(source: Path, target: Path) -> Path:
     """The capture with only the cameras on its +x side."""
     shutil.copytree(source, target)
     poses = read_model(target / "sparse" / "0")
-    keep = [n for n, p in poses.items() if (-p.world_to_camera[:3, :3].T @ p.world_to_camera[:3, 3])[0] > 0.05]
+    keep = [n for n, p in poses.items() if p.centre[0] > 0.05]
     for name in set(poses) - set(keep):
         (target / "images" / name).unlink()
     shutil.rmtree(target / "sparse")

@@ -59,9 +59,10 @@ def _vertex_fields(state, options: dict, progress: bool) -> dict:
     cutoff = math.radians(options.get("cutoff_degrees", 60.0))
     fits = fit_basis(basis, cutoff)
     alpha, colour, error = fit_vertices(basis, weights, cutoff, progress=progress)
+    basis_albedo = specular_albedo(basis, cutoff)                     # (B, C)
     fields = {
         "diffuse_albedo": weights @ basis[:, :, 0],
-        "specular_albedo": weights @ specular_albedo(basis, cutoff),
+        "specular_albedo": weights @ basis_albedo,
         "alpha": alpha, "colour": colour, "fit_error": error,
         "linear_blend_error": linear_blend_error(basis, weights, fits, cutoff),
         "shading_normals": state.shading_normals().numpy(), "geometric_normals": state.geometric_normals().numpy(),
@@ -69,7 +70,7 @@ def _vertex_fields(state, options: dict, progress: bool) -> dict:
     }
     fields["gltf"] = gltf_parameters(fields["diffuse_albedo"], colour, alpha, options.get("fresnel", "constant"),
                                      options.get("ior", 1.5))
-    return {"fields": fields, "fits": fits, "basis": basis, "cutoff": cutoff}
+    return {"fields": fields, "fits": fits, "basis": basis, "cutoff": cutoff, "basis_specular_albedo": basis_albedo}
 
 
 def _statistics(values: np.ndarray) -> dict:
@@ -156,20 +157,17 @@ def _gltf_textures(maps: dict, options: dict):
 def _write_basis(path: Path, fitted: dict, options: dict) -> None:
     import torch
 
-    from svflash.export.pbr import specular_albedo
-    from svflash.io.result import save_basis
+    from svflash.io.result import basis_document, write_basis_document
 
-    save_basis(path, torch.as_tensor(fitted["basis"]), options.get("fresnel", "constant"), options.get("ior", 1.5),
-               options.get("cutoff_degrees", 60.0))
-    document = json.loads(path.read_text())
-    albedo = specular_albedo(fitted["basis"], fitted["cutoff"])
-    for entry, fit, value in zip(document["basis"], fitted["fits"], albedo):
+    document = basis_document(torch.as_tensor(fitted["basis"]), options.get("fresnel", "constant"),
+                              options.get("ior", 1.5), options.get("cutoff_degrees", 60.0))
+    for entry, fit, value in zip(document["basis"], fitted["fits"], fitted["basis_specular_albedo"]):
         entry["specular_albedo"] = value.tolist()
         entry["ggx"] = {"alpha": fit.alpha, "roughness": fit.roughness, "colour": fit.colour.tolist(),
                         "relative_rms_error": fit.error}
     document["ggx_fit"] = ("k * D_GGX(theta_h; alpha) least squares on the co-located rendered lobe "
                            "s * G / (4 cos theta_h), theta_h <= cutoff; glTF roughness = sqrt(alpha)")
-    path.write_text(json.dumps(document, indent=1))
+    write_basis_document(path, document)
 
 
 def export_result(result: str | Path, out: str | Path, formats: set, resolution: int = 1024,

@@ -604,23 +604,17 @@ def poisson_refine(vertices: np.ndarray, faces: np.ndarray, depth: int = 7, targ
     Returns:
         float64 vertices and int64 faces of one closed, outward-oriented mesh.
     """
-    import pymeshlab
+    from svflash.geometry.surface import screened_poisson
 
     if method not in REFINE_METHODS:
         raise ValueError(f"method={method!r}; choose one of {', '.join(REFINE_METHODS)}")
     vertices = np.asarray(vertices, np.float64)
     faces = np.asarray(faces, np.int64)
-    mesh_set = pymeshlab.MeshSet()
     if depth > 0:
-        normals = _vertex_normals(vertices, faces)
-        mesh_set.add_mesh(pymeshlab.Mesh(vertex_matrix=vertices, v_normals_matrix=normals))
-        mesh_set.generate_surface_reconstruction_screened_poisson(depth=int(depth), pointweight=float(screening),
-                                                                  preclean=True, threads=int(threads))
-        result = mesh_set.current_mesh()
-        vertices, faces = largest_piece(np.asarray(result.vertex_matrix(), np.float64),
-                                         np.asarray(result.face_matrix(), np.int64))
+        vertices, faces, _ = screened_poisson(vertices, _vertex_normals(vertices, faces), int(depth),
+                                              float(screening), threads=int(threads))
+        vertices, faces = largest_piece(vertices, faces)
         faces = orient_outward(vertices, faces)
-        mesh_set = pymeshlab.MeshSet()
     if method == "none" or target_vertices <= 0 or len(faces) == 0:
         return vertices, faces
     vertices, faces = remesh(vertices, faces, target_vertices, method, iterations)

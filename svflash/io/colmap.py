@@ -27,6 +27,13 @@ class CameraPose:
     width: int
     height: int
 
+    @property
+    def centre(self) -> np.ndarray:
+        """``(3,)`` the camera centre in the world frame."""
+        from svflash.types import camera_centres
+
+        return camera_centres(self.world_to_camera)
+
 
 def find_model_dir(root: Path) -> Path | None:
     """``root/sparse/0`` or ``root/sparse`` if it holds a model, else None."""

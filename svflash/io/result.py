@@ -83,6 +83,17 @@ def load_mesh(path: str | Path) -> dict:
 def save_basis(path: str | Path, basis: torch.Tensor, fresnel: str = "constant", ior: float = 1.5,
                cutoff_deg: float = 60.0) -> None:
     """Write basis BRDFs ``(B, C, M + 1)`` as documented in this module."""
+    write_basis_document(path, basis_document(basis, fresnel, ior, cutoff_deg))
+
+
+def write_basis_document(path: str | Path, document: dict) -> None:
+    """Write a ``basis_document`` (possibly with extra keys) as ``basis.json``."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(document, indent=1))
+
+
+def basis_document(basis: torch.Tensor, fresnel: str = "constant", ior: float = 1.5, cutoff_deg: float = 60.0) -> dict:
+    """The JSON document of basis BRDFs ``(B, C, M + 1)`` that ``save_basis`` writes."""
     values = _numpy(basis).astype(np.float64)
     count, channels, columns = values.shape
     bins = columns - 1
@@ -96,8 +107,7 @@ def save_basis(path: str | Path, basis: torch.Tensor, fresnel: str = "constant",
         "basis": [{"diffuse": values[b, :, 0].tolist(), "specular": values[b, :, 1:].tolist()}
                   for b in range(count)],
     }
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps(document, indent=1))
+    return document
 
 
 def load_basis(path: str | Path) -> tuple[np.ndarray, dict]:

@@ -30,7 +30,7 @@ from svflash.errors import UserError
 from svflash.geometry.mesh import face_normals, safe_normalize
 from svflash.reflectance import tangent_frames
 from svflash.render.shade import BrdfOptions, PointLight, SurfacePoints, pixel_rays, visible_surface
-from svflash.types import State
+from svflash.types import State, camera_centres
 
 __all__ = ["DirectionalLight", "EnvironmentMap", "EnvmapSampler", "LightsError", "Light", "envmap_frame",
            "load_envmap", "pixel_directions", "uv_to_direction", "direction_to_uv", "lookup_envmap",
@@ -504,7 +504,7 @@ def lights_from_json(entries: List[dict], source: str, dtype=torch.float32, devi
 def headlight(world_to_camera: Tensor, vertices: Tensor, channels: int = 3) -> PointLight:
     """A point light at the camera centre giving irradiance 1 at the centre of the
     bounding box of ``vertices`` ``(P, 3)`` (the light of a turntable given no lights)."""
-    camera_centre = -(world_to_camera[:3, :3].T @ world_to_camera[:3, 3])
+    camera_centre = camera_centres(world_to_camera)
     centre = 0.5 * (vertices.min(0).values + vertices.max(0).values)
     distance = float((camera_centre.to(centre) - centre).norm())
     return PointLight(camera_centre.to(centre), vertices.new_full((channels,), distance ** 2))

@@ -71,7 +71,7 @@ def test_registers_and_recovers_poses(scene, sfm_result):
     assert sorted(poses) == result["registered"]
     index = [int(name[5:8]) for name in result["registered"]]
     true_centres = cameras.centres.numpy()[index]
-    recovered = np.stack([-p.world_to_camera[:3, :3].T @ p.world_to_camera[:3, 3] for p in (poses[n] for n in result["registered"])])
+    recovered = np.stack([poses[n].centre for n in result["registered"]])
     scale, rotation, shift = sfm.similarity_transform(recovered, true_centres)
     aligned = scale * recovered @ rotation.T + shift
     residual = np.linalg.norm(aligned - true_centres, axis=1)
@@ -95,7 +95,7 @@ def test_scale_to_camera_distance_gives_capture_units(scene, sfm_result, tmp_pat
     factor = sfm.scale_to_camera_distance(model, DISTANCE)
     poses = read_model(model)
     names = sorted(poses)
-    recovered = np.stack([-poses[n].world_to_camera[:3, :3].T @ poses[n].world_to_camera[:3, 3] for n in names])
+    recovered = np.stack([poses[n].centre for n in names])
     true_centres = cameras.centres.numpy()[[int(n[5:8]) for n in names]]
     scale, _, _ = sfm.similarity_transform(recovered, true_centres)
     assert factor > 0 and abs(scale - 1.0) < 0.02, (factor, scale)
@@ -119,7 +119,7 @@ def test_known_intrinsics_stay_fixed(scene, tmp_path):
     for pose in poses.values():
         assert np.allclose(pose.intrinsics[[0, 1, 0, 1], [0, 1, 2, 2]], known, rtol=0, atol=1e-9)
     names = sorted(poses)
-    recovered = np.stack([-poses[n].world_to_camera[:3, :3].T @ poses[n].world_to_camera[:3, 3] for n in names])
+    recovered = np.stack([poses[n].centre for n in names])
     true_centres = cameras.centres.numpy()[[int(n[5:8]) for n in names]]
     scale, rotation, shift = sfm.similarity_transform(recovered, true_centres)
     residual = np.linalg.norm(scale * recovered @ rotation.T + shift - true_centres, axis=1)
