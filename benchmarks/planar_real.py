@@ -93,26 +93,26 @@ def leave_one_out(capture: Path, resolution: int, num_basis: int, iterations: in
     everything = planar_observations(vertices, images, all_rows, planar.camera[:count], planar.light[:count],
                                      planar.power)
     start = State(torch.as_tensor(vertices), torch.as_tensor(faces, dtype=torch.long))
+    # rows of `everything` run vertex by vertex, photo by photo, like clamped's transpose
+    unclipped_rows = torch.as_tensor(~clamped.reshape(count, -1).T.ravel())
     results, figure_rows = [], []
     for k in progress_bar(range(count), "leave one out", enabled=progress):
         began = time.perf_counter()
-        train = ~clamped.copy()
-        train[k] = False
-        training = planar_observations(vertices, images, train, planar.camera[:count], planar.light[:count],
-                                       planar.power)
+        training = everything.select(unclipped_rows & (everything.photo != k))
         state = fit(start, training, num_basis, iterations)
         held_out = everything.in_photos(torch.arange(count) == k)
         predicted = predict(state, held_out).numpy().reshape(resolution, resolution, 3)
         photo = images[k]
         unclipped = ~clamped[k]
         others = np.delete(images, k, axis=0).mean(axis=0)
-        results.append({"name": planar.names[k], "psnr_db": psnr(encode(predicted), encode(photo)),
+        shown_photo, shown_prediction = encode(photo), encode(predicted)
+        results.append({"name": planar.names[k], "psnr_db": psnr(shown_prediction, shown_photo),
                         "psnr_linear_db": psnr(np.clip(predicted, 0, 1), photo),
-                        "psnr_unclipped_db": psnr(encode(predicted)[unclipped], encode(photo)[unclipped]),
-                        "baseline_psnr_db": psnr(encode(others), encode(photo)),
+                        "psnr_unclipped_db": psnr(shown_prediction[unclipped], shown_photo[unclipped]),
+                        "baseline_psnr_db": psnr(encode(others), shown_photo),
                         "clamped_fraction": float(clamped[k].mean()),
                         "seconds": time.perf_counter() - began})
-        figure_rows.append((encode(photo), encode(predicted)))
+        figure_rows.append((shown_photo, shown_prediction))
     mean = float(np.mean([r["psnr_db"] for r in results]))
     summary = {"capture": str(capture), "mean_loo_psnr_db": mean,
                "mean_loo_psnr_linear_db": float(np.mean([r["psnr_linear_db"] for r in results])),
@@ -168,7 +168,9 @@ def main(argv=None) -> int:
     print_table(out["summary"])
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(out["summary"], indent=1))
+        from svflash.pipeline import _json_ready
+
+        Path(args.json).write_text(json.dumps(_json_ready(out["summary"]), indent=1))   # inf (perfect) -> null
     if args.png:
         write_figure(Path(args.png), out["figure"])
     return 0

@@ -106,13 +106,11 @@ def load_planar(root: str | Path) -> PlanarSet:
 def write_planar(root: str | Path, images: np.ndarray, size: float, camera: np.ndarray, light: np.ndarray,
                  power: Sequence[float]) -> None:
     """Write linear ``images`` ``(K, R, R, 3)`` as a planar folder (clamped at 1, gamma 2.2, 8 bits)."""
-    import cv2
+    from svflash.io.images import write_png
 
     root = Path(root)
-    (root / "images").mkdir(parents=True, exist_ok=True)
     for k, image in enumerate(images):
-        data = np.round(np.clip(image, 0.0, 1.0) ** (1 / GAMMA) * 255).astype(np.uint8)
-        cv2.imwrite(str(root / "images" / f"{k:02d}.png"), np.ascontiguousarray(data[..., ::-1]))
+        write_png(root / "images" / f"{k:02d}.png", np.clip(image, 0.0, 1.0) ** (1 / GAMMA), srgb=False)
     parameters = {"image_size": size, "idx": list(range(len(images))), "camera_pos": np.asarray(camera).tolist(),
                   "light_pos": np.asarray(light).tolist(), "light_pow": list(power), "images_dir": "images"}
     (root / "parameters.json").write_text(json.dumps(parameters, indent=1))

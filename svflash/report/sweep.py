@@ -91,21 +91,26 @@ def read_sweep(sweep_dir: Path) -> List[Job]:
     return sorted(jobs, key=lambda job: (job.number is None, job.number or 0, job.directory.name))
 
 
+def override_keys(jobs: Sequence[Job]) -> List[str]:
+    """Every override key of the jobs, in first-seen order."""
+    return list(dict.fromkeys(key for job in jobs for key in job.overrides))
+
+
 def varying_keys(jobs: Sequence[Job]) -> List[str]:
     """Override keys whose value differs between jobs (missing counts as a value), in first-seen order."""
-    keys = list(dict.fromkeys(key for job in jobs for key in job.overrides))
-    return [key for key in keys if len({job.overrides.get(key) for job in jobs}) > 1]
+    return [key for key in override_keys(jobs) if len({job.overrides.get(key) for job in jobs}) > 1]
 
 
-def choose_key(jobs: Sequence[Job], key: str) -> str:
-    """``key`` if some job overrides it, else (``key`` empty) the first override that varies."""
-    keys = list(dict.fromkeys(k for job in jobs for k in job.overrides))
+def choose_key(jobs: Sequence[Job], key: str, varying: Optional[Sequence[str]] = None) -> str:
+    """``key`` if some job overrides it, else (``key`` empty) the first override that varies
+    (``varying``: ``varying_keys(jobs)`` when already known)."""
+    keys = override_keys(jobs)
     if key:
         if key not in keys:
             raise ReportError(f"key={key}: no job of the sweep overrides it; the overrides are "
                               f"{', '.join(keys) or 'none'}")
         return key
-    varying = varying_keys(jobs)
+    varying = varying_keys(jobs) if varying is None else varying
     if not varying:
         raise ReportError("no override varies between the jobs of this sweep; pass key=NAME "
                           f"(one of: {', '.join(keys) or 'none'})")
@@ -122,11 +127,10 @@ def is_numeric(values: Sequence[Optional[str]]) -> bool:
     return bool(present)
 
 
-def sweep_table(jobs: Sequence[Job]) -> Tuple[List[str], List[list]]:
+def sweep_table(jobs: Sequence[Job], varying: Optional[Sequence[str]] = None) -> Tuple[List[str], List[list]]:
     """Columns (job, status, override keys with the varying ones first, metrics) and one row per job."""
-    varying = varying_keys(jobs)
-    constant = [k for k in dict.fromkeys(k for job in jobs for k in job.overrides) if k not in varying]
-    keys = varying + constant
+    varying = list(varying_keys(jobs) if varying is None else varying)
+    keys = varying + [k for k in override_keys(jobs) if k not in varying]
     columns = ["job", "status"] + keys + list(METRIC_COLUMNS)
     rows = [[job.directory.name if job.number is None else job.number, job.status]
             + [job.overrides.get(k) for k in keys] + [job.metrics.get(m) for m in METRIC_COLUMNS] for job in jobs]
@@ -155,10 +159,11 @@ def table_markdown(columns: Sequence[str], rows: Sequence[Sequence]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot_series(jobs: Sequence[Job], key: str) -> Dict[str, List[Tuple[str, Optional[float]]]]:
+def plot_series(jobs: Sequence[Job], key: str,
+                varying: Optional[Sequence[str]] = None) -> Dict[str, List[Tuple[str, Optional[float]]]]:
     """Test RMSE against ``key``: one series per combination of the other varying keys
     (``{"test RMSE": [(value of key, rmse), ...]}`` when only ``key`` varies); failed jobs left out."""
-    others = [k for k in varying_keys(jobs) if k != key]
+    others = [k for k in (varying_keys(jobs) if varying is None else varying) if k != key]
     series: Dict[str, List[Tuple[str, Optional[float]]]] = {}
     for job in jobs:
         if job.status != "ok" or key not in job.overrides:
@@ -176,17 +181,18 @@ def build_sweep_report(sweep_dir: str | Path, key: str = "") -> dict:
 
     sweep_dir = Path(sweep_dir)
     jobs = read_sweep(sweep_dir)
-    key = choose_key(jobs, key)
-    columns, rows = sweep_table(jobs)
+    varying = varying_keys(jobs)
+    key = choose_key(jobs, key, varying)
+    columns, rows = sweep_table(jobs, varying)
     numeric = is_numeric([job.overrides.get(key) for job in jobs])
-    png = sweep_png(plot_series(jobs, key), key, numeric)
+    png = sweep_png(plot_series(jobs, key, varying), key, numeric)
     failed = [job for job in jobs if job.status != "ok"]
     notes = paragraph("without metrics: " + "; ".join(f"{job.directory.name}: {job.status}" for job in failed)) \
         if failed else ""
     sections = [Section("table", "Jobs", table_html(columns, rows, "jobs") + notes),
                 Section("plot", f"Test RMSE against {key}", image_tag(png, f"test RMSE against {key}"))]
     summary = f"{len(jobs)} jobs ({len(failed)} without metrics) in {sweep_dir}; swept: " + \
-        (", ".join(varying_keys(jobs)) or "nothing")
+        (", ".join(varying) or "nothing")
     return {"jobs": jobs, "columns": columns, "rows": rows, "key": key, "numeric": numeric,
             "csv": table_csv(columns, rows), "markdown": table_markdown(columns, rows), "png": png,
             "html": html_page(f"svflash sweep: {sweep_dir.name}", sections, summary)}
