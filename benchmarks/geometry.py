@@ -169,7 +169,6 @@ def run_plugin(plugin: str, capture: Path, output: Path, iterations: int, sfm: b
             "best_iteration": metrics["best_iteration"], "stopped": metrics["stopped"], "seconds": seconds,
             "init_seconds": metrics["init"]["seconds"], "stage_seconds": stages,
             "test_psnr_per_iteration": [r.get("test_psnr_db") for r in metrics["iterations"]],
-            "poses": "sfm" if sfm else "true",
             **({"sfm_registered": metrics["init"].get("sfm_registered"),
                 "sfm_unregistered": metrics["init"].get("sfm_unregistered"),
                 "sfm_alignment": {k: alignment[k] for k in ("scale", "photos", "centre_rms_m", "centre_max_m")}}

@@ -21,7 +21,7 @@ from svflash.calibrate.chrome_ball import (BallObservation, centre_on_board, clo
                                            highlight_centroid, reflected_line, silhouette_points,
                                            sphere_from_silhouette)
 from svflash.calibrate.intrinsics import (CalibrationError, Intrinsics, board_pose, calibrate_intrinsics,
-                                          find_corners, list_photos, parse_pattern, pixel_rays,
+                                          colmap_matrix, find_corners, list_photos, parse_pattern, pixel_rays,
                                           read_grey)
 from svflash.config import choices, value_range
 
@@ -135,8 +135,9 @@ def command_calibrate(arguments: List[str]) -> int:
         raise CalibrationError("balls= needs ball_radius_mm=R, the chrome balls' radius in millimetres")
     if len(options.intensity) != 3:
         raise CalibrationError(f"intensity={options.intensity}: give three values, e.g. intensity=[1,1,1]")
+    ball_files = list_photos(options.balls, "balls") if options.balls else []
     files = list_photos(options.checkerboard, "checkerboard") if options.checkerboard else []
-    files += list_photos(options.balls, "balls") if options.balls and options.balls_on_board else []
+    files += ball_files if options.balls_on_board else []
     if not files:
         raise CalibrationError("balls_on_board=false needs checkerboard=DIR for the intrinsics")
     intrinsics = calibrate_intrinsics(files, pattern, options.square_mm, key="checkerboard/balls",
@@ -144,11 +145,15 @@ def command_calibrate(arguments: List[str]) -> int:
     print(f"intrinsics from {len(intrinsics.photos)} photos: fx {intrinsics.matrix[0, 0]:.2f} fy "
           f"{intrinsics.matrix[1, 1]:.2f} cx {intrinsics.matrix[0, 2]:.2f} cy {intrinsics.matrix[1, 2]:.2f} px "
           f"(OpenCV pixel centres), RMS reprojection {intrinsics.rms_px:.3f} px")
+    colmap = colmap_matrix(intrinsics.matrix)
+    print(f"for SfM with these intrinsics: svflash run ... init=colmap 'init.camera_params=[{colmap[0, 0]:.3f},"
+          f"{colmap[1, 1]:.3f},{colmap[0, 2]:.3f},{colmap[1, 2]:.3f}]' init.refine_intrinsics=false "
+          "(COLMAP pixel centres; PINHOLE drops the lens distortion)")
     report = {"intrinsics": intrinsics.as_dict(), "pattern": list(pattern), "square_mm": options.square_mm}
     out = Path(options.out)
     report_path = Path(options.report) if options.report else out.parent / "calibration.json"
     if options.balls:
-        flash = estimate_flash(list_photos(options.balls, "balls"), intrinsics, options.ball_radius_mm, pattern,
+        flash = estimate_flash(ball_files, intrinsics, options.ball_radius_mm, pattern,
                                options.square_mm, options.balls_on_board, options.min_ball_radius_px,
                                options.progress)
         falloff = None
@@ -158,8 +163,7 @@ def command_calibrate(arguments: List[str]) -> int:
                                               pattern, options.square_mm, options.falloff_bins)
             report["falloff"] = {"angles_deg": list(falloff[0]), "values": list(falloff[1])}
         write_flash_yaml(out, flash.position, options.intensity, options.units, falloff)
-        report["flash"] = flash.as_dict()
-        summary = flash.as_dict()
+        report["flash"] = summary = flash.as_dict()
         print(f"flash at {np.round(flash.position, 2).tolist()} mm in the camera frame from {len(flash.residuals)} "
               f"lines; residual RMS {summary['residual_mm_rms']:.3f} mm, max {summary['residual_mm_max']:.3f} mm; "
               f"wrote {out}")

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["GltfTextures", "encode_png", "write_glb"]
+__all__ = ["GltfTextures", "write_glb"]
 
 ARRAY_BUFFER, ELEMENT_ARRAY_BUFFER = 34962, 34963
 FLOAT, UNSIGNED_INT = 5126, 5125
@@ -37,20 +37,6 @@ class GltfTextures:
     normal_tangent: np.ndarray
     specular_colour: np.ndarray
     specular_factor: float
-
-
-def encode_png(image: np.ndarray, srgb: bool) -> bytes:
-    """8-bit RGB PNG bytes of ``image (H, W, 3)`` (values in [0, 1]; sRGB-encoded if ``srgb``)."""
-    import cv2
-
-    from svflash.io.images import linear_to_srgb
-
-    values = linear_to_srgb(image) if srgb else np.clip(image, 0.0, 1.0)
-    data = np.round(values * 255).astype(np.uint8)[..., ::-1]
-    ok, encoded = cv2.imencode(".png", np.ascontiguousarray(data))
-    if not ok:
-        raise RuntimeError("PNG encoding failed")
-    return encoded.tobytes()
 
 
 class _Blob:
@@ -100,6 +86,8 @@ def write_glb(path: str | Path, vertices: np.ndarray, faces: np.ndarray, normals
     """
     from pygltflib import (GLTF2, Asset, Attributes, Buffer, Material, Mesh, Node, NormalMaterialTexture,
                            PbrMetallicRoughness, Primitive, Sampler, Scene, TextureInfo)
+
+    from svflash.io.images import encode_png
 
     gltf = GLTF2(asset=Asset(version="2.0", generator="svflash export"))
     blob = _Blob(gltf)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["ImageError", "IMAGE_SUFFIXES", "read_image", "read_raster", "write_exr", "write_png",
+__all__ = ["ImageError", "IMAGE_SUFFIXES", "read_image", "read_raster", "write_exr", "write_png", "encode_png",
            "srgb_to_linear", "linear_to_srgb", "read_mask"]
 
 IMAGE_SUFFIXES = (".exr", ".png", ".tif", ".tiff", ".jpg", ".jpeg")
@@ -140,17 +140,30 @@ def write_exr(path: str | Path, image: np.ndarray) -> None:
         exr.write(str(path))
 
 
+def _png_data(image: np.ndarray, srgb: bool, bits: int, exposure: float) -> np.ndarray:
+    """Linear ``(H, W, 3)`` / ``(H, W)`` -> the integer array OpenCV writes (BGR, clipped at 1)."""
+    values = np.asarray(image, dtype=np.float64) * exposure
+    values = linear_to_srgb(values) if srgb else np.clip(values, 0.0, 1.0)
+    top = 255 if bits == 8 else 65535
+    data = np.round(values * top).astype(np.uint8 if bits == 8 else np.uint16)
+    return np.ascontiguousarray(data[..., ::-1] if data.ndim == 3 else data)
+
+
 def write_png(path: str | Path, image: np.ndarray, *, srgb: bool = True, bits: int = 8,
               exposure: float = 1.0) -> None:
     """Write linear ``(H, W, 3)`` / ``(H, W)`` as PNG (sRGB-encoded by default), clipped at 1."""
     import cv2
 
-    values = np.asarray(image, dtype=np.float64) * exposure
-    values = linear_to_srgb(values) if srgb else np.clip(values, 0.0, 1.0)
-    top = 255 if bits == 8 else 65535
-    data = np.round(values * top).astype(np.uint8 if bits == 8 else np.uint16)
-    if data.ndim == 3:
-        data = data[..., ::-1]
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), np.ascontiguousarray(data)):
+    if not cv2.imwrite(str(path), _png_data(image, srgb, bits, exposure)):
         raise ImageError(f"{path}: could not write the PNG")
+
+
+def encode_png(image: np.ndarray, *, srgb: bool = True, bits: int = 8, exposure: float = 1.0) -> bytes:
+    """The bytes ``write_png`` would write (for embedding, e.g. glTF textures)."""
+    import cv2
+
+    ok, encoded = cv2.imencode(".png", _png_data(image, srgb, bits, exposure))
+    if not ok:
+        raise ImageError("PNG encoding failed")
+    return encoded.tobytes()

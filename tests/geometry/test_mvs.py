@@ -81,9 +81,8 @@ def test_dense_mvs_failure_falls_back_to_the_visual_hull(synthetic_capture, monk
     assert len(state.faces) > 100
 
 
-@pytest.mark.parametrize("mvs", [False])
-def test_mvs_switched_off_uses_the_hull_without_probing(synthetic_capture, monkeypatch, mvs):
+def test_mvs_switched_off_uses_the_hull_without_probing(synthetic_capture, monkeypatch):
     monkeypatch.setattr(plugin, "cuda_mvs_available", lambda: pytest.fail("probed although init.mvs=false"))
     capture = load_capture(synthetic_capture, dtype=torch.float64)
-    state = plugin.ColmapInit({"mvs": mvs, "target_vertices": 2000, "resolution": 48})(capture, None)
+    state = plugin.ColmapInit({"mvs": False, "target_vertices": 2000, "resolution": 48})(capture, None)
     assert state.info["mvs"] is False and "init.mvs=false" in state.info["init_fallback"]

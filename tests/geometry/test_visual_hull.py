@@ -363,15 +363,15 @@ def test_stage_mask_subpixel_reaches_the_carving(small_scene):
     """init.mask_subpixel is the sigma the stage carves with (its hull equals carve()'s with the
     same sigma, and differs between 0 and 1), and it is recorded in the stage's info."""
     capture, _ = small_scene
+    fields = {}
     for sigma in (0.0, 1.0):
         state = VisualHullInit(dataclasses.replace(SMALL, mask_subpixel=sigma))(capture)
         assert state.info["mask_subpixel"] == sigma
         grid = vh.carve(capture.masks, capture.cameras.intrinsics, capture.cameras.world_to_camera, None,
                         SMALL.resolution, state.info["min_views"], subpixel_sigma=sigma)
         assert state.info["hull_voxels"] == int(grid.occupancy.sum())
-        other = vh.carve(capture.masks, capture.cameras.intrinsics, capture.cameras.world_to_camera, None,
-                         SMALL.resolution, state.info["min_views"], subpixel_sigma=1.0 - sigma)
-        assert not torch.equal(grid.field, other.field)
+        fields[sigma] = grid.field
+    assert not torch.equal(fields[0.0], fields[1.0])
 
 
 def _with_masks(capture, masks):
