@@ -12,6 +12,7 @@ stages by name to force it.
 """
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +35,17 @@ def choose_init(capture_dir: Path, sfm_ran: bool) -> str:
     if any((Path(capture_dir) / name).is_file() for name in DEFAULT_NAMES):
         return "mesh"
     return "colmap" if sfm_ran else "visual_hull"
+
+
+def forwarded_options(cfg, stage, exclude=()) -> dict:
+    """The keys of ``cfg`` (init=auto's config) that ``stage``'s Config also has, with their values."""
+    accepted = {item.name for item in dataclasses.fields(stage.Config)} - set(exclude)
+    options = {}
+    for item in dataclasses.fields(cfg):
+        if item.name in accepted:
+            value = getattr(cfg, item.name)
+            options[item.name] = list(value) if isinstance(value, (list, tuple)) else value
+    return options
 
 
 @register("init", "auto")
@@ -66,20 +78,16 @@ class AutoInit(Stage):
             return Path(capture_dir)
         colmap = get_stage("init", "colmap")
         log.info("init=auto: %s has no COLMAP model; running SfM (init=colmap)", capture_dir)
-        return colmap.prepare(capture_dir, output_dir, {"camera_distance": cfg.camera_distance,
-                                                        "camera_params": list(cfg.camera_params),
-                                                        "refine_intrinsics": cfg.refine_intrinsics}, progress)
+        return colmap.prepare(capture_dir, output_dir, forwarded_options(cfg, colmap), progress)
 
     def __call__(self, capture: Capture, state=None) -> State:
         root = Path(capture.source) if capture.source else Path.cwd()
         from svflash.geometry.sfm import sfm_report
 
         choice = "mesh" if self.cfg.path else choose_init(root, sfm_report(root) is not None)
-        options = {"mesh": {"path": self.cfg.path, "subdivisions": self.cfg.subdivisions},
-                   "colmap": {"target_vertices": self.cfg.target_vertices, "resolution": self.cfg.resolution,
-                              "camera_distance": self.cfg.camera_distance, "mask_subpixel": self.cfg.mask_subpixel},
-                   "visual_hull": {"target_vertices": self.cfg.target_vertices,
-                                   "resolution": self.cfg.resolution, "mask_subpixel": self.cfg.mask_subpixel}}[choice]
+        stage = get_stage("init", choice)
+        # a given mesh is kept as is: target_vertices is the hull's / MVS mesh's size
+        options = forwarded_options(self.cfg, stage, exclude=("target_vertices",) if choice == "mesh" else ())
         log.info("init=auto: starting with init=%s", choice)
-        result = get_stage("init", choice)(options)(capture, None)
+        result = stage(options)(capture, None)
         return result.replace(info={**result.info, "init_choice": choice})
