@@ -109,16 +109,13 @@ def mesh_from_points(points: np.ndarray, normals: np.ndarray, depth: int = 7, ta
                      screening: float = 4.0, threads: int = 1) -> Tuple[np.ndarray, np.ndarray]:
     """Screened Poisson (``depth``) of oriented points, largest piece, outward, remeshed to
     about ``target_vertices`` (METHOD.md's start mesh). float64 vertices, int64 faces."""
-    from svflash.geometry.surface import remesh, screened_poisson
-    from svflash.geometry.visual_hull import largest_piece, orient_outward
+    from svflash.geometry.visual_hull import poisson_start_mesh
 
-    vertices, faces, _ = screened_poisson(points, normals, depth, screening, threads=threads)
-    vertices, faces = largest_piece(vertices, faces)
+    vertices, faces = poisson_start_mesh(points, normals, depth, target_vertices, screening=screening,
+                                         threads=threads)
     if len(faces) == 0:
         raise MvsError(f"screened Poisson (depth {depth}) made no surface from {len(points)} MVS points")
-    faces = orient_outward(vertices, faces)
-    vertices, faces = remesh(vertices, faces, target_vertices)
-    return vertices, orient_outward(vertices, faces)
+    return vertices, faces
 
 
 def dense_mesh(capture_dir: str | Path, work_dir: str | Path, depth: int = 7, target_vertices: int = 40000,

@@ -38,7 +38,7 @@ from svflash.errors import UserError
 from svflash.geometry.surface import REMESH_METHODS, remesh
 
 __all__ = ["VisualHullError", "HullGrid", "mask_distance_maps", "estimate_bounds", "carve",
-           "remove_small_components", "hull_surface", "poisson_refine", "signed_volume", "orient_outward",
+           "remove_small_components", "hull_surface", "poisson_refine", "poisson_start_mesh", "signed_volume", "orient_outward",
            "REFINE_METHODS"]
 
 REFINE_METHODS = REMESH_METHODS
@@ -604,17 +604,31 @@ def poisson_refine(vertices: np.ndarray, faces: np.ndarray, depth: int = 7, targ
     Returns:
         float64 vertices and int64 faces of one closed, outward-oriented mesh.
     """
-    from svflash.geometry.surface import screened_poisson
-
     if method not in REFINE_METHODS:
         raise ValueError(f"method={method!r}; choose one of {', '.join(REFINE_METHODS)}")
     vertices = np.asarray(vertices, np.float64)
     faces = np.asarray(faces, np.int64)
     if depth > 0:
-        vertices, faces, _ = screened_poisson(vertices, _vertex_normals(vertices, faces), int(depth),
-                                              float(screening), threads=int(threads))
-        vertices, faces = largest_piece(vertices, faces)
-        faces = orient_outward(vertices, faces)
+        return poisson_start_mesh(vertices, _vertex_normals(vertices, faces), depth, target_vertices, method,
+                                  screening, iterations, threads)
+    return _refined(vertices, faces, target_vertices, method, iterations)
+
+
+def poisson_start_mesh(points: np.ndarray, normals: np.ndarray, depth: int = 7, target_vertices: int = 40000,
+                       method: str = "isotropic", screening: float = 4.0, iterations: int = 6,
+                       threads: int = 1) -> Tuple[np.ndarray, np.ndarray]:
+    """METHOD.md's start mesh from oriented points ``(N, 3), (N, 3)`` (a hull's vertices or MVS
+    points): screened Poisson at ``depth``, its largest piece oriented outward, refined to about
+    ``target_vertices`` by ``method`` (as in ``poisson_refine``). Empty faces if Poisson made none."""
+    from svflash.geometry.surface import screened_poisson
+
+    vertices, faces, _ = screened_poisson(points, normals, int(depth), float(screening), threads=int(threads))
+    vertices, faces = largest_piece(vertices, faces)
+    return _refined(vertices, orient_outward(vertices, faces), target_vertices, method, iterations)
+
+
+def _refined(vertices: np.ndarray, faces: np.ndarray, target_vertices: int, method: str,
+             iterations: int) -> Tuple[np.ndarray, np.ndarray]:
     if method == "none" or target_vertices <= 0 or len(faces) == 0:
         return vertices, faces
     vertices, faces = remesh(vertices, faces, target_vertices, method, iterations)
