@@ -2,9 +2,12 @@
 
 - ``projections``: exact batched projections (simplex, orthant, monotone NDF, basis vectors);
 - ``fista``: accelerated projected gradient with adaptive restart for ``1/2 x^T A x - b^T x``;
+- ``active_set``: an exact batched active-set method for many small simplex QPs (the
+  default solver of the basis weights);
 - ``least_squares``: the reflectance problems (basis weights, basis BRDFs) and the
   normal-equation builders.
 """
+from .active_set import ActiveSetResult, simplex_active_set, simplex_kkt_residual
 from .fista import (QuadraticProgramResult, accelerated_projected_gradient, batched_matvec, jacobi_metric,
                     lipschitz_bound, quadratic_objective)
 from .least_squares import (NormalEquations, accumulate_normal_equations, basis_face_groups, basis_least_squares,
@@ -16,6 +19,7 @@ from .projections import (isotonic_nonincreasing, project_basis_coefficients, pr
                           project_nonnegative, project_simplex)
 
 __all__ = [
+    "ActiveSetResult", "simplex_active_set", "simplex_kkt_residual",
     "QuadraticProgramResult", "accelerated_projected_gradient", "batched_matvec", "jacobi_metric",
     "lipschitz_bound", "quadratic_objective",
     "NormalEquations", "accumulate_normal_equations", "basis_face_groups", "basis_least_squares",

@@ -10,6 +10,10 @@ Problem-level entry points (all batched, no Python loop over problems):
   vectors ``[rho_d, D_1..D_M]`` of ``B`` bases (non-negative diffuse, monotone NDF with a
   cut-off), from Gram matrices built by ``accumulate_normal_equations`` out of sparse rows.
 
+The simplex problems are solved by default with the exact batched active-set method of
+``active_set`` (``method="active_set"``), FISTA taking over any problem it leaves
+unconverged; ``method="fista"`` runs the projected-gradient solver alone (with polishing).
+
 Each returns a ``QuadraticProgramResult`` whose ``objective`` is the full weighted
 least-squares value ``1/2 sum_k r_k (q_k . x - t_k)^2`` and which reports iterations,
 convergence and the final relative residual per problem. The solvers polish by default: at
@@ -25,7 +29,9 @@ from typing import Optional, Tuple, Union
 import torch
 from torch import Tensor
 
-from .fista import QuadraticProgramResult, accelerated_projected_gradient, batched_matvec, choose_rows
+from .active_set import simplex_active_set, simplex_kkt_residual
+from .fista import (QuadraticProgramResult, accelerated_projected_gradient, batched_matvec, choose_rows,
+                    quadratic_objective)
 from .projections import project_basis_coefficients, project_nonnegative, project_simplex
 
 __all__ = [
@@ -92,9 +98,14 @@ def weighted_normal_equations(design: Tensor, target: Tensor, row_weights: Optio
 
 
 def ragged_normal_equations(design: Tensor, target: Tensor, row_weights: Optional[Tensor], group: Tensor,
-                            num_groups: int, *, chunk_rows: int = 1 << 16
+                            num_groups: int, *, block_entries: int = 1 << 22
                             ) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Gram form of ragged packed least-squares problems, by scatter-adds (no group loop).
+    """Gram form of ragged packed least-squares problems (no loop over groups).
+
+    The rows are sorted by their group's row count (stable), so that groups of similar size
+    are neighbours; blocks of neighbouring groups are then padded to their largest group
+    (padding rows have weight 0) and reduced by ``weighted_normal_equations``' batched
+    products. That is several times faster than scatter-adding every row's outer product.
 
     Args:
         design: ``(N, n)`` rows of all groups, packed in any order.
@@ -102,7 +113,8 @@ def ragged_normal_equations(design: Tensor, target: Tensor, row_weights: Optiona
         row_weights: ``(N,)`` non-negative weights, or None for 1.
         group: ``(N,)`` long, the problem index ``0..num_groups-1`` of each row.
         num_groups: number of problems ``G``.
-        chunk_rows: rows per scatter chunk (bounds the ``(rows, n, n)`` outer products).
+        block_entries: padded design entries per block at most (bounds the memory; a group
+            larger than that is a block of its own).
     Returns:
         ``gram (G, n, n)``, ``linear (G, n)``, ``constant (G,)`` as in
         ``weighted_normal_equations``, and ``rows (G,)`` long: rows with positive weight.
@@ -118,20 +130,49 @@ def ragged_normal_equations(design: Tensor, target: Tensor, row_weights: Optiona
     if count and (int(group.min()) < 0 or int(group.max()) >= num_groups):
         raise ValueError(f"group indices must lie in [0, {num_groups})")
     dtype, device = design.dtype, design.device
-    gram = torch.zeros(num_groups, size * size, dtype=dtype, device=device)
+    gram = torch.zeros(num_groups, size, size, dtype=dtype, device=device)
     linear = torch.zeros(num_groups, size, dtype=dtype, device=device)
     constant = torch.zeros(num_groups, dtype=dtype, device=device)
-    rows = torch.zeros(num_groups, dtype=torch.long, device=device)
-    for start in range(0, count, chunk_rows):
-        stop = min(count, start + chunk_rows)
-        block, weights, values, index = design[start:stop], row_weights[start:stop], target[start:stop], group[start:stop]
-        weighted = block * weights.unsqueeze(-1)
-        gram.index_add_(0, index, (weighted.unsqueeze(-1) * block.unsqueeze(-2)).reshape(-1, size * size))
-        linear.index_add_(0, index, weighted * values.unsqueeze(-1))
-        constant.index_add_(0, index, 0.5 * weights * values * values)
-        rows.index_add_(0, index, (weights > 0).to(torch.long))
-    gram = gram.reshape(num_groups, size, size)
-    return 0.5 * (gram + gram.transpose(1, 2)), linear, constant, rows
+    rows = torch.bincount(group, weights=(row_weights > 0).to(torch.float64), minlength=num_groups).to(torch.long)
+    counts = torch.bincount(group, minlength=num_groups)
+    # Groups by increasing row count; rows in that group order.
+    group_order = torch.argsort(counts, stable=True)
+    rank = torch.empty_like(group_order)
+    rank[group_order] = torch.arange(num_groups, device=device)
+    key = rank[group]
+    row_order = torch.argsort(key.to(torch.int32) if num_groups < 2 ** 31 else key, stable=True)
+    sorted_counts = counts[group_order]
+    ends = torch.cumsum(sorted_counts, 0)
+    starts = ends - sorted_counts
+    ends_list, counts_list = ends.tolist(), sorted_counts.tolist()
+    first = 0
+    while first < num_groups:
+        # Counts increase along the order, so the block's last group is its largest.
+        last = first
+        while last + 1 < num_groups and (last + 2 - first) * max(1, counts_list[last + 1]) * size <= block_entries:
+            last += 1
+        width = counts_list[last]
+        if width:
+            begin, end = ends_list[first] - counts_list[first], ends_list[last]
+            picked = row_order[begin:end]
+            local = key.index_select(0, picked) - first
+            # Slot of each row in the padded block: its group's row times the width, plus
+            # its place among the group's rows.
+            slot = torch.arange(end - begin, device=device) - (starts[first:last + 1] - begin).index_select(0, local)
+            slot += local * width
+            groups = last + 1 - first
+            padded = torch.zeros(groups * width, size, dtype=dtype, device=device)
+            padded_target = torch.zeros(groups * width, dtype=dtype, device=device)
+            padded_weight = torch.zeros(groups * width, dtype=dtype, device=device)
+            padded.index_copy_(0, slot, design.index_select(0, picked))
+            padded_target.index_copy_(0, slot, target.index_select(0, picked))
+            padded_weight.index_copy_(0, slot, row_weights.index_select(0, picked))
+            block = weighted_normal_equations(padded.view(groups, width, size), padded_target.view(groups, width),
+                                              padded_weight.view(groups, width))
+            members = group_order[first:last + 1]
+            gram[members], linear[members], constant[members] = block
+        first = last + 1
+    return gram, linear, constant, rows
 
 
 @dataclass
@@ -353,14 +394,13 @@ def _mean_diagonal(gram: Tensor) -> Tensor:
     return torch.where(value > 0, value, torch.ones_like(value))
 
 
-def _face_minimiser(gram: Tensor, linear: Tensor, support: Tensor, simplex: bool) -> Tensor:
-    """Minimiser of ``1/2 x^T A x - b^T x`` with ``x = 0`` off ``support`` (and ``sum x = 1``).
+def _orthant_face_minimiser(gram: Tensor, linear: Tensor, support: Tensor) -> Tensor:
+    """Minimiser of ``1/2 x^T A x - b^T x`` with ``x = 0`` off ``support``.
 
     Batched Cholesky of ``A_SS`` (identity off the support, a ridge of ``64 eps mean(diag A)``
-    so that rank-deficient faces still factor); for the simplex the equality constraint is
-    eliminated by the Schur complement: ``x = u + (1 - 1^T u) / (1^T v) v`` with
-    ``A_SS u = b_S``, ``A_SS v = 1_S``. ``(P, n, n), (P, n), (P, n) bool -> (P, n)``; rows
-    that fail to factor are NaN.
+    so that rank-deficient faces still factor). ``(P, n, n), (P, n), (P, n) bool -> (P, n)``;
+    rows that fail to factor are NaN. (The simplex's face solve, with its sum-to-one
+    constraint, is ``active_set._face_minimiser``.)
     """
     dtype = linear.dtype
     mask = support.to(dtype)
@@ -369,20 +409,13 @@ def _face_minimiser(gram: Tensor, linear: Tensor, support: Tensor, simplex: bool
     inner = torch.where(support.unsqueeze(-1) & support.unsqueeze(-2), gram, torch.zeros((), dtype=dtype))
     inner = inner + torch.diag_embed((1 - mask) * scale.unsqueeze(-1) + ridge.unsqueeze(-1))
     factor, info = torch.linalg.cholesky_ex(inner)
-    if simplex:
-        rhs = torch.stack([linear * mask, mask], dim=-1)
-        both = torch.cholesky_solve(rhs, factor)
-        particular, homogeneous = both[..., 0] * mask, both[..., 1] * mask
-        correction = (1 - particular.sum(-1)) / homogeneous.sum(-1)
-        solution = particular + correction.unsqueeze(-1) * homogeneous
-    else:
-        solution = torch.cholesky_solve((linear * mask).unsqueeze(-1), factor)[..., 0] * mask
+    solution = torch.cholesky_solve((linear * mask).unsqueeze(-1), factor)[..., 0] * mask
     good = (info == 0) & torch.isfinite(solution).all(-1)
     return torch.where(good.unsqueeze(-1), solution, torch.full_like(solution, float("nan")))
 
 
-def _refine_active_set(gram: Tensor, linear: Tensor, x: Tensor, simplex: bool, rounds: int) -> Tensor:
-    """Primal active-set refinement of feasible iterates (batched, a few rounds).
+def _refine_orthant_active_set(gram: Tensor, linear: Tensor, x: Tensor, rounds: int) -> Tensor:
+    """Primal active-set refinement of non-negative iterates (batched, a few rounds).
 
     Each round: solve on the face of the current support; move toward that face minimiser
     as far as feasibility allows (a step that never raises the objective), dropping the
@@ -407,7 +440,7 @@ def _refine_active_set(gram: Tensor, linear: Tensor, x: Tensor, simplex: bool, r
         b_ = linear if whole else linear[index]
         x_ = x if whole else x[index]
         s_ = support if whole else support[index]
-        face = _face_minimiser(g_, b_, s_, simplex)
+        face = _orthant_face_minimiser(g_, b_, s_)
         solvable = torch.isfinite(face).all(-1)
         face = choose_rows(solvable, face, x_)
         direction = face - x_
@@ -419,14 +452,7 @@ def _refine_active_set(gram: Tensor, linear: Tensor, x: Tensor, simplex: bool, r
         s_ = s_ & ~hit
         moved = (moved * s_.to(dtype)).clamp_min(0)
         reached = solvable & (alpha >= 1)
-        gradient = batched_matvec(g_, moved) - b_
-        if simplex:
-            mask = s_.to(dtype)
-            level = (gradient * mask).sum(-1) / mask.sum(-1).clamp_min(1)
-            multipliers = gradient - level.unsqueeze(-1)
-        else:
-            multipliers = gradient
-        multipliers = torch.where(s_, inf, multipliers)
+        multipliers = torch.where(s_, inf, batched_matvec(g_, moved) - b_)
         lowest, entering = multipliers.min(-1)
         add = reached & (lowest < -(thresholds if whole else thresholds[index]))
         s_ = s_ | (torch.nn.functional.one_hot(entering, x.shape[1]).bool() & add.unsqueeze(-1))
@@ -443,15 +469,17 @@ def _refine_active_set(gram: Tensor, linear: Tensor, x: Tensor, simplex: bool, r
 def polish_simplex_face(gram: Tensor, linear: Tensor, x: Tensor, rounds: Optional[int] = None) -> Tensor:
     """Active-set refinement of simplex iterates: ``rounds`` (default ``B``) face solves.
 
-    The face solve is the KKT system ``[A_SS 1; 1^T 0] [w_S; -mu] = [b_S; 1]`` with ``w = 0``
-    off the support ``S``. ``(P, B, B), (P, B), (P, B) -> (P, B)``, feasible.
+    ``simplex_active_set`` started from ``x``: the face solve is the KKT system
+    ``[A_SS 1; 1^T 0] [w_S; -mu] = [b_S; 1]`` with ``w = 0`` off the support ``S``.
+    ``(P, B, B), (P, B), (P, B) -> (P, B)``, feasible.
     """
-    return _refine_active_set(gram, linear, x, True, x.shape[-1] if rounds is None else rounds)
+    rounds = x.shape[-1] if rounds is None else rounds
+    return simplex_active_set(gram, linear, initial=x, max_rounds=rounds).solution
 
 
 def polish_orthant_face(gram: Tensor, linear: Tensor, x: Tensor, rounds: Optional[int] = None) -> Tensor:
     """Active-set refinement of non-negative iterates (face solves ``A_SS x_S = b_S``)."""
-    return _refine_active_set(gram, linear, x, False, x.shape[-1] if rounds is None else rounds)
+    return _refine_orthant_active_set(gram, linear, x, x.shape[-1] if rounds is None else rounds)
 
 
 def _reverse_cumulative_all(flags: Tensor) -> Tensor:
@@ -651,19 +679,65 @@ def _solver_options(tol: float, max_iter: int, check_every: int, metric: Union[s
             "objective_tol": objective_tol}
 
 
+SIMPLEX_METHODS = ("active_set", "fista")
+
+
+def _check_simplex_method(method: str) -> None:
+    if method not in SIMPLEX_METHODS:
+        raise ValueError(f"method must be one of {', '.join(SIMPLEX_METHODS)}, got {method!r}")
+
+
+def _simplex_by_active_set(gram: Tensor, linear: Tensor, constant: Optional[Tensor], initial: Optional[Tensor],
+                           fallback_options: dict, polish: bool) -> QuadraticProgramResult:
+    """``simplex_active_set``, then FISTA (with polish) for any problem it left unconverged.
+
+    ``residual`` is the relative KKT residual (``simplex_kkt_residual``) of every answer;
+    ``iterations`` counts face solves plus the fallback's gradient iterations.
+    """
+    active = simplex_active_set(gram, linear, initial=initial)
+    solution, iterations, converged = active.solution, active.rounds.clone(), active.converged.clone()
+    finite = torch.isfinite(solution).all(-1)
+    failed = ~converged | ~finite
+    if bool(failed.any()):
+        rows = torch.nonzero(failed).flatten()
+        uniform = torch.full_like(solution[rows], 1.0 / solution.shape[-1])
+        fallback = accelerated_projected_gradient(
+            gram[rows], linear[rows], project_simplex, constant=None if constant is None else constant[rows],
+            initial=choose_rows(finite[rows], solution[rows], uniform),
+            polish=polish_simplex_face if polish else None, **fallback_options)
+        solution = solution.clone()
+        solution[rows] = fallback.solution
+        iterations[rows] += fallback.iterations
+        converged[rows] = fallback.converged
+    lipschitz = torch.full_like(solution[:, 0], float("nan"))
+    return QuadraticProgramResult(solution=solution, iterations=iterations, converged=converged,
+                                  residual=simplex_kkt_residual(gram, linear, solution),
+                                  objective=quadratic_objective(gram, linear, solution, constant),
+                                  objective_stalled=torch.zeros_like(converged), lipschitz=lipschitz)
+
+
 def simplex_quadratic_program(gram: Tensor, linear: Tensor, constant: Optional[Tensor] = None, *,
-                              initial: Optional[Tensor] = None, tol: float = 1e-10, max_iter: int = 3000,
-                              check_every: int = 10, polish: bool = True,
+                              initial: Optional[Tensor] = None, method: str = "active_set", tol: float = 1e-10,
+                              max_iter: int = 3000, check_every: int = 10, polish: bool = True,
                               metric: Union[str, Tensor, None] = "jacobi",
                               objective_tol: Optional[float] = None) -> QuadraticProgramResult:
     """``min 1/2 w^T A w - b^T w + c`` over the simplex, batched: ``(P, B, B), (P, B) -> (P, B)``.
 
-    Problems whose Gram matrix is zero (no data) get the uniform point and ``no_data = True``.
+    ``method``: ``"active_set"`` (default: ``simplex_active_set``, exact, no gradient
+    iterations; any problem it leaves unconverged goes on to FISTA) or ``"fista"``
+    (accelerated projected gradient, polished at each check when ``polish``). ``tol``,
+    ``max_iter``, ``check_every``, ``metric`` and ``objective_tol`` are FISTA's, so they
+    apply to ``"fista"`` and to the active-set fallback. Problems whose Gram matrix is zero
+    (no data) get the uniform point and ``no_data = True``.
     """
-    result = accelerated_projected_gradient(
-        gram, linear, project_simplex, constant=constant, initial=initial,
-        polish=polish_simplex_face if polish else None,
-        **_solver_options(tol, max_iter, check_every, metric, objective_tol))
+    _check_simplex_method(method)
+    options = _solver_options(tol, max_iter, check_every, metric, objective_tol)
+    if method == "active_set":
+        result = _simplex_by_active_set(gram, linear, constant, initial, options, polish)
+    else:
+        result = accelerated_projected_gradient(
+            gram, linear, project_simplex, constant=constant, initial=initial,
+            polish=polish_simplex_face if polish else None, **options)
     no_data = torch.diagonal(gram, dim1=-2, dim2=-1).abs().amax(-1) == 0
     if bool(no_data.any()):
         uniform = torch.full_like(result.solution, 1.0 / gram.shape[-1])
@@ -673,7 +747,8 @@ def simplex_quadratic_program(gram: Tensor, linear: Tensor, constant: Optional[T
 
 
 def simplex_least_squares(design: Tensor, target: Tensor, row_weights: Optional[Tensor] = None, *,
-                          initial: Optional[Tensor] = None, tol: float = 1e-10, max_iter: int = 3000,
+                          initial: Optional[Tensor] = None, method: str = "active_set", tol: float = 1e-10,
+                          max_iter: int = 3000,
                           check_every: int = 10, polish: bool = True,
                           metric: Union[str, Tensor, None] = "jacobi",
                           objective_tol: Optional[float] = None) -> QuadraticProgramResult:
@@ -687,6 +762,8 @@ def simplex_least_squares(design: Tensor, target: Tensor, row_weights: Optional[
         target: ``(P, K)`` targets ``t_pk``.
         row_weights: ``(P, K)`` non-negative weights ``r_pk`` (visibility x cos x sin); None = 1.
         initial: optional ``(P, B)`` warm start (e.g. the previous alternation's weights).
+        method: ``"active_set"`` (default, exact; FISTA for any problem it leaves unconverged)
+            or ``"fista"``; see ``simplex_quadratic_program``. The options below are FISTA's.
         tol: relative fixed-point residual at which a problem stops.
         max_iter: iteration cap per problem.
         check_every: iterations between checks / polishing / compaction.
@@ -698,15 +775,17 @@ def simplex_least_squares(design: Tensor, target: Tensor, row_weights: Optional[
         ``converged``, ``residual``, ``objective`` (the weighted least-squares value),
         ``no_data`` (problems without any positive-weight row: uniform weights).
     """
+    _check_simplex_method(method)
     gram, linear, constant = weighted_normal_equations(design, target, row_weights)
-    return simplex_quadratic_program(gram, linear, constant, initial=initial, tol=tol, max_iter=max_iter,
+    return simplex_quadratic_program(gram, linear, constant, initial=initial, method=method, tol=tol,
+                                     max_iter=max_iter,
                                      check_every=check_every, polish=polish, metric=metric,
                                      objective_tol=objective_tol)
 
 
 def ragged_simplex_least_squares(design: Tensor, target: Tensor, row_weights: Optional[Tensor], group: Tensor,
-                                 num_groups: int, *, initial: Optional[Tensor] = None, tol: float = 1e-10,
-                                 max_iter: int = 3000, check_every: int = 10, polish: bool = True,
+                                 num_groups: int, *, initial: Optional[Tensor] = None,
+                                 method: str = "active_set", tol: float = 1e-10, max_iter: int = 3000, check_every: int = 10, polish: bool = True,
                                  metric: Union[str, Tensor, None] = "jacobi",
                                  objective_tol: Optional[float] = None) -> QuadraticProgramResult:
     """``simplex_least_squares`` for ragged packed rows: one problem per group.
@@ -722,8 +801,10 @@ def ragged_simplex_least_squares(design: Tensor, target: Tensor, row_weights: Op
         ``QuadraticProgramResult`` with ``solution (G, B)``; groups with no positive-weight
         row get the uniform point and ``no_data = True``.
     """
+    _check_simplex_method(method)
     gram, linear, constant, rows = ragged_normal_equations(design, target, row_weights, group, num_groups)
-    result = simplex_quadratic_program(gram, linear, constant, initial=initial, tol=tol, max_iter=max_iter,
+    result = simplex_quadratic_program(gram, linear, constant, initial=initial, method=method, tol=tol,
+                                       max_iter=max_iter,
                                        check_every=check_every, polish=polish, metric=metric,
                                        objective_tol=objective_tol)
     no_data = rows == 0

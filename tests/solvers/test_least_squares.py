@@ -9,7 +9,8 @@ import torch
 from svflash.solvers import (NormalEquations, accelerated_projected_gradient, accumulate_normal_equations,
                              basis_least_squares, least_squares_objective, nonnegative_least_squares,
                              polish_simplex_face, project_basis_coefficients, project_simplex,
-                             quadratic_objective, ragged_simplex_least_squares, refine_basis_active_set,
+                             quadratic_objective, ragged_normal_equations, ragged_simplex_least_squares,
+                             refine_basis_active_set, simplex_active_set, simplex_kkt_residual,
                              simplex_least_squares, weighted_normal_equations)
 
 proxsuite = pytest.importorskip("proxsuite")
@@ -76,7 +77,7 @@ def test_fista_alone_without_polish_matches_proxsuite():
     """The projected-gradient core by itself (no active-set polish), Jacobi and plain metric."""
     design, target, weights = random_simplex_problems(40, 40, 6, seed=2)
     for metric in ("jacobi", None):
-        result = simplex_least_squares(design, target, weights, polish=False, metric=metric, max_iter=20000)
+        result = simplex_least_squares(design, target, weights, method="fista", polish=False, metric=metric, max_iter=20000)
         check_simplex_feasible(result.solution)
         check_against_reference(design, target, weights, result)
         assert torch.all(result.converged)
@@ -86,7 +87,7 @@ def test_fista_alone_without_polish_matches_proxsuite():
 def test_momentum_accelerates():
     """Plain projected gradient needs ~77k iterations here; FISTA with restart ~1.4k."""
     design, target, weights = random_simplex_problems(20, 40, 6, seed=2, conditioning=0.05)
-    result = simplex_least_squares(design, target, weights, polish=False, max_iter=6000)
+    result = simplex_least_squares(design, target, weights, method="fista", polish=False, max_iter=6000)
     assert torch.all(result.converged)
     assert float(result.iterations.float().mean()) < 4000
     check_against_reference(design, target, weights, result)
@@ -114,7 +115,7 @@ def test_underestimated_lipschitz_is_caught_by_curvature_test():
 
 def test_reports_unconverged_problems_honestly():
     design, target, weights = random_simplex_problems(20, 30, 9, seed=15, conditioning=1e-4)
-    result = simplex_least_squares(design, target, weights, polish=False, max_iter=7, check_every=5)
+    result = simplex_least_squares(design, target, weights, method="fista", polish=False, max_iter=7, check_every=5)
     assert torch.all(result.iterations == 7)
     assert not bool(result.converged.any())
     assert float(result.residual.min()) > 1e-10
@@ -172,6 +173,154 @@ def test_ragged_equals_padded_and_flags_empty_groups():
     assert bool(ragged.no_data[7]) and int(ragged.no_data.sum()) == 1
     assert torch.allclose(ragged.solution[7], torch.full((5,), 0.2, dtype=torch.float64))
     assert bool(padded.no_data[7])
+
+
+# ---------------------------------------------------------------- the batched active-set method
+
+def reference_objectives(design, target, weights):
+    """Objectives of the per-problem proxsuite answers: as returned, and projected onto the
+    simplex (proxsuite stops at eps_abs 1e-10, so its sum-to-one may be off by that, which
+    can put it slightly below the constrained optimum; made feasible it can only be above)."""
+    references = torch.from_numpy(np.stack([simplex_reference(d, t, w) for d, t, w in
+                                            zip(design.numpy(), target.numpy(), weights.numpy())]))
+    return (least_squares_objective(design, target, weights, references).numpy(),
+            least_squares_objective(design, target, weights, project_simplex(references)).numpy())
+
+
+def check_against_proxsuite(design, target, weights, solution):
+    """Ours never above proxsuite's objective (by more than 1e-8 relative) nor above its
+    answer made feasible (by more than 1e-12); relative to the objective, or to 1e-12 of
+    ``1/2 sum r t^2`` where the optimum is 0."""
+    raw, feasible = reference_objectives(design, target, weights)
+    ours = least_squares_objective(design, target, weights, solution).numpy()
+    floor = 1e-12 * 0.5 * (weights * target * target).sum(-1).numpy()
+    assert ((ours - raw) / np.maximum(np.abs(raw), floor)).max() < 1e-8
+    assert ((ours - feasible) / np.maximum(np.abs(feasible), floor)).max() < 1e-12
+    return ours
+
+
+@pytest.mark.parametrize("bases", [2, 5, 9, 13])
+@pytest.mark.parametrize("conditioning", [None, 1e-3, 1e-6])
+def test_simplex_active_set_matches_proxsuite(bases, conditioning):
+    design, target, weights = random_simplex_problems(40, 3 * bases + 6, bases, seed=20 + bases,
+                                                      conditioning=conditioning)
+    gram, linear, _ = weighted_normal_equations(design, target, weights)
+    result = simplex_active_set(gram, linear)
+    assert torch.all(result.converged)
+    check_simplex_feasible(result.solution, atol=1e-13)
+    assert float(simplex_kkt_residual(gram, linear, result.solution).max()) < 1e-11
+    check_against_proxsuite(design, target, weights, result.solution)
+    # at most one face solve per index that joins or leaves, plus the last check
+    assert int(result.rounds.max()) <= 4 * bases + 8
+
+
+def test_simplex_face_solve_matches_dense_kkt_system():
+    """The structure-of-arrays Cholesky face solve against numpy on the bordered KKT system."""
+    from svflash.solvers.active_set import _face_minimiser
+    design, target, weights = random_simplex_problems(30, 25, 7, seed=31, conditioning=1e-2)
+    gram, linear, _ = weighted_normal_equations(design, target, weights)
+    generator = torch.Generator().manual_seed(3)
+    support = torch.rand(30, 7, generator=generator) < 0.6
+    support[torch.arange(30), torch.randint(0, 7, (30,), generator=generator)] = True
+    scale = torch.diagonal(gram, dim1=-2, dim2=-1).abs().mean(-1)
+    faces = _face_minimiser(gram.permute(1, 2, 0).contiguous(), linear.T.contiguous(),
+                            support.T.to(torch.float64).contiguous(), scale, 0 * scale).T
+    for face, a, b, s_ in zip(faces.numpy(), gram.numpy(), linear.numpy(), support.numpy()):
+        index = np.flatnonzero(s_)
+        k = index.size
+        system = np.zeros((k + 1, k + 1))
+        system[:k, :k] = a[np.ix_(index, index)]
+        system[:k, k] = system[k, :k] = 1
+        expected = np.zeros(7)
+        expected[index] = np.linalg.solve(system, np.concatenate([b[index], [1.0]]))[:k]
+        np.testing.assert_allclose(face, expected, rtol=0, atol=1e-9 * np.abs(expected).max())
+        assert np.all(face[~s_] == 0)
+
+
+def test_simplex_active_set_degenerate_problems():
+    """Identical bases (singular faces), no data, a single basis, vertex and interior optima."""
+    design, target, weights = random_simplex_problems(6, 20, 4, seed=33)
+    design[0, :, 1] = design[0, :, 0]              # two identical bases: the optimum is a segment
+    weights[1] = 0                                  # no data: every point is optimal
+    target[2] = design[2, :, 3]                     # exactly basis 3: the optimum is that vertex
+    target[3] = design[3] @ torch.tensor([0.25, 0.25, 0.25, 0.25], dtype=torch.float64)  # interior
+    gram, linear, _ = weighted_normal_equations(design, target, weights)
+    result = simplex_active_set(gram, linear)
+    assert torch.all(result.converged)
+    check_simplex_feasible(result.solution, atol=1e-13)
+    keep = [0, 2, 3, 4, 5]
+    check_against_proxsuite(design[keep], target[keep], weights[keep], result.solution[keep])
+    assert float(least_squares_objective(design, target, weights, result.solution)[1]) == 0
+    assert torch.equal(result.solution[2], torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64))
+    torch.testing.assert_close(result.solution[3], torch.full((4,), 0.25, dtype=torch.float64), atol=1e-12, rtol=0)
+    one = simplex_active_set(gram[:, :1, :1], linear[:, :1])
+    assert torch.equal(one.solution, torch.ones(6, 1, dtype=torch.float64))
+
+
+def test_simplex_active_set_warm_start_chunks_and_float32():
+    design, target, weights = random_simplex_problems(60, 30, 9, seed=34, conditioning=1e-3)
+    gram, linear, constant = weighted_normal_equations(design, target, weights)
+    cold = simplex_active_set(gram, linear)
+    # Problems are independent columns of the blocks: any chunking gives the same answers.
+    chunked = simplex_active_set(gram, linear, chunk_size=7)
+    assert torch.equal(chunked.solution, cold.solution) and torch.equal(chunked.rounds, cold.rounds)
+    # From the optimum itself: one face solve confirms it.
+    again = simplex_active_set(gram, linear, initial=cold.solution)
+    assert torch.all(again.rounds == 1)
+    torch.testing.assert_close(again.solution, cold.solution, atol=1e-14, rtol=0)
+    # From random feasible points: the same optimum.
+    start = torch.distributions.Dirichlet(torch.ones(9, dtype=torch.float64)).sample((60,))
+    warm = simplex_active_set(gram, linear, initial=start)
+    assert torch.all(warm.converged)
+    gap = quadratic_objective(gram, linear, warm.solution, constant) - quadratic_objective(gram, linear, cold.solution, constant)
+    assert float(gap.abs().max()) <= 1e-12 * float(constant.abs().max())
+    design, target, weights = random_simplex_problems(60, 30, 9, seed=37)   # well conditioned
+    gram, linear, _ = weighted_normal_equations(design, target, weights)
+    single = simplex_active_set(gram.float(), linear.float())
+    assert single.solution.dtype == torch.float32
+    check_simplex_feasible(single.solution, atol=1e-5)
+    ours = least_squares_objective(design, target, weights, single.solution.double()).numpy()
+    exact = least_squares_objective(design, target, weights, simplex_active_set(gram, linear).solution).numpy()
+    assert relative_gap(ours, exact).max() < 1e-4
+
+
+def test_unconverged_active_set_problems_go_on_to_fista(monkeypatch):
+    """Capped at one face solve, most problems stop early; the FISTA fallback finishes them."""
+    import svflash.solvers.least_squares as least_squares_module
+    design, target, weights = random_simplex_problems(30, 30, 9, seed=35, conditioning=1e-3)
+    gram, linear, constant = weighted_normal_equations(design, target, weights)
+    capped = simplex_active_set(gram, linear, max_rounds=1)
+    assert int((~capped.converged).sum()) >= 20
+    monkeypatch.setattr(least_squares_module, "simplex_active_set",
+                        lambda g, b, initial=None, max_rounds=1: simplex_active_set(g, b, initial=initial,
+                                                                                   max_rounds=max_rounds))
+    result = simplex_least_squares(design, target, weights)
+    assert torch.all(result.converged)
+    assert torch.all(result.iterations[~capped.converged] > 1)  # gradient iterations were added
+    check_against_reference(design, target, weights, result, tolerance=1e-9)
+
+
+def test_ragged_normal_equations_against_a_loop_over_groups():
+    """Groups of very different sizes (0 to 70 rows), blocks forced small, rows shuffled."""
+    generator = torch.Generator().manual_seed(36)
+    sizes = torch.tensor([0, 1, 70, 3, 0, 12, 5, 40, 2, 9])
+    group = torch.repeat_interleave(torch.arange(10), sizes)
+    order = torch.randperm(group.numel(), generator=generator)
+    group = group[order]
+    design = torch.rand(group.numel(), 4, generator=generator, dtype=torch.float64)
+    target = torch.rand(group.numel(), generator=generator, dtype=torch.float64)
+    weights = torch.rand(group.numel(), generator=generator, dtype=torch.float64)
+    weights[::5] = 0
+    for block_entries in (1, 200, 1 << 22):
+        gram, linear, constant, rows = ragged_normal_equations(design, target, weights, group, 10,
+                                                               block_entries=block_entries)
+        for g in range(10):
+            mine = group == g
+            q, t, w = design[mine], target[mine], weights[mine]
+            torch.testing.assert_close(gram[g], (q * w[:, None]).T @ q, atol=1e-13, rtol=1e-13)
+            torch.testing.assert_close(linear[g], (q * (w * t)[:, None]).sum(0), atol=1e-13, rtol=1e-13)
+            torch.testing.assert_close(constant[g], 0.5 * (w * t * t).sum(), atol=1e-13, rtol=1e-13)
+            assert int(rows[g]) == int((w > 0).sum())
 
 
 # ---------------------------------------------------------------- non-negative least squares
