@@ -15,8 +15,15 @@ from the camera, cosine x sine row weights, partial visibility):
 The reference solves a random sample of the same problems one at a time with proxsuite
 (dense PROXQP, eps_abs 1e-10) and with OSQP (eps 1e-10, polished) for the weights, with OSQP
 for the basis QP (proxsuite takes minutes per channel there; ``--basis-references
-osqp,proxsuite`` adds it); ``speedup`` uses the fastest reference:
-(reference seconds per problem x number of problems) / our seconds. ``objective_gap`` is the
+osqp,proxsuite`` adds it). Both sides start from the same data and the reference's time
+includes building its own normal equations, as ours does: for the weights each vertex's
+Gram matrix in numpy, for the basis QP the sparse rows as a scipy.sparse CSR matrix and
+``A^T W A`` (chunk by chunk, ``scipy_normal_equations``). ``speedup`` uses the fastest
+reference: (reference seconds per problem x number of problems [+ its build]) / our seconds.
+For the basis QP, ``speedup_solve_only`` compares the solves alone (both given the Gram
+matrix) and ``speedup_reference_given_gram`` the reference's solve alone with our build and
+solve (the definition this benchmark used before the reference's build was timed).
+``objective_gap`` is the
 largest relative gap ``(ours - reference) / reference`` of the weighted least-squares
 objective over the sample, both evaluated the same way (positive: ours is worse).
 
@@ -278,6 +285,24 @@ def reference_weights(design: np.ndarray, target: np.ndarray, row_weights: np.nd
     return solver(hessian, gradient, np.ones((1, bases)), np.ones(1), np.eye(bases), np.zeros(bases))
 
 
+def scipy_normal_equations(columns: torch.Tensor, values: torch.Tensor, targets: torch.Tensor,
+                           weights: torch.Tensor, size: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The reference's own normal equations of a chunk of sparse rows, with scipy.sparse.
+
+    ``A`` as a CSR matrix (``N x size``), then ``A^T W A``, ``A^T W T`` and ``1/2 sum w t^2``:
+    what a user of a per-problem QP solver would write. Returns numpy
+    ``gram (size, size)``, ``rhs (C, size)``, ``constant (C,)``.
+    """
+    import scipy.sparse as sparse
+    count, slots = columns.shape
+    rows = np.repeat(np.arange(count), slots)
+    matrix = sparse.csr_matrix((values.numpy().ravel(), (rows, columns.numpy().ravel())), shape=(count, size))
+    weight, target = weights.numpy(), targets.numpy()
+    gram = (matrix.T @ sparse.diags(weight) @ matrix).toarray()
+    rhs = np.asarray(matrix.T @ (weight[:, None] * target)).T
+    return gram, rhs, 0.5 * (weight[:, None] * target * target).sum(0)
+
+
 def basis_constraints(num_bases: int, bins: int, cutoff: int) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Linear constraints of the basis QP: equalities (zeros past the cut), their zero
     right-hand side, and ``C x >= 0`` (``svflash.solvers.reference.basis_constraints``)."""
@@ -382,8 +407,11 @@ def benchmark_basis(args) -> dict:
     size = args.bases * (bins + 1)
     chunk = 1 << 20
     accumulate_runs, solve_runs = [], []
+    reference_build_seconds, reference_gram = 0.0, None
     for repeat in range(max(1, args.repeat)):
-        log(f"basis: accumulating {args.basis_observations} rows and solving (run {repeat + 1})")
+        build_reference = repeat == 0 and args.reference_build
+        log(f"basis: accumulating {args.basis_observations} rows and solving (run {repeat + 1})"
+            + (", and the reference's scipy.sparse normal equations" if build_reference else ""))
         generator = torch.Generator().manual_seed(args.seed + 2)   # the same rows in every repeat
         accumulate_seconds = 0.0
         equations = NormalEquations.zeros(size, 3, dtype=torch.float64)
@@ -393,6 +421,11 @@ def benchmark_basis(args) -> dict:
             begin = time.perf_counter()
             accumulate_normal_equations(columns, values, targets, weights, size, out=equations)
             accumulate_seconds += time.perf_counter() - begin
+            if build_reference:
+                begin = time.perf_counter()
+                part = scipy_normal_equations(columns, values, targets, weights, size)
+                reference_build_seconds += time.perf_counter() - begin
+                reference_gram = part[0] if reference_gram is None else reference_gram + part[0]
             del columns, values, targets, weights
         begin = time.perf_counter()
         result = basis_least_squares(equations.gram, equations.rhs, cutoff, num_bases=args.bases,
@@ -437,6 +470,14 @@ def benchmark_basis(args) -> dict:
             for name, values in objectives.items()}
     fastest = min(timings, key=timings.get)
     seconds = accumulate_seconds + solve_seconds
+    if args.reference_build:
+        # Both sides from the same sparse rows: the reference builds its normal equations
+        # with scipy.sparse, then solves each channel.
+        reference_total = reference_build_seconds + timings[fastest] * 3
+        speedup = reference_total / seconds
+        build_difference = float(np.abs(reference_gram - gram).max() / np.abs(gram).max())
+    else:
+        reference_total, speedup, build_difference = float("nan"), float("nan"), float("nan")
     blocks = result.solution.reshape(3, args.bases, bins + 1)
     lobe = blocks[..., 1:]
     return {
@@ -444,10 +485,15 @@ def benchmark_basis(args) -> dict:
         "seconds": seconds, "accumulate_seconds": accumulate_seconds, "solve_seconds": solve_seconds,
         "seconds_all_repeats": totals,
         "reference": fastest, "reference_seconds_per_problem": timings[fastest],
-        "speedup": timings[fastest] * 3 / seconds,
+        "reference_build_seconds": reference_build_seconds if args.reference_build else float("nan"),
+        "reference_seconds_total": reference_total,
+        "reference_build_gram_difference": build_difference,
+        "speedup": speedup,
         "speedup_solve_only": timings[fastest] * 3 / solve_seconds,
+        "speedup_reference_given_gram": timings[fastest] * 3 / seconds,
         "objective_gap": gaps[fastest],
-        "speedup_vs": {name: timings[name] * 3 / seconds for name in timings},
+        "speedup_vs": {name: ((reference_build_seconds if args.reference_build else float("nan")) + timings[name] * 3)
+                       / seconds for name in timings},
         "reference_seconds_per_problem_by_solver": timings,
         "objective_gap_vs": gaps,
         "iterations": {"mean": float(result.iterations.double().mean()),
@@ -481,6 +527,10 @@ def print_table(results: dict) -> None:
         if isinstance(row, dict) and "speedup_vs" in row:
             others = ", ".join(f"{k}: {v:.1f}x (gap {row['objective_gap_vs'][k]:.1e})" for k, v in row["speedup_vs"].items())
             print(f"{name}: speedup by reference -> {others}")
+        if isinstance(row, dict) and "speedup_solve_only" in row:
+            print(f"{name}: reference's scipy.sparse build {row['reference_build_seconds']:.2f} s, ours "
+                  f"{row['accumulate_seconds']:.2f} s; solves alone: {row['speedup_solve_only']:.1f}x; reference "
+                  f"given the Gram matrix against our build + solve: {row['speedup_reference_given_gram']:.1f}x")
 
 
 def main(argv=None) -> int:
@@ -505,6 +555,9 @@ def main(argv=None) -> int:
                         help="reference solvers for the basis QP; proxsuite is very slow on it (minutes per "
                              "channel at 1M rows), so only OSQP by default")
     parser.add_argument("--repeat", type=int, default=1, help="time our solver this many times, report the median")
+    parser.add_argument("--no-reference-build", dest="reference_build", action="store_false",
+                        help="skip building the basis QP's normal equations with scipy.sparse for the "
+                             "reference (about 4 s per 2^20 rows); the basis 'speedup' is then NaN")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
