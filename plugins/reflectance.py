@@ -76,8 +76,11 @@ class QpWeights(Stage):
 
     @dataclass
     class Config(RowWeighting):
-        tol: float = value_range(1e-10, 1e-14, 1e-2, help="solver tolerance (relative KKT residual)")
-        max_iter: int = value_range(3000, 10, 100000, help="solver iterations at most")
+        solver: str = choices("active_set", "fista",
+                              help="active_set: exact batched active-set method (FISTA finishes any problem it "
+                                   "leaves); fista: accelerated projected gradient with active-set polishing")
+        tol: float = value_range(1e-10, 1e-14, 1e-2, help="FISTA's tolerance (relative fixed-point residual)")
+        max_iter: int = value_range(3000, 10, 100000, help="FISTA iterations at most")
 
     outputs = ("weights", "info")
 
@@ -90,9 +93,11 @@ class QpWeights(Stage):
         rows = reflectance_rows(state.observations, state.shading_normals(), options, self.cfg.row_weighting,
                                 self.cfg.min_sin_half)
         weights, result = fit_weights(rows, state.observations.vertex, state.basis, state.num_vertices,
-                                      state.weights, tol=self.cfg.tol, max_iter=self.cfg.max_iter)
+                                      state.weights, method=self.cfg.solver, tol=self.cfg.tol,
+                                      max_iter=self.cfg.max_iter)
         summary = result.summary()
-        info = dict(weights_iterations=summary["max_iterations"], weights_residual=summary["max_residual"],
+        info = dict(weights_solver=self.cfg.solver, weights_iterations=summary["max_iterations"],
+                    weights_residual=summary["max_residual"],
                     weights_converged_fraction=summary["converged"] / max(1, summary["problems"]),
                     weights_without_data=int(result.no_data.sum()) if result.no_data is not None else 0)
         return state.replace(weights=weights.to(state.dtype), info=info)

@@ -186,8 +186,11 @@ def fit_basis(rows: ReflectanceRows, vertex: Tensor, weights: Tensor, options: M
 
 
 def fit_weights(rows: ReflectanceRows, vertex: Tensor, basis: Tensor, num_vertices: int,
-                initial: Optional[Tensor] = None, tol: float = 1e-10, max_iter: int = 3000):
+                initial: Optional[Tensor] = None, method: str = "active_set", tol: float = 1e-10,
+                max_iter: int = 3000):
     """Step 3: per-vertex simplex weights ``(P, B)`` given the basis (channels share a weight).
+
+    ``method``, ``tol``, ``max_iter``: as in ``svflash.solvers.simplex_quadratic_program``.
 
     Returns the weights and the solver result (``no_data`` flags vertices without rows).
     """
@@ -202,7 +205,7 @@ def fit_weights(rows: ReflectanceRows, vertex: Tensor, basis: Tensor, num_vertic
     result = ragged_simplex_least_squares(design.to(torch.float64), target.to(torch.float64),
                                           weight.to(torch.float64), group, num_vertices,
                                           initial=None if initial is None else initial.to(torch.float64),
-                                          tol=tol, max_iter=max_iter)
+                                          method=method, tol=tol, max_iter=max_iter)
     return result.solution.to(basis.dtype), result
 
 

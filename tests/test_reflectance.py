@@ -136,13 +136,15 @@ def test_reflectance_stages_conform(scene, kind, name):
     assert set(check_stage(cls, config=config, scene=scene).values()) == {"passed"}
 
 
-def test_real_weight_problems_match_proxsuite(scene):
+@pytest.mark.parametrize("method", ["active_set", "fista"])
+def test_real_weight_problems_match_proxsuite(scene, method):
     """Weights QP on observations of a rendered capture (pixel sampling noise included)."""
     from svflash.solvers import reference as references
     capture, truth = scene
     rows = reflectance_rows(truth.observations, truth.normals, ModelOptions())
     vertex = truth.observations.vertex
-    weights, result = fit_weights(rows, vertex, truth.basis, truth.num_vertices)
+    weights, result = fit_weights(rows, vertex, truth.basis, truth.num_vertices, method=method)
+    assert bool(result.converged.all())
     from svflash.brdf import apply_design
     values = apply_design(rows.design, truth.basis)  # (N, B, C)
     gaps = []

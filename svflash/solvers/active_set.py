@@ -98,6 +98,28 @@ def _face_minimiser(gram: Tensor, linear: Tensor, mask: Tensor, scale: Tensor, r
     return particular + ((1 - particular.sum(0)) / homogeneous.sum(0)) * homogeneous
 
 
+def _packed_face_minimiser(gram: Tensor, linear: Tensor, support: Tensor, scale: Tensor, ridge: Tensor) -> Tensor:
+    """``_face_minimiser`` on the leading ``k x k`` block, ``k`` the block's largest support.
+
+    Each problem's support is gathered to the front (in index order, padded with indices off
+    the support, masked out), so a face solve costs ``O(k^3)`` rather than ``O(n^3)``
+    elementwise work: supports grow by one index per round from a vertex, so early rounds
+    solve 2x2, 3x3, ... systems. ``support (n, Q)`` bool; shapes otherwise as
+    ``_face_minimiser``.
+    """
+    size, count = linear.shape
+    largest = int(support.sum(0).max())
+    mask = support.to(linear.dtype)
+    if largest >= size - 1:
+        return _face_minimiser(gram, linear, mask, scale, ridge)
+    coordinates = torch.arange(size, device=linear.device).unsqueeze(-1)
+    order = torch.argsort(torch.where(support, coordinates, coordinates + size), dim=0)[:largest]  # (k, Q)
+    rows = torch.gather(gram, 0, order.unsqueeze(1).expand(largest, size, count))
+    block = torch.gather(rows, 1, order.unsqueeze(0).expand(largest, largest, count))
+    packed = _face_minimiser(block, torch.gather(linear, 0, order), torch.gather(mask, 0, order), scale, ridge)
+    return torch.zeros_like(linear).scatter_(0, order, packed)
+
+
 def _multipliers(gram: Tensor, linear: Tensor, x: Tensor, mask: Tensor) -> Tensor:
     """Simplex Lagrange multipliers ``grad_b - mean_S grad`` at ``x``: ``(n, Q)`` (SoA)."""
     gradient = (gram * x.unsqueeze(0)).sum(1) - linear
@@ -116,7 +138,9 @@ def simplex_kkt_residual(gram: Tensor, linear: Tensor, x: Tensor) -> Tensor:
     gradient = torch.einsum("pij,pj->pi", gram, x) - linear
     level = (gradient * x).sum(-1, keepdim=True) / x.sum(-1, keepdim=True)
     natural = torch.minimum(x, gradient - level).abs().amax(-1)
-    magnitude = gram.abs().amax(dim=(-2, -1)) + linear.abs().amax(-1)
+    # max |A| without a (P, n, n) temporary
+    largest = torch.maximum(gram.amax(dim=(-2, -1)), -gram.amin(dim=(-2, -1)))
+    magnitude = largest + linear.abs().amax(-1)
     return natural / magnitude.clamp_min(torch.finfo(x.dtype).tiny)
 
 
@@ -159,7 +183,7 @@ def _solve_block(gram: Tensor, linear: Tensor, x: Tensor, start_at_vertex: bool,
             # A vertex is its own face's minimiser: go straight to the multipliers.
             face, solvable = x, torch.ones_like(live)
         else:
-            face = _face_minimiser(gram, linear, mask, scale, ridge)
+            face = _packed_face_minimiser(gram, linear, support, scale, ridge)
             solvable = torch.isfinite(face).all(0)
             face = torch.where(solvable, face, x)
             rounds += live

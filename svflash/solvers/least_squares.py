@@ -90,10 +90,10 @@ def weighted_normal_equations(design: Tensor, target: Tensor, row_weights: Optio
         # [q, t] augmented: one product gives the Gram matrix and the right-hand side.
         augmented = torch.cat([block, values.unsqueeze(-1)], dim=-1)
         products = torch.matmul(weighted.transpose(1, 2), augmented)
-        gram[start:stop] = products[:, :, :size]
+        block_gram = products[:, :, :size]
+        gram[start:stop] = 0.5 * (block_gram + block_gram.transpose(1, 2))  # symmetric to the last bit
         linear[start:stop] = products[:, :, size]
         constant[start:stop] = 0.5 * (weights * values * values).sum(-1)
-    gram = 0.5 * (gram + gram.transpose(1, 2))
     return gram, linear, constant
 
 

@@ -216,16 +216,23 @@ def test_simplex_active_set_matches_proxsuite(bases, conditioning):
 
 def test_simplex_face_solve_matches_dense_kkt_system():
     """The structure-of-arrays Cholesky face solve against numpy on the bordered KKT system."""
-    from svflash.solvers.active_set import _face_minimiser
+    from svflash.solvers.active_set import _face_minimiser, _packed_face_minimiser
     design, target, weights = random_simplex_problems(30, 25, 7, seed=31, conditioning=1e-2)
     gram, linear, _ = weighted_normal_equations(design, target, weights)
     generator = torch.Generator().manual_seed(3)
     support = torch.rand(30, 7, generator=generator) < 0.6
     support[torch.arange(30), torch.randint(0, 7, (30,), generator=generator)] = True
+    sparse = torch.zeros(30, 7, dtype=torch.bool)      # at most 3 indices: the packed 3x3 path
+    sparse[torch.arange(30).unsqueeze(-1), torch.randint(0, 7, (30, 3), generator=generator)] = True
     scale = torch.diagonal(gram, dim1=-2, dim2=-1).abs().mean(-1)
-    faces = _face_minimiser(gram.permute(1, 2, 0).contiguous(), linear.T.contiguous(),
-                            support.T.to(torch.float64).contiguous(), scale, 0 * scale).T
-    for face, a, b, s_ in zip(faces.numpy(), gram.numpy(), linear.numpy(), support.numpy()):
+    soa_gram, soa_linear = gram.permute(1, 2, 0).contiguous(), linear.T.contiguous()
+    faces = [(_face_minimiser(soa_gram, soa_linear, support.T.to(torch.float64).contiguous(), scale, 0 * scale).T,
+              support),
+             (_packed_face_minimiser(soa_gram, soa_linear, support.T.contiguous(), scale, 0 * scale).T, support),
+             (_packed_face_minimiser(soa_gram, soa_linear, sparse.T.contiguous(), scale, 0 * scale).T, sparse)]
+    assert int(sparse.sum(-1).max()) <= 3
+    for face, a, b, s_ in ((f, a, b, s_) for solved, supports in faces
+                           for f, a, b, s_ in zip(solved.numpy(), gram.numpy(), linear.numpy(), supports.numpy())):
         index = np.flatnonzero(s_)
         k = index.size
         system = np.zeros((k + 1, k + 1))
