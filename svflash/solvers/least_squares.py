@@ -97,15 +97,32 @@ def weighted_normal_equations(design: Tensor, target: Tensor, row_weights: Optio
     return gram, linear, constant
 
 
+def _padding_blocks(sorted_counts: Tensor, size: int, block_entries: int) -> list:
+    """``[(first, last), ...]`` half-open ranges of groups (in increasing row count) to pad
+    together: groups whose counts share a power-of-two class, at most about
+    ``block_entries / (width x size)`` groups per block (at least one). Padding wastes at
+    most half of a block; the loop that uses them runs over blocks, not groups."""
+    classes = torch.ceil(torch.log2(sorted_counts.clamp_min(1).to(torch.float64))).to(torch.long)
+    boundaries = torch.nonzero(classes[1:] != classes[:-1]).flatten() + 1
+    edges = [0] + boundaries.tolist() + [int(sorted_counts.numel())]
+    blocks = []
+    for first, last in zip(edges[:-1], edges[1:]):
+        width = max(1, int(sorted_counts[last - 1]))
+        step = max(1, block_entries // (width * max(1, size)))
+        blocks.extend((start, min(last, start + step)) for start in range(first, last, step))
+    return blocks
+
+
 def ragged_normal_equations(design: Tensor, target: Tensor, row_weights: Optional[Tensor], group: Tensor,
                             num_groups: int, *, block_entries: int = 1 << 22
                             ) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
     """Gram form of ragged packed least-squares problems (no loop over groups).
 
     The rows are sorted by their group's row count (stable), so that groups of similar size
-    are neighbours; blocks of neighbouring groups are then padded to their largest group
-    (padding rows have weight 0) and reduced by ``weighted_normal_equations``' batched
-    products. That is several times faster than scatter-adding every row's outer product.
+    are neighbours; blocks of groups of one power-of-two size class are then padded to
+    their largest group (padding rows have weight 0) and reduced by
+    ``weighted_normal_equations``' batched products. That is several times faster than
+    scatter-adding every row's outer product.
 
     Args:
         design: ``(N, n)`` rows of all groups, packed in any order.
@@ -113,7 +130,7 @@ def ragged_normal_equations(design: Tensor, target: Tensor, row_weights: Optiona
         row_weights: ``(N,)`` non-negative weights, or None for 1.
         group: ``(N,)`` long, the problem index ``0..num_groups-1`` of each row.
         num_groups: number of problems ``G``.
-        block_entries: padded design entries per block at most (bounds the memory; a group
+        block_entries: padded design entries per block, about (bounds the memory; a group
             larger than that is a block of its own).
     Returns:
         ``gram (G, n, n)``, ``linear (G, n)``, ``constant (G,)`` as in
@@ -144,34 +161,28 @@ def ragged_normal_equations(design: Tensor, target: Tensor, row_weights: Optiona
     sorted_counts = counts[group_order]
     ends = torch.cumsum(sorted_counts, 0)
     starts = ends - sorted_counts
-    ends_list, counts_list = ends.tolist(), sorted_counts.tolist()
-    first = 0
-    while first < num_groups:
-        # Counts increase along the order, so the block's last group is its largest.
-        last = first
-        while last + 1 < num_groups and (last + 2 - first) * max(1, counts_list[last + 1]) * size <= block_entries:
-            last += 1
-        width = counts_list[last]
-        if width:
-            begin, end = ends_list[first] - counts_list[first], ends_list[last]
-            picked = row_order[begin:end]
-            local = key.index_select(0, picked) - first
-            # Slot of each row in the padded block: its group's row times the width, plus
-            # its place among the group's rows.
-            slot = torch.arange(end - begin, device=device) - (starts[first:last + 1] - begin).index_select(0, local)
-            slot += local * width
-            groups = last + 1 - first
-            padded = torch.zeros(groups * width, size, dtype=dtype, device=device)
-            padded_target = torch.zeros(groups * width, dtype=dtype, device=device)
-            padded_weight = torch.zeros(groups * width, dtype=dtype, device=device)
-            padded.index_copy_(0, slot, design.index_select(0, picked))
-            padded_target.index_copy_(0, slot, target.index_select(0, picked))
-            padded_weight.index_copy_(0, slot, row_weights.index_select(0, picked))
-            block = weighted_normal_equations(padded.view(groups, width, size), padded_target.view(groups, width),
-                                              padded_weight.view(groups, width))
-            members = group_order[first:last + 1]
-            gram[members], linear[members], constant[members] = block
-        first = last + 1
+    for first, last in _padding_blocks(sorted_counts, size, block_entries):
+        width = int(sorted_counts[last - 1])  # counts increase along the order: the block's largest
+        if width == 0:
+            continue
+        begin, end = int(starts[first]), int(ends[last - 1])
+        picked = row_order[begin:end]
+        local = key.index_select(0, picked) - first
+        # Slot of each row in the padded block: its group's row times the width, plus its
+        # place among the group's rows.
+        slot = torch.arange(end - begin, device=device) - (starts[first:last] - begin).index_select(0, local)
+        slot += local * width
+        groups = last - first
+        padded = torch.zeros(groups * width, size, dtype=dtype, device=device)
+        padded_target = torch.zeros(groups * width, dtype=dtype, device=device)
+        padded_weight = torch.zeros(groups * width, dtype=dtype, device=device)
+        padded.index_copy_(0, slot, design.index_select(0, picked))
+        padded_target.index_copy_(0, slot, target.index_select(0, picked))
+        padded_weight.index_copy_(0, slot, row_weights.index_select(0, picked))
+        block = weighted_normal_equations(padded.view(groups, width, size), padded_target.view(groups, width),
+                                          padded_weight.view(groups, width))
+        members = group_order[first:last]
+        gram[members], linear[members], constant[members] = block
     return gram, linear, constant, rows
 
 
