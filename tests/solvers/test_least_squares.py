@@ -31,7 +31,9 @@ def random_simplex_problems(problems, rows, bases, seed, conditioning=None, dtyp
         common = torch.rand(problems, rows, 1, generator=generator, dtype=torch.float64)
         design = common + conditioning * design
     design = design * torch.rand(problems, 1, bases, generator=generator, dtype=torch.float64) * 3
-    truth = torch.distributions.Dirichlet(torch.full((bases,), 0.4, dtype=torch.float64)).sample((problems,))
+    with torch.random.fork_rng():  # Dirichlet draws from the global generator: seed it too
+        torch.manual_seed(seed)
+        truth = torch.distributions.Dirichlet(torch.full((bases,), 0.4, dtype=torch.float64)).sample((problems,))
     target = torch.einsum("pkb,pb->pk", design, truth)
     target = target + 0.05 * target.abs().mean() * torch.randn(problems, rows, generator=generator, dtype=torch.float64)
     weights = torch.rand(problems, rows, generator=generator, dtype=torch.float64)
@@ -208,7 +210,8 @@ def test_simplex_active_set_matches_proxsuite(bases, conditioning):
     result = simplex_active_set(gram, linear)
     assert torch.all(result.converged)
     check_simplex_feasible(result.solution, atol=1e-13)
-    assert float(simplex_kkt_residual(gram, linear, result.solution).max()) < 1e-11
+    # rounding level: conditioning 1e-6 makes the Gram matrices' condition numbers ~1e12
+    assert float(simplex_kkt_residual(gram, linear, result.solution).max()) < 1e-10
     check_against_proxsuite(design, target, weights, result.solution)
     # at most one face solve per index that joins or leaves, plus the last check
     assert int(result.rounds.max()) <= 4 * bases + 8
@@ -276,7 +279,9 @@ def test_simplex_active_set_warm_start_chunks_and_float32():
     assert torch.all(again.rounds == 1)
     torch.testing.assert_close(again.solution, cold.solution, atol=1e-14, rtol=0)
     # From random feasible points: the same optimum.
-    start = torch.distributions.Dirichlet(torch.ones(9, dtype=torch.float64)).sample((60,))
+    with torch.random.fork_rng():
+        torch.manual_seed(38)
+        start = torch.distributions.Dirichlet(torch.ones(9, dtype=torch.float64)).sample((60,))
     warm = simplex_active_set(gram, linear, initial=start)
     assert torch.all(warm.converged)
     gap = quadratic_objective(gram, linear, warm.solution, constant) - quadratic_objective(gram, linear, cold.solution, constant)
