@@ -28,6 +28,8 @@ from typing import Optional
 import torch
 from torch import Tensor
 
+from .projections import project_simplex
+
 __all__ = ["ActiveSetResult", "simplex_active_set", "simplex_kkt_residual"]
 
 
@@ -132,8 +134,8 @@ def simplex_kkt_residual(gram: Tensor, linear: Tensor, x: Tensor) -> Tensor:
 
     ``max_b |min(x_b, g_b - mu)| / (max|A| + max|b|)`` with ``g = A x - b`` and
     ``mu = x^T g / 1^T x`` (at the minimiser every ``g_b`` on the support equals ``mu``; the
-    ``x``-weighted mean ignores coordinates that are zero but for rounding): zero exactly at the minimiser (stationary on
-    the support, no negative multiplier off it).
+    ``x``-weighted mean ignores coordinates that are zero but for rounding). It is zero
+    exactly at the minimiser: stationary on the support, no negative multiplier off it.
     """
     gradient = torch.einsum("pij,pj->pi", gram, x) - linear
     level = (gradient * x).sum(-1, keepdim=True) / x.sum(-1, keepdim=True)
@@ -178,7 +180,6 @@ def _solve_block(gram: Tensor, linear: Tensor, x: Tensor, start_at_vertex: bool,
         out_converged[index[done]] = converged[done]
 
     for round_number in range(max_rounds + (1 if start_at_vertex else 0)):
-        mask = support.to(dtype)
         if round_number == 0 and start_at_vertex:
             # A vertex is its own face's minimiser: go straight to the multipliers.
             face, solvable = x, torch.ones_like(live)
@@ -236,8 +237,8 @@ def simplex_active_set(gram: Tensor, linear: Tensor, *, initial: Optional[Tensor
             handled by a ``64 eps`` ridge).
         linear: ``(P, n)`` ``b``.
         initial: optional ``(P, n)`` warm start, projected onto the simplex, with values
-            below ``64 eps`` set to 0 (its support is the first face). Default: the best vertex of the simplex,
-            ``argmin_b 1/2 A_bb - b_b``.
+            below ``64 eps`` set to 0 (its support is the first face). Default: the best
+            vertex of the simplex, ``argmin_b 1/2 A_bb - b_b``.
         max_rounds: face solves per problem at most (default ``4 n + 8``); problems still
             moving then are returned with ``converged = False``.
         chunk_size: problems per block (default 16384; the working set of a block is about
@@ -261,7 +262,6 @@ def simplex_active_set(gram: Tensor, linear: Tensor, *, initial: Optional[Tensor
         best = (0.5 * torch.diagonal(gram, dim1=-2, dim2=-1) - linear).argmin(-1)
         start = torch.nn.functional.one_hot(best, size).to(linear.dtype)
     else:
-        from .projections import project_simplex
         start = project_simplex(initial.to(dtype=linear.dtype, device=linear.device).expand_as(linear))
         # The projection leaves rounding-level values (~1e-17) where the start was 0; they
         # would join the first face and cost a round each to drop again.
