@@ -129,10 +129,11 @@ def test_normal_fit_recovers_true_normals_from_a_tilted_start(exact):
     assert error.median() < 0.05 and torch.quantile(error, 0.9) < 0.5, (error.median(), torch.quantile(error, 0.9))
 
 
-@pytest.mark.parametrize("kind, name", [("brdf", "basis"), ("weights", "qp"), ("normals", "lsq")])
-def test_reflectance_stages_conform(scene, kind, name):
+@pytest.mark.parametrize("kind, name, options", [("brdf", "basis", {"num_basis": 2}), ("weights", "qp", {}),
+                                                 ("weights", "qp", {"solver": "fista"}), ("normals", "lsq", {})])
+def test_reflectance_stages_conform(scene, kind, name, options):
     cls = registry.get_stage(kind, name)
-    config = cls.Config(num_basis=2) if kind == "brdf" else None
+    config = cls.Config(**options) if options else None
     assert set(check_stage(cls, config=config, scene=scene).values()) == {"passed"}
 
 

@@ -23,7 +23,7 @@ qpth either loop over problems in Python or factor each problem separately.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -50,22 +50,30 @@ class ActiveSetResult:
 
 
 def _cholesky_in_place(matrix: Tensor) -> Tensor:
-    """Lower Cholesky factor of ``(n, n, Q)`` symmetric positive-definite matrices, in place.
+    """Lower Cholesky factor of ``(n, n, Q)`` symmetric positive semi-definite matrices, in
+    place; returns the ``(n, Q)`` bool mask of *dead* pivots.
 
-    Only the lower triangle is read and written; the upper triangle is left as it was.
-    A pivot that rounding makes non-positive is replaced by the smallest normal number, so
-    the solve gives huge (later rejected as non-finite or infeasible) values, never NaN from
-    a square root.
+    Only the lower triangle is read and written. A pivot that elimination has reduced to
+    ``64 eps`` of its diagonal or less (the column is a combination of the previous ones, up
+    to rounding) is dead: its row and column of the factor are set to the identity's, so
+    the solve (with a zero right-hand side there) gives that unknown 0, i.e. one minimiser
+    of a rank-deficient system, without a ridge that would perturb the well-determined
+    unknowns.
     """
     size = matrix.shape[0]
-    tiny = torch.finfo(matrix.dtype).tiny
+    limit = 64 * torch.finfo(matrix.dtype).eps * matrix.diagonal(dim1=0, dim2=1).T.abs()   # (n, Q)
+    dead = torch.zeros_like(limit, dtype=torch.bool)
     for j in range(size):
         if j:
             matrix[j:, j] -= (matrix[j:, :j] * matrix[j, :j].unsqueeze(0)).sum(1)
-        matrix[j, j].clamp_(min=tiny).sqrt_()
+        dead[j] = matrix[j, j] <= limit[j]
+        alive = (~dead[j]).to(matrix.dtype)
+        if j:
+            matrix[j, :j] *= alive
+        matrix[j, j] = torch.where(dead[j], torch.ones_like(matrix[j, j]), matrix[j, j]).sqrt_()
         if j + 1 < size:
-            matrix[j + 1:, j] /= matrix[j, j]
-    return matrix
+            matrix[j + 1:, j] *= alive / matrix[j, j]
+    return dead
 
 
 def _cholesky_solve_in_place(factor: Tensor, rhs: Tensor) -> Tensor:
@@ -82,51 +90,78 @@ def _cholesky_solve_in_place(factor: Tensor, rhs: Tensor) -> Tensor:
     return rhs
 
 
-def _face_minimiser(gram: Tensor, linear: Tensor, mask: Tensor, scale: Tensor, ridge: Tensor) -> Tensor:
+def _face_minimiser(gram: Tensor, linear: Tensor, mask: Tensor, pivot: Tensor) -> Tensor:
     """Minimiser on the face ``{w : w = 0 off the support, sum w = 1}``, structure of arrays.
 
-    ``gram (n, n, Q), linear (n, Q), mask (n, Q)`` (1 on the support, 0 off it, in the
-    dtype), ``scale, ridge (Q,)`` -> ``(n, Q)``. The support block is factored with the
-    identity (times ``scale``) off the support and a ridge of ``64 eps scale`` on the
-    diagonal, so rank-deficient faces still factor; the sum-to-one constraint is eliminated
-    by the Schur complement, ``w = u + (1 - 1^T u) / (1^T v) v`` with ``A_SS u = b_S`` and
-    ``A_SS v = 1_S``.
+    ``gram (k, k, Q), linear (k, Q), mask (k, Q)`` (1 on the support, 0 off it, in the
+    dtype), ``pivot (Q,)`` long, a support coordinate of each problem -> ``(k, Q)``. The
+    sum-to-one constraint is eliminated through the pivot ``p``, ``w = e_p + Z y``
+    (``w_p = 1 - sum y``): the reduced system ``(Z^T A Z) y = Z^T (b - A e_p)``, entries
+    ``A_ij - A_ip - A_pj + A_pp``, is the curvature along the simplex itself, so it is as
+    well conditioned as the problem (eliminating through ``A_SS^-1`` instead loses everything
+    when the bases are nearly collinear, as flash observations make them). It is factored
+    with the identity off the support (and at the pivot); unknowns whose pivot in the
+    factorisation vanishes (a rank-deficient face: duplicate bases) are set to 0, which
+    leaves one of the face's minimisers.
     """
-    system = gram * mask.unsqueeze(0) * mask.unsqueeze(1)
-    system.diagonal(dim1=0, dim2=1).add_(((1 - mask) * scale + ridge).T)
-    factor = _cholesky_in_place(system)
-    both = _cholesky_solve_in_place(factor, torch.stack([linear * mask, mask.clone()], dim=1))
-    particular, homogeneous = both[:, 0] * mask, both[:, 1] * mask
-    return particular + ((1 - particular.sum(0)) / homogeneous.sum(0)) * homogeneous
+    size, count = linear.shape
+    at_pivot = pivot.view(1, count)
+    pivot_row = torch.gather(gram, 0, at_pivot.unsqueeze(1).expand(1, size, count))[0]     # A_p. (k, Q)
+    pivot_value = torch.gather(pivot_row, 0, at_pivot)                                    # (1, Q)
+    free = mask.scatter(0, at_pivot, 0.0)
+    reduced = gram - pivot_row.unsqueeze(0) - pivot_row.unsqueeze(1) + pivot_value
+    reduced = reduced * free.unsqueeze(0) * free.unsqueeze(1)
+    level = gram.diagonal(dim1=0, dim2=1).T.abs() + pivot_value.abs()                     # (k, Q)
+    level = torch.where(level > 0, level, torch.ones_like(level))
+    reduced.diagonal(dim1=0, dim2=1).add_(((1 - free) * level).T)           # identity off the support
+    dead = _cholesky_in_place(reduced)
+    rhs = ((linear - pivot_row) - (torch.gather(linear, 0, at_pivot) - pivot_value)) * free * ~dead
+    step = _cholesky_solve_in_place(reduced, rhs.unsqueeze(1))[:, 0] * free
+    return step.scatter(0, at_pivot, 1 - step.sum(0, keepdim=True))
 
 
-def _packed_face_minimiser(gram: Tensor, linear: Tensor, support: Tensor, scale: Tensor, ridge: Tensor) -> Tensor:
+def _packed_face_minimiser(gram: Tensor, linear: Tensor, support: Tensor) -> Tensor:
     """``_face_minimiser`` on the leading ``k x k`` block, ``k`` the block's largest support.
 
     Each problem's support is gathered to the front (in index order, padded with indices off
     the support, masked out), so a face solve costs ``O(k^3)`` rather than ``O(n^3)``
     elementwise work: supports grow by one index per round from a vertex, so early rounds
-    solve 2x2, 3x3, ... systems. ``support (n, Q)`` bool; shapes otherwise as
-    ``_face_minimiser``.
+    solve 2x2, 3x3, ... systems. Once the largest support is nearly ``n`` the gathers cost
+    more than they save, and the full system is solved with each problem's first support
+    coordinate as the pivot. ``gram (n, n, Q), linear (n, Q), support (n, Q)`` bool ->
+    ``(n, Q)``.
     """
     size, count = linear.shape
     largest = int(support.sum(0).max())
-    mask = support.to(linear.dtype)
     if largest >= size - 1:
-        return _face_minimiser(gram, linear, mask, scale, ridge)
+        first = support.to(torch.uint8).argmax(0)
+        return _face_minimiser(gram, linear, support.to(linear.dtype), first)
     coordinates = torch.arange(size, device=linear.device).unsqueeze(-1)
     order = torch.argsort(torch.where(support, coordinates, coordinates + size), dim=0)[:largest]  # (k, Q)
     rows = torch.gather(gram, 0, order.unsqueeze(1).expand(largest, size, count))
     block = torch.gather(rows, 1, order.unsqueeze(0).expand(largest, largest, count))
-    packed = _face_minimiser(block, torch.gather(linear, 0, order), torch.gather(mask, 0, order), scale, ridge)
+    packed = _face_minimiser(block, torch.gather(linear, 0, order), torch.gather(support, 0, order).to(linear.dtype),
+                             torch.zeros(count, dtype=torch.long, device=linear.device))
     return torch.zeros_like(linear).scatter_(0, order, packed)
 
 
-def _multipliers(gram: Tensor, linear: Tensor, x: Tensor, mask: Tensor) -> Tensor:
-    """Simplex Lagrange multipliers ``grad_b - mean_S grad`` at ``x``: ``(n, Q)`` (SoA)."""
-    gradient = (gram * x.unsqueeze(0)).sum(1) - linear
-    level = (gradient * mask).sum(0) / mask.sum(0).clamp_min(1)
-    return gradient - level
+def _multipliers(gram: Tensor, magnitude: Optional[Tensor], linear: Tensor, x: Tensor) -> Tuple[Tensor, Tensor]:
+    """Simplex Lagrange multipliers ``g_b - mu`` at ``x`` (``g = A x - b``) and their
+    rounding bounds, ``(n, Q)`` each (SoA; ``magnitude = |A|``, or None when ``A >= 0``).
+
+    ``g_b`` is rounded by about ``eps (sum_j |A_bj| x_j + |b_b|)``: only the coordinates the
+    iterate uses count, so a large basis off the support does not blunt the test for the
+    others. At a face minimiser every ``g_s`` on the support equals ``mu``; it is taken as
+    the mean weighted by the iterate, ``mu = x^T g`` (``1^T x = 1``), bounded by
+    ``x^T bound``, so that a large basis on the support at a tiny weight does not blunt the
+    test either.
+    """
+    product = (gram * x.unsqueeze(0)).sum(1)
+    gradient = product - linear
+    # |A| x is A x itself for non-negative Gram matrices (those of non-negative designs)
+    absolute = product if magnitude is None else (magnitude * x.unsqueeze(0)).sum(1)
+    bound = 64 * torch.finfo(x.dtype).eps * (absolute + linear.abs())
+    return gradient - (gradient * x).sum(0), bound + (bound * x).sum(0)
 
 
 def simplex_kkt_residual(gram: Tensor, linear: Tensor, x: Tensor) -> Tensor:
@@ -136,6 +171,7 @@ def simplex_kkt_residual(gram: Tensor, linear: Tensor, x: Tensor) -> Tensor:
     ``mu = x^T g / 1^T x`` (at the minimiser every ``g_b`` on the support equals ``mu``; the
     ``x``-weighted mean ignores coordinates that are zero but for rounding). It is zero
     exactly at the minimiser: stationary on the support, no negative multiplier off it.
+    (The solver's own stopping test is per coordinate, see ``_multipliers``.)
     """
     gradient = torch.einsum("pij,pj->pi", gram, x) - linear
     level = (gradient * x).sum(-1, keepdim=True) / x.sum(-1, keepdim=True)
@@ -156,12 +192,7 @@ def _solve_block(gram: Tensor, linear: Tensor, x: Tensor, start_at_vertex: bool,
     size, count = linear.shape
     dtype, device = linear.dtype, linear.device
     eps = torch.finfo(dtype).eps
-    diagonal = gram.diagonal(dim1=0, dim2=1)                                 # (Q, n)
-    scale = diagonal.abs().mean(-1)
-    scale = torch.where(scale > 0, scale, torch.ones_like(scale))
-    ridge = 64 * eps * scale
-    # Multipliers above -threshold count as zero: rounding of A x - b (|x|_1 = 1).
-    threshold = 64 * eps * (gram.abs().amax(dim=(0, 1)) + linear.abs().amax(0))
+    magnitude = None if bool((gram >= 0).all()) else gram.abs()
     inf = torch.full((), float("inf"), dtype=dtype, device=device)
     coordinates = torch.arange(size, device=device).unsqueeze(-1)
 
@@ -184,7 +215,7 @@ def _solve_block(gram: Tensor, linear: Tensor, x: Tensor, start_at_vertex: bool,
             # A vertex is its own face's minimiser: go straight to the multipliers.
             face, solvable = x, torch.ones_like(live)
         else:
-            face = _packed_face_minimiser(gram, linear, support, scale, ridge)
+            face = _packed_face_minimiser(gram, linear, support)
             solvable = torch.isfinite(face).all(0)
             face = torch.where(solvable, face, x)
             rounds += live
@@ -195,12 +226,13 @@ def _solve_block(gram: Tensor, linear: Tensor, x: Tensor, start_at_vertex: bool,
         new_support = support & ~(blocking & (ratios <= alpha))
         mask = new_support.to(dtype)
         new_x = ((x + alpha * direction) * mask).clamp_min(0)
-        # On an ill-conditioned face u and v are large and cancel: restore sum = 1 exactly.
+        # Keep sum = 1 exact against rounding (the step and the clamp move it by ~eps).
         new_x = new_x / new_x.sum(0)
         reached = solvable & (alpha >= 1)
-        multipliers = torch.where(new_support, inf, _multipliers(gram, linear, new_x, mask))
-        lowest, entering = multipliers.min(0)
-        add = reached & (lowest < -threshold)
+        # A multiplier above minus its rounding bound counts as zero.
+        multipliers, bound = _multipliers(gram, magnitude, linear, new_x)
+        lowest, entering = torch.where(new_support, inf, multipliers + bound).min(0)
+        add = reached & (lowest < 0)
         new_support = new_support | ((coordinates == entering) & add)
         x = torch.where(live, new_x, x)
         support = torch.where(live, new_support, support)
@@ -216,7 +248,7 @@ def _solve_block(gram: Tensor, linear: Tensor, x: Tensor, start_at_vertex: bool,
             index, x, support, live = index[keep], x[:, keep], support[:, keep], live[keep]
             rounds, converged = rounds[keep], converged[keep]
             gram, linear = gram[:, :, keep], linear[:, keep]
-            scale, ridge, threshold = scale[keep], ridge[keep], threshold[keep]
+            magnitude = None if magnitude is None else magnitude[:, :, keep]
     write_out(torch.ones_like(live))
     return solution, out_rounds, out_converged
 
@@ -237,15 +269,17 @@ def simplex_active_set(gram: Tensor, linear: Tensor, *, initial: Optional[Tensor
             handled by a ``64 eps`` ridge).
         linear: ``(P, n)`` ``b``.
         initial: optional ``(P, n)`` warm start, projected onto the simplex, with values
-            below ``64 eps`` set to 0 (its support is the first face). Default: the best
-            vertex of the simplex, ``argmin_b 1/2 A_bb - b_b``.
+            below ``64 eps`` set to 0 (its support is the first face). Default (and for rows
+            of ``initial`` that are not finite): the best vertex of the simplex,
+            ``argmin_b 1/2 A_bb - b_b``.
         max_rounds: face solves per problem at most (default ``4 n + 8``); problems still
             moving then are returned with ``converged = False``.
         chunk_size: problems per block (default 16384; the working set of a block is about
             ``chunk_size x n^2`` numbers, kept small enough for the caches).
     Returns:
         ``ActiveSetResult`` with ``solution`` (in the input's dtype; the solve itself is
-        float64 whatever the input's), ``rounds`` and ``converged`` per problem.
+        float64 whatever the input's), ``rounds`` and ``converged`` per problem; problems
+        with NaN or infinite entries get NaN and ``converged = False``.
     """
     if gram.dim() != 3 or gram.shape[-1] != gram.shape[-2] or linear.shape != gram.shape[:-1]:
         raise ValueError(f"gram must be (P, n, n) and linear (P, n), got {tuple(gram.shape)} and "
@@ -258,15 +292,20 @@ def simplex_active_set(gram: Tensor, linear: Tensor, *, initial: Optional[Tensor
     problems, size = linear.shape
     max_rounds = 4 * size + 8 if max_rounds is None else int(max_rounds)
     chunk_size = 16384 if chunk_size is None else max(1, int(chunk_size))
-    if initial is None:
-        best = (0.5 * torch.diagonal(gram, dim1=-2, dim2=-1) - linear).argmin(-1)
-        start = torch.nn.functional.one_hot(best, size).to(linear.dtype)
-    else:
-        start = project_simplex(initial.to(dtype=linear.dtype, device=linear.device).expand_as(linear))
+    # Problems with NaN or infinite data are not solved: NaN, converged False.
+    finite = torch.isfinite(gram).flatten(1).all(-1) & torch.isfinite(linear).all(-1)
+    if not bool(finite.all()):
+        gram = torch.where(finite.view(-1, 1, 1), gram, torch.eye(size, dtype=gram.dtype, device=gram.device))
+        linear = torch.where(finite.unsqueeze(-1), linear, torch.zeros_like(linear))
+    best = (0.5 * torch.diagonal(gram, dim1=-2, dim2=-1) - linear).argmin(-1)
+    start = torch.nn.functional.one_hot(best, size).to(linear.dtype)
+    if initial is not None:
+        warm = project_simplex(initial.to(dtype=linear.dtype, device=linear.device).expand_as(linear))
         # The projection leaves rounding-level values (~1e-17) where the start was 0; they
         # would join the first face and cost a round each to drop again.
-        start = torch.where(start > 64 * torch.finfo(start.dtype).eps, start, torch.zeros_like(start))
-        start = start / start.sum(-1, keepdim=True)
+        warm = torch.where(warm > 64 * torch.finfo(warm.dtype).eps, warm, torch.zeros_like(warm))
+        warm = warm / warm.sum(-1, keepdim=True)
+        start = torch.where(torch.isfinite(warm).all(-1, keepdim=True), warm, start)  # else the vertex
     solution = torch.empty_like(linear)
     rounds = torch.empty(problems, dtype=torch.long, device=linear.device)
     converged = torch.empty(problems, dtype=torch.bool, device=linear.device)
@@ -277,4 +316,5 @@ def simplex_active_set(gram: Tensor, linear: Tensor, *, initial: Optional[Tensor
         solution[begin:end] = block[0].T
         rounds[begin:end] = block[1]
         converged[begin:end] = block[2]
-    return ActiveSetResult(solution=solution.to(output_dtype), rounds=rounds, converged=converged)
+    solution = torch.where(finite.unsqueeze(-1), solution, torch.full_like(solution, float("nan")))
+    return ActiveSetResult(solution=solution.to(output_dtype), rounds=rounds, converged=converged & finite)

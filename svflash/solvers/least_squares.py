@@ -150,8 +150,10 @@ def ragged_normal_equations(design: Tensor, target: Tensor, row_weights: Optiona
     gram = torch.zeros(num_groups, size, size, dtype=dtype, device=device)
     linear = torch.zeros(num_groups, size, dtype=dtype, device=device)
     constant = torch.zeros(num_groups, dtype=dtype, device=device)
-    rows = torch.bincount(group, weights=(row_weights > 0).to(torch.float64), minlength=num_groups).to(torch.long)
+    rows = torch.bincount(group[row_weights > 0], minlength=num_groups)
     counts = torch.bincount(group, minlength=num_groups)
+    if num_groups == 0:
+        return gram, linear, constant, rows
     # Groups by increasing row count; rows in that group order.
     group_order = torch.argsort(counts, stable=True)
     rank = torch.empty_like(group_order)

@@ -11,7 +11,7 @@ from svflash.solvers import (NormalEquations, accelerated_projected_gradient, ac
                              polish_simplex_face, project_basis_coefficients, project_simplex,
                              quadratic_objective, ragged_normal_equations, ragged_simplex_least_squares,
                              refine_basis_active_set, simplex_active_set, simplex_kkt_residual,
-                             simplex_least_squares, weighted_normal_equations)
+                             simplex_least_squares, simplex_quadratic_program, weighted_normal_equations)
 
 proxsuite = pytest.importorskip("proxsuite")
 
@@ -61,14 +61,15 @@ def check_against_reference(design, target, weights, result, tolerance=1e-6):
 
 # ---------------------------------------------------------------- simplex least squares
 
+@pytest.mark.parametrize("method", ["active_set", "fista"])
 @pytest.mark.parametrize("conditioning", [None, 1e-3])
-def test_simplex_least_squares_matches_proxsuite(conditioning):
+def test_simplex_least_squares_matches_proxsuite(conditioning, method):
+    """Both solvers: the active set (default), and FISTA with its active-set polish."""
     design, target, weights = random_simplex_problems(60, 30, 9, seed=1, conditioning=conditioning)
-    result = simplex_least_squares(design, target, weights)
+    result = simplex_least_squares(design, target, weights, method=method)
     check_simplex_feasible(result.solution)
     check_against_reference(design, target, weights, result)
     assert torch.all(result.converged)
-    assert torch.all(result.iterations > 0)
     assert float(result.residual.max()) < 1e-8
     np.testing.assert_allclose(result.objective.numpy(),
                                least_squares_objective(design, target, weights, result.solution).numpy(),
@@ -147,8 +148,8 @@ def test_ill_conditioned_extreme():
 
 def test_warm_start_and_float32():
     design, target, weights = random_simplex_problems(50, 30, 7, seed=5)
-    exact = simplex_least_squares(design, target, weights)
-    warm = simplex_least_squares(design, target, weights, initial=exact.solution)
+    exact = simplex_least_squares(design, target, weights, method="fista")
+    warm = simplex_least_squares(design, target, weights, initial=exact.solution, method="fista")
     assert torch.all(warm.iterations <= exact.iterations)
     single = simplex_least_squares(design.float(), target.float(), weights.float())
     assert single.solution.dtype == torch.float32
@@ -213,38 +214,90 @@ def test_simplex_active_set_matches_proxsuite(bases, conditioning):
     # rounding level: conditioning 1e-6 makes the Gram matrices' condition numbers ~1e12
     assert float(simplex_kkt_residual(gram, linear, result.solution).max()) < 1e-10
     check_against_proxsuite(design, target, weights, result.solution)
-    # at most one face solve per index that joins or leaves, plus the last check
-    assert int(result.rounds.max()) <= 4 * bases + 8
+    # no cycling: fewer face solves than bases on average (measured 0.9-10.3 for B = 2-13),
+    # at most twice as many in the worst case (the cap is 4 B + 8)
+    assert float(result.rounds.double().mean()) <= bases and int(result.rounds.max()) <= 2 * bases
 
 
 def test_simplex_face_solve_matches_dense_kkt_system():
-    """The structure-of-arrays Cholesky face solve against numpy on the bordered KKT system."""
+    """The structure-of-arrays face solve against numpy on the bordered KKT system."""
     from svflash.solvers.active_set import _face_minimiser, _packed_face_minimiser
     design, target, weights = random_simplex_problems(30, 25, 7, seed=31, conditioning=1e-2)
     gram, linear, _ = weighted_normal_equations(design, target, weights)
     generator = torch.Generator().manual_seed(3)
-    support = torch.rand(30, 7, generator=generator) < 0.6
-    support[torch.arange(30), torch.randint(0, 7, (30,), generator=generator)] = True
-    sparse = torch.zeros(30, 7, dtype=torch.bool)      # at most 3 indices: the packed 3x3 path
+    scattered = torch.rand(30, 7, generator=generator) < 0.5
+    scattered[torch.arange(30), torch.randint(0, 7, (30,), generator=generator)] = True
+    sparse = torch.zeros(30, 7, dtype=torch.bool)      # at most 3 indices: a 3x3 packed block
     sparse[torch.arange(30).unsqueeze(-1), torch.randint(0, 7, (30, 3), generator=generator)] = True
-    scale = torch.diagonal(gram, dim1=-2, dim2=-1).abs().mean(-1)
     soa_gram, soa_linear = gram.permute(1, 2, 0).contiguous(), linear.T.contiguous()
-    faces = [(_face_minimiser(soa_gram, soa_linear, support.T.to(torch.float64).contiguous(), scale, 0 * scale).T,
-              support),
-             (_packed_face_minimiser(soa_gram, soa_linear, support.T.contiguous(), scale, 0 * scale).T, support),
-             (_packed_face_minimiser(soa_gram, soa_linear, sparse.T.contiguous(), scale, 0 * scale).T, sparse)]
-    assert int(sparse.sum(-1).max()) <= 3
-    for face, a, b, s_ in ((f, a, b, s_) for solved, supports in faces
-                           for f, a, b, s_ in zip(solved.numpy(), gram.numpy(), linear.numpy(), supports.numpy())):
-        index = np.flatnonzero(s_)
-        k = index.size
-        system = np.zeros((k + 1, k + 1))
-        system[:k, :k] = a[np.ix_(index, index)]
-        system[:k, k] = system[k, :k] = 1
-        expected = np.zeros(7)
-        expected[index] = np.linalg.solve(system, np.concatenate([b[index], [1.0]]))[:k]
-        np.testing.assert_allclose(face, expected, rtol=0, atol=1e-9 * np.abs(expected).max())
-        assert np.all(face[~s_] == 0)
+    cases = [(_packed_face_minimiser(soa_gram, soa_linear, chosen.T.contiguous()).T, chosen)
+             for chosen in (scattered, sparse, torch.ones(30, 7, dtype=torch.bool))]
+    # the unpacked solve with the last support coordinate as the pivot
+    last = 6 - torch.flip(scattered, (1,)).to(torch.uint8).argmax(1)
+    cases.append((_face_minimiser(soa_gram, soa_linear, scattered.T.to(torch.float64).contiguous(), last).T,
+                  scattered))
+    assert int(sparse.sum(-1).max()) <= 3 and int(scattered.sum(-1).min()) < 7
+    for solved, supports in cases:
+        for face, a, b, s_ in zip(solved.numpy(), gram.numpy(), linear.numpy(), supports.numpy()):
+            index = np.flatnonzero(s_)
+            k = index.size
+            system = np.zeros((k + 1, k + 1))
+            system[:k, :k] = a[np.ix_(index, index)]
+            system[:k, k] = system[k, :k] = 1
+            expected = np.zeros(7)
+            expected[index] = np.linalg.solve(system, np.concatenate([b[index], [1.0]]))[:k]
+            # faces far from the optimum have weights of +-20 here: forming the curvature along
+            # the simplex (differences of Gram entries) costs a few digits on those
+            np.testing.assert_allclose(face, expected, rtol=0, atol=1e-8 * np.abs(expected).max())
+            assert np.all(face[~s_] == 0)
+            assert abs(face.sum() - 1) < 1e-12
+
+
+def brute_force_simplex(design, target):
+    """Exact optimum of small simplex least squares by trying every support: each face
+    minimiser from numpy's bordered KKT solve, the best feasible one by its residuals."""
+    best = []
+    for rows, goal in zip(design.numpy(), target.numpy()):
+        size = rows.shape[1]
+        candidates = []
+        for mask in range(1, 2 ** size):
+            index = [b for b in range(size) if mask >> b & 1]
+            k = len(index)
+            system = np.zeros((k + 1, k + 1))
+            system[:k, :k] = rows[:, index].T @ rows[:, index]
+            system[:k, k] = system[k, :k] = 1
+            try:
+                face = np.linalg.solve(system, np.concatenate([rows[:, index].T @ goal, [1.0]]))[:k]
+            except np.linalg.LinAlgError:
+                continue
+            if np.all(face >= 0):
+                weights = np.zeros(size)
+                weights[index] = face
+                candidates.append((0.5 * np.sum((rows @ weights - goal) ** 2), weights))
+        best.append(min(candidates, key=lambda pair: pair[0])[1])
+    return torch.from_numpy(np.stack(best))
+
+
+def test_simplex_active_set_with_bases_of_very_different_magnitudes():
+    """A basis 10^3-10^6 times larger than the others must not blur them (the ridge and the
+    multiplier test are per coordinate). Bases 0 and 1 are nearly collinear and the target
+    mixes them: the optimum lies on an ill-conditioned face. Against every support tried."""
+    generator = torch.Generator().manual_seed(3)
+    design = torch.rand(200, 30, 4, generator=generator, dtype=torch.float64)
+    design[:, :, 1] = design[:, :, 0] + 1e-3 * torch.rand(200, 30, generator=generator, dtype=torch.float64)
+    target = 0.5 * (design[:, :, 0] + design[:, :, 1]) + 1e-3 * torch.randn(200, 30, generator=generator,
+                                                                            dtype=torch.float64)
+    for factor in (1.0, 1e3, 1e6):
+        scaled = design.clone()
+        scaled[:, :, 3] *= factor
+        best = least_squares_objective(scaled, target, None, brute_force_simplex(scaled, target))
+        gram, linear, constant = weighted_normal_equations(scaled, target)
+        # FISTA's steps (Jacobi metric) stall when the diagonal spans 12 decades: only to 1e3
+        for method in ("active_set", "fista") if factor <= 1e3 else ("active_set",):
+            result = simplex_quadratic_program(gram, linear, constant, method=method)
+            assert torch.all(result.converged), (factor, method)
+            ours = least_squares_objective(scaled, target, None, result.solution)
+            assert float(((ours - best) / best).max()) < 1e-10, (factor, method)
 
 
 def test_simplex_active_set_degenerate_problems():
@@ -312,6 +365,28 @@ def test_unconverged_active_set_problems_go_on_to_fista(monkeypatch):
     check_against_reference(design, target, weights, result, tolerance=1e-9)
 
 
+def test_problems_with_nan_or_infinite_data_are_reported_not_solved():
+    design, target, weights = random_simplex_problems(6, 20, 4, seed=39)
+    gram, linear, constant = weighted_normal_equations(design, target, weights)
+    gram[1, 0, 2] = float("nan")
+    linear[3, 1] = float("inf")
+    clean = simplex_active_set(torch.cat([gram[[0, 2, 4, 5]]]), linear[[0, 2, 4, 5]])
+    for method in ("active_set", "fista"):
+        result = simplex_quadratic_program(gram, linear, constant, method=method)
+        assert result.converged.tolist() == [True, False, True, False, True, True], method
+        assert torch.isnan(result.solution[[1, 3]]).all(), method
+        torch.testing.assert_close(result.solution[[0, 2, 4, 5]], clean.solution, atol=1e-12, rtol=0)
+    direct = simplex_active_set(gram, linear, initial=torch.full((6, 4), float("nan"), dtype=torch.float64))
+    assert direct.converged.tolist() == [True, False, True, False, True, True]
+    torch.testing.assert_close(direct.solution[[0, 2, 4, 5]], clean.solution, atol=1e-12, rtol=0)
+
+
+def test_unknown_method_is_refused_with_the_choices():
+    design, target, weights = random_simplex_problems(3, 10, 3, seed=40)
+    with pytest.raises(ValueError, match="active_set, fista"):
+        simplex_least_squares(design, target, weights, method="newton")
+
+
 def test_ragged_normal_equations_against_a_loop_over_groups():
     """Groups of very different sizes (0 to 70 rows), blocks forced small, rows shuffled."""
     generator = torch.Generator().manual_seed(36)
@@ -323,16 +398,19 @@ def test_ragged_normal_equations_against_a_loop_over_groups():
     target = torch.rand(group.numel(), generator=generator, dtype=torch.float64)
     weights = torch.rand(group.numel(), generator=generator, dtype=torch.float64)
     weights[::5] = 0
-    for block_entries in (1, 200, 1 << 22):
-        gram, linear, constant, rows = ragged_normal_equations(design, target, weights, group, 10,
+    for block_entries, row_weights in ((1, weights), (200, weights), (1 << 22, weights), (200, None)):
+        gram, linear, constant, rows = ragged_normal_equations(design, target, row_weights, group, 10,
                                                                block_entries=block_entries)
         for g in range(10):
             mine = group == g
-            q, t, w = design[mine], target[mine], weights[mine]
+            q, t = design[mine], target[mine]
+            w = weights[mine] if row_weights is not None else torch.ones_like(t)
             torch.testing.assert_close(gram[g], (q * w[:, None]).T @ q, atol=1e-13, rtol=1e-13)
             torch.testing.assert_close(linear[g], (q * (w * t)[:, None]).sum(0), atol=1e-13, rtol=1e-13)
             torch.testing.assert_close(constant[g], 0.5 * (w * t * t).sum(), atol=1e-13, rtol=1e-13)
             assert int(rows[g]) == int((w > 0).sum())
+    empty = ragged_normal_equations(design[:0], target[:0], None, group[:0], 0)
+    assert [tuple(part.shape) for part in empty] == [(0, 4, 4), (0, 4), (0,), (0,)]
 
 
 # ---------------------------------------------------------------- non-negative least squares
