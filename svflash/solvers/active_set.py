@@ -109,11 +109,10 @@ def _face_minimiser(gram: Tensor, linear: Tensor, mask: Tensor, pivot: Tensor) -
     pivot_row = torch.gather(gram, 0, at_pivot.unsqueeze(1).expand(1, size, count))[0]     # A_p. (k, Q)
     pivot_value = torch.gather(pivot_row, 0, at_pivot)                                    # (1, Q)
     free = mask.scatter(0, at_pivot, 0.0)
-    reduced = gram - pivot_row.unsqueeze(0) - pivot_row.unsqueeze(1) + pivot_value
-    reduced = reduced * free.unsqueeze(0) * free.unsqueeze(1)
+    reduced = (gram - pivot_row.unsqueeze(0)).sub_(pivot_row.unsqueeze(1)).add_(pivot_value)
+    reduced.mul_(free.unsqueeze(0) * free.unsqueeze(1))
     level = gram.diagonal(dim1=0, dim2=1).T.abs() + pivot_value.abs()                     # (k, Q)
-    level = torch.where(level > 0, level, torch.ones_like(level))
-    reduced.diagonal(dim1=0, dim2=1).add_(((1 - free) * level).T)           # identity off the support
+    reduced.diagonal(dim1=0, dim2=1).add_(((1 - free) * torch.where(level > 0, level, 1.0)).T)  # identity off it
     dead = _cholesky_in_place(reduced)
     rhs = ((linear - pivot_row) - (torch.gather(linear, 0, at_pivot) - pivot_value)) * free * ~dead
     step = _cholesky_solve_in_place(reduced, rhs.unsqueeze(1))[:, 0] * free
