@@ -47,13 +47,17 @@ class QuadraticProgramResult:
 
     Attributes:
         solution: ``(P, n)`` the minimisers (feasible: the output of the projection).
-        iterations: ``(P,)`` long, gradient iterations spent on each problem.
+        iterations: ``(P,)`` long, gradient iterations spent on each problem (for the simplex
+            solvers' default ``method="active_set"``: face solves, plus the iterations of
+            any FISTA fallback).
         converged: ``(P,)`` bool, stopped on the residual or the objective criterion.
-        residual: ``(P,)`` final relative fixed-point (projected-gradient) residual.
+        residual: ``(P,)`` final relative fixed-point (projected-gradient) residual (for
+            ``method="active_set"``: the relative KKT residual, ``simplex_kkt_residual``).
         objective: ``(P,)`` final objective ``1/2 x^T A x - b^T x + c``.
         objective_stalled: ``(P,)`` bool, stopped because the objective stopped changing
             (within ``objective_tol``) rather than on the residual.
-        lipschitz: ``(P,)`` the step constants ``L`` used at the end.
+        lipschitz: ``(P,)`` the step constants ``L`` used at the end (NaN for
+            ``method="active_set"``, which takes no gradient steps).
         no_data: ``(P,)`` bool or None; set by the least-squares front ends for problems that
             had no observation with positive weight (their solution is the default point).
     """

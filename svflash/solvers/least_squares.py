@@ -705,10 +705,12 @@ def _simplex_by_active_set(gram: Tensor, linear: Tensor, constant: Optional[Tens
     """``simplex_active_set``, then FISTA (with polish) for any problem it left unconverged.
 
     ``residual`` is the relative KKT residual (``simplex_kkt_residual``) of every answer;
-    ``iterations`` counts face solves plus the fallback's gradient iterations.
+    ``iterations`` counts face solves plus the fallback's gradient iterations;
+    ``objective_stalled`` is the fallback's; ``lipschitz`` is NaN (no gradient steps).
     """
     active = simplex_active_set(gram, linear, initial=initial)
     solution, iterations, converged = active.solution, active.rounds.clone(), active.converged.clone()
+    stalled = torch.zeros_like(converged)
     finite = torch.isfinite(solution).all(-1)
     failed = ~converged | ~finite
     if bool(failed.any()):
@@ -722,11 +724,12 @@ def _simplex_by_active_set(gram: Tensor, linear: Tensor, constant: Optional[Tens
         solution[rows] = fallback.solution
         iterations[rows] += fallback.iterations
         converged[rows] = fallback.converged
+        stalled[rows] = fallback.objective_stalled
     lipschitz = torch.full_like(solution[:, 0], float("nan"))
     return QuadraticProgramResult(solution=solution, iterations=iterations, converged=converged,
                                   residual=simplex_kkt_residual(gram, linear, solution),
                                   objective=quadratic_objective(gram, linear, solution, constant),
-                                  objective_stalled=torch.zeros_like(converged), lipschitz=lipschitz)
+                                  objective_stalled=stalled, lipschitz=lipschitz)
 
 
 def simplex_quadratic_program(gram: Tensor, linear: Tensor, constant: Optional[Tensor] = None, *,
