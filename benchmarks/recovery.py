@@ -61,8 +61,10 @@ def evaluate(source: str, capture: Path, output: Path, num_basis: int, iteration
     from svflash.io.result import load_mesh
 
     tick = time.perf_counter()
-    metrics = run(capture, output, [f"brdf.num_basis={num_basis}", f"pipeline.max_iterations={iterations}",
-                                    "pipeline.stop_when_test_rises=false", "progress=false"])
+    # The geometry is given: start from the capture's mesh.ply (the true mesh) and keep it.
+    metrics = run(capture, output, ["init=mesh", "geometry=none", f"brdf.num_basis={num_basis}",
+                                    f"pipeline.max_iterations={iterations}", "pipeline.stop_when_test_rises=false",
+                                    "progress=false"])
     seconds = time.perf_counter() - tick
     result = load_mesh(output / "mesh.ply")
     truth = true_normals(capture)
