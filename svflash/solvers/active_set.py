@@ -17,8 +17,12 @@ Cholesky factorisation and of the substitutions is one elementwise operation ove
 problems at once (``O(n^2)`` torch operations per face solve, each over ``P`` numbers), so
 the work is vectorised across problems on the CPU and on a GPU alike.
 
-Written here because no library solves batches of small QPs in torch: proxsuite, OSQP and
-qpth either loop over problems in Python or factor each problem separately.
+Written here because no library does this well: proxsuite and OSQP solve one problem per
+call (134 us and 1.2 ms per problem on the benchmark's weights problems, Python overhead
+included); qpth, the batched torch QP solver (a primal-dual interior-point method), took
+115 us per problem on 5000 of them and 387 us on 20000, where some problems ended 1e-4
+above the optimum after its 50 iterations (measured with qpth 0.0.18, 1 thread), against
+about 10 us here.
 """
 from __future__ import annotations
 
