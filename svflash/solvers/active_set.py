@@ -55,29 +55,28 @@ class ActiveSetResult:
 
 def _cholesky_in_place(matrix: Tensor) -> Tensor:
     """Lower Cholesky factor of ``(n, n, Q)`` symmetric positive semi-definite matrices, in
-    place; returns the ``(n, Q)`` bool mask of *dead* pivots.
+    place; returns the ``(n, Q)`` bool mask of *weak* pivots.
 
     Only the lower triangle is read and written. A pivot that elimination has reduced to
     ``64 eps`` of its diagonal or less (the column is a combination of the previous ones, up
-    to rounding) is dead: its row and column of the factor are set to the identity's, so
-    the solve (with a zero right-hand side there) gives that unknown 0, i.e. one minimiser
-    of a rank-deficient system, without a ridge that would perturb the well-determined
-    unknowns.
+    to rounding) is weak: it is raised to that level, a ridge on that unknown alone. The
+    well-determined unknowns are not perturbed. Along a direction whose curvature is only
+    rounding, the solve then moves far when the slope there is real (a near-degenerate face:
+    the ratio test stops the step at the first bound) and little when the slope is rounding
+    too (an exactly rank-deficient face: duplicate bases).
     """
     size = matrix.shape[0]
     limit = 64 * torch.finfo(matrix.dtype).eps * matrix.diagonal(dim1=0, dim2=1).T.abs()   # (n, Q)
-    dead = torch.zeros_like(limit, dtype=torch.bool)
+    limit = torch.where(limit > 0, limit, torch.finfo(matrix.dtype).tiny)
+    weak = torch.zeros_like(limit, dtype=torch.bool)
     for j in range(size):
         if j:
             matrix[j:, j] -= (matrix[j:, :j] * matrix[j, :j].unsqueeze(0)).sum(1)
-        dead[j] = matrix[j, j] <= limit[j]
-        alive = (~dead[j]).to(matrix.dtype)
-        if j:
-            matrix[j, :j] *= alive
-        matrix[j, j] = torch.where(dead[j], torch.ones_like(matrix[j, j]), matrix[j, j]).sqrt_()
+        weak[j] = matrix[j, j] <= limit[j]
+        matrix[j, j] = torch.where(weak[j], limit[j], matrix[j, j]).sqrt_()
         if j + 1 < size:
-            matrix[j + 1:, j] *= alive / matrix[j, j]
-    return dead
+            matrix[j + 1:, j] /= matrix[j, j]
+    return weak
 
 
 def _cholesky_solve_in_place(factor: Tensor, rhs: Tensor) -> Tensor:
@@ -104,9 +103,8 @@ def _face_minimiser(gram: Tensor, linear: Tensor, mask: Tensor, pivot: Tensor) -
     ``A_ij - A_ip - A_pj + A_pp``, is the curvature along the simplex itself, so it is as
     well conditioned as the problem (eliminating through ``A_SS^-1`` instead loses everything
     when the bases are nearly collinear, as flash observations make them). It is factored
-    with the identity off the support (and at the pivot); unknowns whose pivot in the
-    factorisation vanishes (a rank-deficient face: duplicate bases) are set to 0, which
-    leaves one of the face's minimisers.
+    with the identity off the support (and at the pivot); pivots that vanish in the
+    factorisation get a ridge of their own (``_cholesky_in_place``).
     """
     size, count = linear.shape
     at_pivot = pivot.view(1, count)
@@ -117,8 +115,8 @@ def _face_minimiser(gram: Tensor, linear: Tensor, mask: Tensor, pivot: Tensor) -
     reduced.mul_(free.unsqueeze(0) * free.unsqueeze(1))
     level = gram.diagonal(dim1=0, dim2=1).T.abs() + pivot_value.abs()                     # (k, Q)
     reduced.diagonal(dim1=0, dim2=1).add_(((1 - free) * torch.where(level > 0, level, 1.0)).T)  # identity off it
-    dead = _cholesky_in_place(reduced)
-    rhs = ((linear - pivot_row) - (torch.gather(linear, 0, at_pivot) - pivot_value)) * free * ~dead
+    _cholesky_in_place(reduced)
+    rhs = ((linear - pivot_row) - (torch.gather(linear, 0, at_pivot) - pivot_value)) * free
     step = _cholesky_solve_in_place(reduced, rhs.unsqueeze(1))[:, 0] * free
     return step.scatter(0, at_pivot, 1 - step.sum(0, keepdim=True))
 
@@ -268,8 +266,8 @@ def simplex_active_set(gram: Tensor, linear: Tensor, *, initial: Optional[Tensor
     none, the point is optimal. Problems leave the batch as they finish.
 
     Args:
-        gram: ``(P, n, n)`` symmetric positive semi-definite ``A`` (rank-deficient faces are
-            handled by a ``64 eps`` ridge).
+        gram: ``(P, n, n)`` symmetric positive semi-definite ``A`` (rank-deficient and
+            nearly rank-deficient faces are handled, see ``_cholesky_in_place``).
         linear: ``(P, n)`` ``b``.
         initial: optional ``(P, n)`` warm start, projected onto the simplex, with values
             below ``64 eps`` set to 0 (its support is the first face). Default (and for rows
@@ -289,8 +287,8 @@ def simplex_active_set(gram: Tensor, linear: Tensor, *, initial: Optional[Tensor
                          f"{tuple(linear.shape)}")
     output_dtype = linear.dtype
     if output_dtype != torch.float64:
-        # Face solves of ill-conditioned problems need float64 (a float32 ridge of 64 eps or
-        # multiplier threshold is already 1e-5 relative); the (P, n, n) matrices are small.
+        # Face solves of ill-conditioned problems need float64 (64 float32 eps, the weak-pivot
+        # and multiplier tests' level, is already 1e-5 relative); the (P, n, n) matrices are small.
         gram, linear = gram.to(torch.float64), linear.to(torch.float64)
     problems, size = linear.shape
     max_rounds = 4 * size + 8 if max_rounds is None else int(max_rounds)

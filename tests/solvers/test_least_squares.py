@@ -279,8 +279,8 @@ def brute_force_simplex(design, target):
 
 
 def test_simplex_active_set_with_bases_of_very_different_magnitudes():
-    """A basis 10^3-10^6 times larger than the others must not blur them (the ridge and the
-    multiplier test are per coordinate). Bases 0 and 1 are nearly collinear and the target
+    """A basis 10^3-10^6 times larger than the others must not blur them (the multiplier
+    test is per coordinate, the face solves have no global ridge). Bases 0 and 1 are nearly collinear and the target
     mixes them: the optimum lies on an ill-conditioned face. Against every support tried."""
     generator = torch.Generator().manual_seed(3)
     design = torch.rand(200, 30, 4, generator=generator, dtype=torch.float64)
@@ -298,6 +298,25 @@ def test_simplex_active_set_with_bases_of_very_different_magnitudes():
             assert torch.all(result.converged), (factor, method)
             ours = least_squares_objective(scaled, target, None, result.solution)
             assert float(((ours - best) / best).max()) < 1e-10, (factor, method)
+
+
+@pytest.mark.parametrize("offset", [1e-7, 1e-9, 1e-11])
+def test_simplex_active_set_on_nearly_degenerate_faces(offset):
+    """A basis within ``offset`` of the mean of two others: the curvature along that
+    direction (offset^2) is below rounding while the slope (offset) is not. Found by a
+    review: zeroing such unknowns stopped at non-optimal points or cycled. Against the brute
+    force over every support."""
+    generator = torch.Generator().manual_seed(41)
+    design = torch.rand(150, 8, 5, generator=generator, dtype=torch.float64)
+    design[:, :, 4] = 0.5 * (design[:, :, 0] + design[:, :, 1]) + offset * torch.rand(150, 8, generator=generator,
+                                                                                        dtype=torch.float64)
+    target = torch.rand(150, 8, generator=generator, dtype=torch.float64)
+    gram, linear, constant = weighted_normal_equations(design, target)
+    result = simplex_active_set(gram, linear)
+    assert torch.all(result.converged) and int(result.rounds.max()) <= 10
+    best = least_squares_objective(design, target, None, brute_force_simplex(design, target))
+    ours = least_squares_objective(design, target, None, result.solution)
+    assert float(((ours - best) / (0.5 * (target * target).sum(-1))).max()) < 1e-12
 
 
 def test_simplex_active_set_degenerate_problems():
@@ -324,9 +343,11 @@ def test_simplex_active_set_warm_start_chunks_and_float32():
     design, target, weights = random_simplex_problems(60, 30, 9, seed=34, conditioning=1e-3)
     gram, linear, constant = weighted_normal_equations(design, target, weights)
     cold = simplex_active_set(gram, linear)
-    # Problems are independent columns of the blocks: any chunking gives the same answers.
+    # Problems are independent columns of the blocks: any chunking gives the same answers (to
+    # an ulp: a block's largest support decides whether its faces are packed).
     chunked = simplex_active_set(gram, linear, chunk_size=7)
-    assert torch.equal(chunked.solution, cold.solution) and torch.equal(chunked.rounds, cold.rounds)
+    torch.testing.assert_close(chunked.solution, cold.solution, atol=1e-15, rtol=0)
+    assert torch.equal(chunked.rounds, cold.rounds)
     # From the optimum itself: one face solve confirms it.
     again = simplex_active_set(gram, linear, initial=cold.solution)
     assert torch.all(again.rounds == 1)
