@@ -139,8 +139,8 @@ def _packed_face_minimiser(gram: Tensor, linear: Tensor, support: Tensor) -> Ten
         return _face_minimiser(gram, linear, support.to(linear.dtype), first)
     coordinates = torch.arange(size, device=linear.device).unsqueeze(-1)
     order = torch.argsort(torch.where(support, coordinates, coordinates + size), dim=0)[:largest]  # (k, Q)
-    rows = torch.gather(gram, 0, order.unsqueeze(1).expand(largest, size, count))
-    block = torch.gather(rows, 1, order.unsqueeze(0).expand(largest, largest, count))
+    flat = (order.unsqueeze(1) * size + order.unsqueeze(0)).reshape(largest * largest, count)   # (k k, Q)
+    block = torch.gather(gram.reshape(size * size, count), 0, flat).reshape(largest, largest, count)
     packed = _face_minimiser(block, torch.gather(linear, 0, order), torch.gather(support, 0, order).to(linear.dtype),
                              torch.zeros(count, dtype=torch.long, device=linear.device))
     return torch.zeros_like(linear).scatter_(0, order, packed)
