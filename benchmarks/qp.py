@@ -6,7 +6,8 @@ from the camera, cosine x sine row weights, partial visibility):
 
 - ``weights``: per vertex, ``min 1/2 sum_k r_k (Q_k . w - t_k)^2`` on the simplex, ``B``
   bases, ``observations x 3`` colour rows; all vertices in one batched solve (Gram
-  matrices included in the time);
+  matrices included in the time); ``ragged_seconds`` times the same problems given as
+  shuffled ragged rows (the weights stage's layout, ``ragged_simplex_least_squares``);
 - ``basis``: per colour channel, the basis-BRDF QP over ``B * (M + 1)`` coefficients from
   ``--basis-observations`` sparse rows (1 diffuse + 2 NDF-interpolation entries per basis);
   the time includes accumulating the Gram matrix from the sparse rows (generating the rows
@@ -62,7 +63,7 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from svflash.solvers import (NormalEquations, accumulate_normal_equations, basis_least_squares,  # noqa: E402
-                             least_squares_objective, project_simplex,
+                             least_squares_objective, project_simplex, ragged_simplex_least_squares,
                              simplex_least_squares)
 
 FLASH_HALF_ANGLE = math.radians(5.0)
@@ -224,6 +225,16 @@ def weights_problem(vertices: int, bases: int, observations: int, seed: int, noi
     return design, target, row_weights
 
 
+def ragged_rows(design: torch.Tensor, target: torch.Tensor, row_weights: torch.Tensor, seed: int):
+    """The padded weights problems as ragged packed rows, in a random order: the rows of
+    weight 0 (unseen) dropped, ``(N, B), (N,), (N,), group (N,)`` as the weights stage
+    builds them (``ragged_simplex_least_squares``)."""
+    seen = row_weights > 0
+    group = torch.arange(design.shape[0]).unsqueeze(1).expand_as(row_weights)[seen]
+    order = torch.randperm(group.numel(), generator=torch.Generator().manual_seed(seed))
+    return design[seen][order], target[seen][order], row_weights[seen][order], group[order]
+
+
 def basis_rows(count: int, bases: Dict[str, torch.Tensor], generator: torch.Generator, noise: float = 0.05):
     """Sparse Cook-Torrance design rows for the basis QP.
 
@@ -343,6 +354,15 @@ def benchmark_weights(args) -> dict:
         start = time.perf_counter()
         result = simplex_least_squares(design, target, row_weights, tol=args.tol)
         timings.append(time.perf_counter() - start)
+    log("weights: the same problems as ragged packed rows (the layout the weights stage uses)")
+    rows, goals, weights_, group = ragged_rows(design, target, row_weights, args.seed)
+    ragged_timings = []
+    for _ in range(max(1, args.repeat)):
+        start = time.perf_counter()
+        ragged = ragged_simplex_least_squares(rows, goals, weights_, group, args.vertices, tol=args.tol)
+        ragged_timings.append(time.perf_counter() - start)
+    ragged_difference = float((ragged.solution - result.solution).abs().max())
+    del rows, goals, weights_, group, ragged
     log("weights: memory pass (untimed)")
     before = reset_resident_peak()
     simplex_least_squares(design, target, row_weights, tol=args.tol)
@@ -396,6 +416,8 @@ def benchmark_weights(args) -> dict:
         "constraint_violation": float(max((result.solution.sum(-1) - 1).abs().max(), (-result.solution).max().clamp_min(0))),
         "peak_memory_mb": peak,
         "input_memory_mb": (design.numel() + target.numel() + row_weights.numel()) * design.element_size() / 2 ** 20,
+        "ragged_seconds": float(np.median(ragged_timings)),
+        "ragged_solution_difference": ragged_difference,
     }
 
 
@@ -527,6 +549,9 @@ def print_table(results: dict) -> None:
         if isinstance(row, dict) and "speedup_vs" in row:
             others = ", ".join(f"{k}: {v:.1f}x (gap {row['objective_gap_vs'][k]:.1e})" for k, v in row["speedup_vs"].items())
             print(f"{name}: speedup by reference -> {others}")
+        if isinstance(row, dict) and "ragged_seconds" in row:
+            print(f"{name}: the same problems as ragged rows (the weights stage's layout): "
+                  f"{row['ragged_seconds']:.2f} s, answers equal to {row['ragged_solution_difference']:.0e}")
         if isinstance(row, dict) and "speedup_solve_only" in row:
             print(f"{name}: reference's scipy.sparse build {row['reference_build_seconds']:.2f} s, ours "
                   f"{row['accumulate_seconds']:.2f} s; solves alone: {row['speedup_solve_only']:.1f}x; reference "
