@@ -121,28 +121,36 @@ def _face_minimiser(gram: Tensor, linear: Tensor, mask: Tensor, pivot: Tensor) -
     return step.scatter(0, at_pivot, 1 - step.sum(0, keepdim=True))
 
 
+def _pivots(gram: Tensor, support: Tensor) -> Tensor:
+    """``(Q,)`` the support coordinate of smallest diagonal ``A_pp`` of each problem: the
+    pivot whose row and column the reduced system subtracts, so the smallest one cancels the
+    fewest digits (3e-11 against 1.5e-10 relative for the first support coordinate, on faces
+    of the face-solve test, measured against 40-digit arithmetic). ``(k, k, Q), (k, Q)``."""
+    inf = torch.full((), float("inf"), dtype=gram.dtype, device=gram.device)
+    return torch.where(support, gram.diagonal(dim1=0, dim2=1).T, inf).argmin(0)
+
+
 def _packed_face_minimiser(gram: Tensor, linear: Tensor, support: Tensor) -> Tensor:
     """``_face_minimiser`` on the leading ``k x k`` block, ``k`` the block's largest support.
 
     Each problem's support is gathered to the front (in index order, padded with indices off
-    the support, masked out), so a face solve costs ``O(k^3)`` rather than ``O(n^3)``
+    the support, masked out; the padding is never the pivot), so a face solve costs ``O(k^3)`` rather than ``O(n^3)``
     elementwise work: supports grow by one index per round from a vertex, so early rounds
     solve 2x2, 3x3, ... systems. Once the largest support is nearly ``n`` the gathers cost
-    more than they save, and the full system is solved with each problem's first support
-    coordinate as the pivot. ``gram (n, n, Q), linear (n, Q), support (n, Q)`` bool ->
-    ``(n, Q)``.
+    more than they save, and the full system is solved. The pivot is ``_pivots``'.
+    ``gram (n, n, Q), linear (n, Q), support (n, Q)`` bool -> ``(n, Q)``.
     """
     size, count = linear.shape
     largest = int(support.sum(0).max())
     if largest >= size - 1:
-        first = support.to(torch.uint8).argmax(0)
-        return _face_minimiser(gram, linear, support.to(linear.dtype), first)
+        return _face_minimiser(gram, linear, support.to(linear.dtype), _pivots(gram, support))
     coordinates = torch.arange(size, device=linear.device).unsqueeze(-1)
     order = torch.argsort(torch.where(support, coordinates, coordinates + size), dim=0)[:largest]  # (k, Q)
     flat = (order.unsqueeze(1) * size + order.unsqueeze(0)).reshape(largest * largest, count)   # (k k, Q)
     block = torch.gather(gram.reshape(size * size, count), 0, flat).reshape(largest, largest, count)
-    packed = _face_minimiser(block, torch.gather(linear, 0, order), torch.gather(support, 0, order).to(linear.dtype),
-                             torch.zeros(count, dtype=torch.long, device=linear.device))
+    packed_support = torch.gather(support, 0, order)
+    packed = _face_minimiser(block, torch.gather(linear, 0, order), packed_support.to(linear.dtype),
+                             _pivots(block, packed_support))
     return torch.zeros_like(linear).scatter_(0, order, packed)
 
 

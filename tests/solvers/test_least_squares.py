@@ -211,8 +211,7 @@ def test_simplex_active_set_matches_proxsuite(bases, conditioning):
     result = simplex_active_set(gram, linear)
     assert torch.all(result.converged)
     check_simplex_feasible(result.solution, atol=1e-13)
-    # rounding level: conditioning 1e-6 makes the Gram matrices' condition numbers ~1e12
-    assert float(simplex_kkt_residual(gram, linear, result.solution).max()) < 1e-10
+    assert float(simplex_kkt_residual(gram, linear, result.solution).max()) < 1e-12
     check_against_proxsuite(design, target, weights, result.solution)
     # no cycling: fewer face solves than bases on average (measured 0.9-10.3 for B = 2-13),
     # at most twice as many in the worst case (the cap is 4 B + 8)
@@ -246,9 +245,7 @@ def test_simplex_face_solve_matches_dense_kkt_system():
             system[:k, k] = system[k, :k] = 1
             expected = np.zeros(7)
             expected[index] = np.linalg.solve(system, np.concatenate([b[index], [1.0]]))[:k]
-            # faces far from the optimum have weights of +-20 here: forming the curvature along
-            # the simplex (differences of Gram entries) costs a few digits on those
-            np.testing.assert_allclose(face, expected, rtol=0, atol=1e-8 * np.abs(expected).max())
+            np.testing.assert_allclose(face, expected, rtol=0, atol=1e-9 * np.abs(expected).max())
             assert np.all(face[~s_] == 0)
             assert abs(face.sum() - 1) < 1e-12
 
