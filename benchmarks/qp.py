@@ -493,13 +493,12 @@ def benchmark_basis(args) -> dict:
     fastest = min(timings, key=timings.get)
     seconds = accumulate_seconds + solve_seconds
     if args.reference_build:
-        # Both sides from the same sparse rows: the reference builds its normal equations
-        # with scipy.sparse, then solves each channel.
-        reference_total = reference_build_seconds + timings[fastest] * 3
-        speedup = reference_total / seconds
         build_difference = float(np.abs(reference_gram - gram).max() / np.abs(gram).max())
     else:
-        reference_total, speedup, build_difference = float("nan"), float("nan"), float("nan")
+        reference_build_seconds, build_difference = float("nan"), float("nan")
+    # Both sides from the same sparse rows: the reference builds its normal equations with
+    # scipy.sparse, then solves each channel (NaN without the build).
+    reference_total = reference_build_seconds + timings[fastest] * 3
     blocks = result.solution.reshape(3, args.bases, bins + 1)
     lobe = blocks[..., 1:]
     return {
@@ -507,15 +506,14 @@ def benchmark_basis(args) -> dict:
         "seconds": seconds, "accumulate_seconds": accumulate_seconds, "solve_seconds": solve_seconds,
         "seconds_all_repeats": totals,
         "reference": fastest, "reference_seconds_per_problem": timings[fastest],
-        "reference_build_seconds": reference_build_seconds if args.reference_build else float("nan"),
+        "reference_build_seconds": reference_build_seconds,
         "reference_seconds_total": reference_total,
         "reference_build_gram_difference": build_difference,
-        "speedup": speedup,
+        "speedup": reference_total / seconds,
         "speedup_solve_only": timings[fastest] * 3 / solve_seconds,
         "speedup_reference_given_gram": timings[fastest] * 3 / seconds,
         "objective_gap": gaps[fastest],
-        "speedup_vs": {name: ((reference_build_seconds if args.reference_build else float("nan")) + timings[name] * 3)
-                       / seconds for name in timings},
+        "speedup_vs": {name: (reference_build_seconds + timings[name] * 3) / seconds for name in timings},
         "reference_seconds_per_problem_by_solver": timings,
         "objective_gap_vs": gaps,
         "iterations": {"mean": float(result.iterations.double().mean()),

@@ -55,7 +55,7 @@ class ActiveSetResult:
 
 def _cholesky_in_place(matrix: Tensor) -> Tensor:
     """Lower Cholesky factor of ``(n, n, Q)`` symmetric positive semi-definite matrices, in
-    place; returns the ``(n, Q)`` bool mask of *weak* pivots.
+    place (returned).
 
     Only the lower triangle is read and written. A pivot that elimination has reduced to
     ``64 eps`` of its diagonal or less (the column is a combination of the previous ones, up
@@ -68,15 +68,13 @@ def _cholesky_in_place(matrix: Tensor) -> Tensor:
     size = matrix.shape[0]
     limit = 64 * torch.finfo(matrix.dtype).eps * matrix.diagonal(dim1=0, dim2=1).T.abs()   # (n, Q)
     limit = torch.where(limit > 0, limit, torch.finfo(matrix.dtype).tiny)
-    weak = torch.zeros_like(limit, dtype=torch.bool)
     for j in range(size):
         if j:
             matrix[j:, j] -= (matrix[j:, :j] * matrix[j, :j].unsqueeze(0)).sum(1)
-        weak[j] = matrix[j, j] <= limit[j]
-        matrix[j, j] = torch.where(weak[j], limit[j], matrix[j, j]).sqrt_()
+        matrix[j, j] = torch.maximum(matrix[j, j], limit[j]).sqrt_()      # a weak pivot is raised
         if j + 1 < size:
             matrix[j + 1:, j] /= matrix[j, j]
-    return weak
+    return matrix
 
 
 def _cholesky_solve_in_place(factor: Tensor, rhs: Tensor) -> Tensor:
@@ -115,9 +113,9 @@ def _face_minimiser(gram: Tensor, linear: Tensor, mask: Tensor, pivot: Tensor) -
     reduced.mul_(free.unsqueeze(0) * free.unsqueeze(1))
     level = gram.diagonal(dim1=0, dim2=1).T.abs() + pivot_value.abs()                     # (k, Q)
     reduced.diagonal(dim1=0, dim2=1).add_(((1 - free) * torch.where(level > 0, level, 1.0)).T)  # identity off it
-    _cholesky_in_place(reduced)
+    factor = _cholesky_in_place(reduced)
     rhs = ((linear - pivot_row) - (torch.gather(linear, 0, at_pivot) - pivot_value)) * free
-    step = _cholesky_solve_in_place(reduced, rhs.unsqueeze(1))[:, 0] * free
+    step = _cholesky_solve_in_place(factor, rhs.unsqueeze(1))[:, 0] * free
     return step.scatter(0, at_pivot, 1 - step.sum(0, keepdim=True))
 
 
@@ -200,7 +198,6 @@ def _solve_block(gram: Tensor, linear: Tensor, x: Tensor, start_at_vertex: bool,
     """
     size, count = linear.shape
     dtype, device = linear.dtype, linear.device
-    eps = torch.finfo(dtype).eps
     magnitude = None if bool((gram >= 0).all()) else gram.abs()
     inf = torch.full((), float("inf"), dtype=dtype, device=device)
     coordinates = torch.arange(size, device=device).unsqueeze(-1)

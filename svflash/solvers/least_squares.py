@@ -98,18 +98,21 @@ def weighted_normal_equations(design: Tensor, target: Tensor, row_weights: Optio
 
 
 def _padding_blocks(sorted_counts: Tensor, size: int, block_entries: int) -> list:
-    """``[(first, last), ...]`` half-open ranges of groups (in increasing row count) to pad
-    together: groups whose counts share a power-of-two class, at most about
-    ``block_entries / (width x size)`` groups per block (at least one). Padding wastes at
-    most half of a block; the loop that uses them runs over blocks, not groups."""
+    """``[(first, last, width), ...]``: half-open ranges of groups (in increasing row count) to
+    pad together, and the count they are padded to (the range's last, largest). Groups whose
+    counts share a power-of-two class, at most about ``block_entries / (width x size)``
+    groups per block (at least one): padding wastes at most half of a block, and the loop
+    that uses them runs over blocks, not groups."""
     classes = torch.ceil(torch.log2(sorted_counts.clamp_min(1).to(torch.float64))).to(torch.long)
     boundaries = torch.nonzero(classes[1:] != classes[:-1]).flatten() + 1
     edges = [0] + boundaries.tolist() + [int(sorted_counts.numel())]
+    counts = sorted_counts.tolist()
     blocks = []
     for first, last in zip(edges[:-1], edges[1:]):
-        width = max(1, int(sorted_counts[last - 1]))
-        step = max(1, block_entries // (width * max(1, size)))
-        blocks.extend((start, min(last, start + step)) for start in range(first, last, step))
+        step = max(1, block_entries // (max(1, counts[last - 1]) * max(1, size)))
+        for start in range(first, last, step):
+            stop = min(last, start + step)
+            blocks.append((start, stop, counts[stop - 1]))
     return blocks
 
 
@@ -163,8 +166,7 @@ def ragged_normal_equations(design: Tensor, target: Tensor, row_weights: Optiona
     sorted_counts = counts[group_order]
     ends = torch.cumsum(sorted_counts, 0)
     starts = ends - sorted_counts
-    for first, last in _padding_blocks(sorted_counts, size, block_entries):
-        width = int(sorted_counts[last - 1])  # counts increase along the order: the block's largest
+    for first, last, width in _padding_blocks(sorted_counts, size, block_entries):
         if width == 0:
             continue
         begin, end = int(starts[first]), int(ends[last - 1])
@@ -711,14 +713,13 @@ def _simplex_by_active_set(gram: Tensor, linear: Tensor, constant: Optional[Tens
     active = simplex_active_set(gram, linear, initial=initial)
     solution, iterations, converged = active.solution, active.rounds.clone(), active.converged.clone()
     stalled = torch.zeros_like(converged)
-    finite = torch.isfinite(solution).all(-1)
-    failed = ~converged | ~finite
-    if bool(failed.any()):
-        rows = torch.nonzero(failed).flatten()
+    if not bool(converged.all()):            # capped, or non-finite data (whose answer is NaN)
+        rows = torch.nonzero(~converged).flatten()
+        finite = torch.isfinite(solution[rows]).all(-1)
         uniform = torch.full_like(solution[rows], 1.0 / solution.shape[-1])
         fallback = accelerated_projected_gradient(
             gram[rows], linear[rows], project_simplex, constant=None if constant is None else constant[rows],
-            initial=choose_rows(finite[rows], solution[rows], uniform),
+            initial=choose_rows(finite, solution[rows], uniform),
             polish=polish_simplex_face if polish else None, **fallback_options)
         solution = solution.clone()
         solution[rows] = fallback.solution
@@ -801,7 +802,8 @@ def simplex_least_squares(design: Tensor, target: Tensor, row_weights: Optional[
 
 def ragged_simplex_least_squares(design: Tensor, target: Tensor, row_weights: Optional[Tensor], group: Tensor,
                                  num_groups: int, *, initial: Optional[Tensor] = None,
-                                 method: str = "active_set", tol: float = 1e-10, max_iter: int = 3000, check_every: int = 10, polish: bool = True,
+                                 method: str = "active_set", tol: float = 1e-10, max_iter: int = 3000,
+                                 check_every: int = 10, polish: bool = True,
                                  metric: Union[str, Tensor, None] = "jacobi",
                                  objective_tol: Optional[float] = None) -> QuadraticProgramResult:
     """``simplex_least_squares`` for ragged packed rows: one problem per group.

@@ -70,6 +70,8 @@ def test_simplex_least_squares_matches_proxsuite(conditioning, method):
     check_simplex_feasible(result.solution)
     check_against_reference(design, target, weights, result)
     assert torch.all(result.converged)
+    if method == "fista":
+        assert torch.all(result.iterations > 0)   # it really iterated (a vertex optimum takes 0 face solves)
     assert float(result.residual.max()) < 1e-8
     np.testing.assert_allclose(result.objective.numpy(),
                                least_squares_objective(design, target, weights, result.solution).numpy(),
@@ -388,7 +390,7 @@ def test_problems_with_nan_or_infinite_data_are_reported_not_solved():
     gram, linear, constant = weighted_normal_equations(design, target, weights)
     gram[1, 0, 2] = float("nan")
     linear[3, 1] = float("inf")
-    clean = simplex_active_set(torch.cat([gram[[0, 2, 4, 5]]]), linear[[0, 2, 4, 5]])
+    clean = simplex_active_set(gram[[0, 2, 4, 5]], linear[[0, 2, 4, 5]])
     for method in ("active_set", "fista"):
         result = simplex_quadratic_program(gram, linear, constant, method=method)
         assert result.converged.tolist() == [True, False, True, False, True, True], method
