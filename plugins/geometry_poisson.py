@@ -68,7 +68,8 @@ class PoissonGeometry(Stage):
         new_weights = None
         if "weights" in carried:
             new_weights = tensor(carried["weights"]).clamp_min(0)
-            new_weights = new_weights / new_weights.sum(-1, keepdim=True).clamp_min(1e-12)
+            lobes = new_weights.shape[1] - state.brdf_model.get("diffuse_bases", 0)   # on the simplex
+            new_weights[:, :lobes] /= new_weights[:, :lobes].sum(-1, keepdim=True).clamp_min(1e-12)
         info = {"poisson_vertices": int(count), "vertices": int(len(vertices)), "faces": int(len(faces)),
                 "trimmed_vertices": int(trimmed), **silhouette}
         return state.replace(vertices=new_vertices, faces=torch.as_tensor(faces, device=state.device),

@@ -89,6 +89,20 @@ class VisualHullInit(Stage):
 
     def __call__(self, capture: Capture, state=None) -> State:
         cfg = self.cfg
+        _, hull_vertices, hull_faces, info = self.carve_surface(capture)
+        vertices, faces = poisson_refine(hull_vertices, hull_faces, cfg.poisson_depth, cfg.target_vertices,
+                                         cfg.refine, screening=cfg.screening)
+        if len(faces) == 0:
+            raise VisualHullError(f"screened Poisson (depth {cfg.poisson_depth}) returned no surface from the "
+                                  f"hull's {len(hull_vertices)} vertices; try init.poisson_depth=0")
+        info.update(vertices=int(len(vertices)), faces=int(len(faces)))
+        return State(vertices=torch.as_tensor(vertices, dtype=capture.dtype, device=capture.device),
+                     faces=torch.as_tensor(faces, dtype=torch.long, device=capture.device), info=info)
+
+    def carve_surface(self, capture: Capture):
+        """The carved ``HullGrid``, its marching-cubes surface's vertices ``(P, 3)`` and faces
+        ``(F, 3)`` (numpy, outward) and the facts for ``state.info``."""
+        cfg = self.cfg
         counts = _check_masks(capture)
         bounds = None
         if cfg.bounds:
@@ -118,15 +132,9 @@ class VisualHullInit(Stage):
                 f"photos (now init.min_views={min_views})")
         grid = remove_small_components(grid, cfg.min_component)
         hull_vertices, hull_faces = hull_surface(grid, cfg.smoothing)
-        vertices, faces = poisson_refine(hull_vertices, hull_faces, cfg.poisson_depth, cfg.target_vertices,
-                                         cfg.refine, screening=cfg.screening)
-        if len(faces) == 0:
-            raise VisualHullError(f"screened Poisson (depth {cfg.poisson_depth}) returned no surface from the "
-                                  f"hull's {len(hull_vertices)} vertices; try init.poisson_depth=0")
         counts.pop("empty_names")
-        info = {"vertices": int(len(vertices)), "faces": int(len(faces)), "hull_voxels": inside,
+        info = {"hull_voxels": inside,
                 "grid": "x".join(map(str, grid.shape)), "voxel_size": float(grid.voxel_size),
                 "hull_vertices": int(len(hull_vertices)), "min_views": int(min_views),
                 "mask_subpixel": float(cfg.mask_subpixel), **counts}
-        return State(vertices=torch.as_tensor(vertices, dtype=capture.dtype, device=capture.device),
-                     faces=torch.as_tensor(faces, dtype=torch.long, device=capture.device), info=info)
+        return grid, hull_vertices, hull_faces, info

@@ -1,12 +1,17 @@
-"""The reflectance stages: ``brdf=basis``, ``weights=qp``, ``normals=lsq`` (METHOD.md steps 1-4)."""
+"""The reflectance stages: ``brdf=basis``, ``brdf=free_diffuse``, ``weights=qp``, ``normals=lsq``
+(METHOD.md steps 1-4)."""
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
+import torch
+from torch import Tensor
 
 from svflash.config import choices, value_range
-from svflash.reflectance import (ModelOptions, fit_basis, fit_normals, fit_weights, kmeans_weights,
-                                 median_brightness_colours, reflectance_rows)
+from svflash.geometry.mesh import fill_unobserved
+from svflash.reflectance import (ModelOptions, fit_basis, fit_diffuse_shape, fit_normals, fit_weights, kmeans_weights,
+                                 median_brightness_colours, reflectance_rows, unit_diffuse_bases)
 from svflash.registry import register
 from svflash.stage import Stage
 from svflash.types import Capture, State
@@ -70,6 +75,88 @@ class BasisBrdf(Stage):
                              info=info)
 
 
+PROXIMAL = 0.01   # trust region of the lobe refits (svflash.reflectance.fit_basis)
+
+
+@register("brdf", "free_diffuse")
+class FreeDiffuseBrdf(Stage):
+    """Colour apart from gloss: a free diffuse albedo per vertex plus a blend of specular
+    lobes (tabulated-NDF Cook-Torrance bases without a diffuse term).
+
+    Stored in the paper's form: ``num_basis`` specular bases (ρd = 0), then three fixed unit
+    diffuse bases (one per channel, ``unit_diffuse_bases``) whose weights are the vertex's
+    albedo (``brdf_model["diffuse_bases"] = 3``). The lobe weights lie on the simplex as in
+    the paper, the albedo is only non-negative, so a vertex's colour no longer picks its
+    gloss: textured colour under one coat takes one lobe. The first call starts from the
+    paper's coupled solution (``brdf=basis``: K-means in CIELAB, one QP per channel) and keeps
+    its lobes, its weights, and each vertex's blend of its diffuse colours as the albedo;
+    later calls fit the lobes given the weights (the albedo's part of each observation
+    subtracted). Each call then fits the diffuse term's angular shape (``retro``: the
+    backscatter of rough dielectrics, brighter toward grazing angles with a co-located
+    flash, which a Lambertian term cannot follow; ``svflash.reflectance.fit_diffuse_shape``).
+    ``weights=qp`` fits the weights (``weights.prior_strength``: lobe weights the observations
+    leave open follow those of vertices of similar albedo).
+    """
+
+    @dataclass
+    class Config(BasisBrdf.Config):
+        retro: bool = True  # fit the diffuse term's angular shape (Disney-like backscatter; False: Lambertian)
+
+    outputs = BasisBrdf.outputs
+
+    def model(self, retro=(0.0, 0.0)) -> ModelOptions:
+        return ModelOptions(self.cfg.num_bins, self.cfg.cutoff_degrees, self.cfg.fresnel, self.cfg.ior,
+                            diffuse_bases=3, retro=tuple(retro))
+
+    def __call__(self, capture: Capture, state: State) -> State:
+        _require_observations(self, state)
+        observations = state.observations
+        channels = observations.radiance.shape[1]
+        size = self.cfg.num_basis + channels
+        reuse = state.weights is not None and state.weights.shape[1] == size and state.basis is not None and \
+            state.basis.shape[2] == self.cfg.num_bins + 1 and state.brdf_model.get("diffuse_bases", 0) == channels
+        retro = tuple(state.brdf_model.get("retro", (0.0, 0.0))) if reuse else (0.0, 0.0)
+        if not reuse:
+            coupled = BasisBrdf(BasisBrdf.Config(**{f.name: getattr(self.cfg, f.name)
+                                                    for f in dataclasses.fields(BasisBrdf.Config)}))
+            coupled = coupled(capture, state.replace(weights=None, basis=None, brdf_model={}))
+            lobes = coupled.basis.clone()
+            lobes[:, :, 0] = 0.0
+            albedo = coupled.weights @ coupled.basis[:, :, 0]                      # (P, C)
+            fixed = unit_diffuse_bases(channels, self.cfg.num_bins, lobes.dtype, lobes.device)
+            basis, weights = torch.cat([lobes, fixed]), torch.cat([coupled.weights, albedo], -1)
+            info = {**coupled.info, "initialised_from_coupled": True}
+        else:
+            model = self.model(retro)
+            rows = reflectance_rows(observations, state.shading_normals(), model, self.cfg.row_weighting,
+                                    self.cfg.min_sin_half)
+            weights = state.weights
+            basis, result = fit_basis(rows, observations.vertex, weights.to(rows.target), model, state.basis,
+                                      tol=self.cfg.tol, ridge=self.cfg.ridge, fixed=state.basis[-channels:],
+                                      fitted_diffuse=False, proximal=PROXIMAL)
+            summary = result.summary()
+            info = dict(basis_iterations=summary["max_iterations"], basis_residual=summary["max_residual"],
+                        basis_converged=summary["converged"] == summary["problems"])
+        if self.cfg.retro:
+            retro = fit_diffuse_shape(observations, state.shading_normals(), basis.to(state.dtype),
+                                      weights.to(state.dtype), self.model(), self.cfg.row_weighting,
+                                      self.cfg.min_sin_half)
+            info.update(retro_a=retro[0], retro_b=retro[1])
+        brdf_model = {"cutoff_degrees": self.cfg.cutoff_degrees, "fresnel": self.cfg.fresnel, "ior": self.cfg.ior,
+                      "diffuse_bases": channels, "retro": [float(v) for v in retro]}
+        return state.replace(basis=basis.to(state.dtype), weights=weights.to(state.dtype), brdf_model=brdf_model,
+                             info=info)
+
+
+def fill_weights(result, state: State) -> Tensor:
+    """The solver's weights with the vertices it had no data for (``result.no_data``) filled
+    from their observed neighbours on the mesh (``fill_unobserved``)."""
+    solution = result.solution.to(state.dtype)
+    if result.no_data is None or not bool(result.no_data.any()):
+        return solution
+    return fill_unobserved(solution, ~result.no_data.to(solution.device), state.faces)
+
+
 @register("weights", "qp")
 class QpWeights(Stage):
     """Per-vertex blending weights on the simplex by a batched QP (one weight per basis)."""
@@ -81,8 +168,20 @@ class QpWeights(Stage):
                                    "leaves); fista: accelerated projected gradient with active-set polishing")
         tol: float = value_range(1e-10, 1e-14, 1e-2, help="FISTA's tolerance (relative fixed-point residual)")
         max_iter: int = value_range(3000, 10, 100000, help="FISTA iterations at most")
+        prior_strength: float = value_range(1.0, 0.0, 1000.0, help="brdf=free_diffuse only: pull of a vertex's "
+                                            "lobe weights toward those of vertices of similar albedo, relative to "
+                                            "the median vertex's data (0: none)")
+        prior_groups: int = value_range(16, 1, 1024, help="brdf=free_diffuse only: albedo clusters (K-means in "
+                                        "CIELAB) that share a prior")
+        prior_rounds: int = value_range(2, 1, 50, help="solves, each with the last one's group means")
 
     outputs = ("weights", "info")
+
+    def albedo_groups(self, state: State, options: ModelOptions):
+        """The prior's groups for a model with diffuse bases (clusters of the current albedo), else None."""
+        if not options.diffuse_bases or state.weights is None or self.cfg.prior_strength <= 0:
+            return None
+        return albedo_clusters(state.weights[:, -options.diffuse_bases:], self.cfg.prior_groups)
 
     def __call__(self, capture: Capture, state: State) -> State:
         _require_observations(self, state)
@@ -94,13 +193,24 @@ class QpWeights(Stage):
                                 self.cfg.min_sin_half)
         weights, result = fit_weights(rows, state.observations.vertex, state.basis, state.num_vertices,
                                       state.weights, method=self.cfg.solver, tol=self.cfg.tol,
-                                      max_iter=self.cfg.max_iter)
+                                      max_iter=self.cfg.max_iter, diffuse_bases=options.diffuse_bases,
+                                      groups=self.albedo_groups(state, options),
+                                      prior_strength=self.cfg.prior_strength, rounds=self.cfg.prior_rounds)
+        if options.diffuse_bases:
+            weights = fill_weights(result, state)
         summary = result.summary()
-        info = dict(weights_solver=self.cfg.solver, weights_iterations=summary["max_iterations"],
+        info = dict(weights_solver=self.cfg.solver if not options.diffuse_bases else "partial_simplex_active_set",
+                    weights_iterations=summary["max_iterations"],
                     weights_residual=summary["max_residual"],
                     weights_converged_fraction=summary["converged"] / max(1, summary["problems"]),
                     weights_without_data=int(result.no_data.sum()) if result.no_data is not None else 0)
         return state.replace(weights=weights.to(state.dtype), info=info)
+
+
+def albedo_clusters(albedo: Tensor, count: int, seed: int = 0) -> Tensor:
+    """``(P,)`` long: K-means clusters (CIELAB, as ``kmeans_weights``) of per-vertex albedo ``(P, C)``."""
+    known = albedo.sum(-1) > 0
+    return kmeans_weights(albedo, known, count, seed).argmax(-1)
 
 
 def _model_of(state: State) -> ModelOptions:

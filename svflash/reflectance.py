@@ -16,34 +16,45 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Tuple
 
 import torch
 from torch import Tensor
 
-from svflash.brdf import DesignRows, apply_design, cutoff_index, design_rows, half_vector_angles, interpolation_indices
+from svflash.brdf import (DesignRows, apply_design, cutoff_index, design_rows, diffuse_factor, half_vector_angles,
+                          interpolation_indices)
 from svflash.brdf.cook_torrance import HalfVectorAngles, schlick_fresnel, specular_geometry_factor
 from svflash.geometry.mesh import safe_normalize
 from svflash.types import Observations
 
 __all__ = ["ModelOptions", "ReflectanceRows", "reflectance_rows", "row_weights", "median_brightness_colours",
-           "kmeans_weights", "fit_basis", "fit_weights", "fit_normals", "tangent_frames", "RadianceResidual"]
+           "brightness_quantile_colours", "kmeans_weights", "unit_diffuse_bases", "fit_basis", "fit_weights", "fit_normals", "tangent_frames", "RadianceResidual"]
 
 
 @dataclass(frozen=True)
 class ModelOptions:
-    """The BRDF model's options shared by the stages (an ablation may change them)."""
+    """The BRDF model's options shared by the stages (an ablation may change them).
+
+    ``diffuse_bases``: how many trailing bases are fixed unit diffuse reflectors, one per
+    colour channel (``unit_diffuse_bases``), whose weights are then the vertex's diffuse
+    albedo (>= 0) while the other bases' weights lie on the simplex (``brdf=free_diffuse``);
+    0 for the paper's coupled bases, whose weights all lie on the simplex.
+    ``retro``: ``(a, b)`` of the diffuse term's angular shape (``svflash.brdf.diffuse_factor``;
+    ``(0, 0)``, Lambertian, in the paper's model).
+    """
     num_bins: int = 90
     cutoff_degrees: float = 60.0
     fresnel: str = "constant"
     ior: float = 1.5
+    diffuse_bases: int = 0
+    retro: Tuple[float, float] = (0.0, 0.0)
 
     @property
     def cutoff(self) -> float:
         return math.radians(self.cutoff_degrees)
 
     def brdf_kwargs(self) -> dict:
-        return {"cutoff": self.cutoff, "fresnel": self.fresnel, "ior": self.ior}
+        return {"cutoff": self.cutoff, "fresnel": self.fresnel, "ior": self.ior, "retro": tuple(self.retro)}
 
 
 @dataclass(frozen=True)
@@ -99,6 +110,14 @@ def median_brightness_colours(vertex: Tensor, colour: Tensor, weight: Tensor, nu
     Returns:
         colours ``(P, C)`` and ``(P,)`` bool: the vertex had a usable observation.
     """
+    return brightness_quantile_colours(vertex, colour, weight, num_vertices, 0.5)
+
+
+def brightness_quantile_colours(vertex: Tensor, colour: Tensor, weight: Tensor, num_vertices: int,
+                                quantile: float) -> tuple[Tensor, Tensor]:
+    """Each vertex's colour at the ``quantile`` (in [0, 1]) of the brightness of its usable
+    observations (the observation of rank ``floor(quantile * count)``, clamped); arguments and
+    returns as :func:`median_brightness_colours`."""
     usable = weight > 0
     vertex, colour = vertex[usable], colour[usable]
     brightness = colour.mean(-1)
@@ -108,10 +127,35 @@ def median_brightness_colours(vertex: Tensor, colour: Tensor, weight: Tensor, nu
     counts = torch.bincount(vertex, minlength=num_vertices)
     starts = torch.cumsum(counts, 0) - counts
     has = counts > 0
-    median_row = order[(starts + counts // 2)[has]]
+    rank = torch.minimum((counts.to(torch.float64) * quantile).floor().long(), (counts - 1).clamp_min(0))
+    row = order[(starts + rank)[has]]
     colours = colour.new_zeros(num_vertices, colour.shape[-1])
-    colours[has] = colour[median_row]
+    colours[has] = colour[row]
     return colours, has
+
+
+def _one_hot_clusters(features: Tensor, has_feature: Tensor, num_basis: int, seed: int) -> Tensor:
+    """``(P, B)`` one-hot weights of K-means (scipy, k-means++) clusters of ``features``
+    ``(P, F)`` where ``has_feature`` ``(P,)``; uniform weights elsewhere."""
+    import numpy as np
+    from scipy.cluster.vq import kmeans2
+
+    count = features.shape[0]
+    weights = features.new_full((count, num_basis), 1.0 / num_basis)
+    known = features[has_feature].double().cpu().numpy()
+    if known.shape[0] == 0:
+        return weights
+    if num_basis == 1:
+        return features.new_ones(count, 1)
+    clusters = min(num_basis, len(np.unique(known.round(6), axis=0)))
+    if clusters > 1:
+        _, labels = kmeans2(known, clusters, seed=seed, minit="++", missing="raise")
+    else:
+        labels = np.zeros(len(known), dtype=np.int64)
+    one_hot = torch.zeros(known.shape[0], num_basis, dtype=features.dtype, device=features.device)
+    one_hot[torch.arange(known.shape[0]), torch.as_tensor(labels, device=features.device)] = 1.0
+    weights[has_feature] = one_hot
+    return weights
 
 
 def kmeans_weights(colours: Tensor, has_colour: Tensor, num_basis: int, seed: int = 0) -> Tensor:
@@ -121,43 +165,41 @@ def kmeans_weights(colours: Tensor, has_colour: Tensor, num_basis: int, seed: in
     before the sRGB encoding that CIELAB expects. Vertices without a colour get uniform weights.
     """
     import kornia
-    import numpy as np
-    from scipy.cluster.vq import kmeans2
 
-    count = colours.shape[0]
-    weights = colours.new_full((count, num_basis), 1.0 / num_basis)
     known = colours[has_colour]
-    if known.shape[0] == 0:
-        return weights
-    if num_basis == 1:
-        return colours.new_ones(count, 1)
-    scale = torch.quantile(known.max(-1).values.float(), 0.99).clamp_min(1e-12).to(known.dtype)
-    srgb = kornia.color.linear_rgb_to_rgb((known / scale).clamp(0, 1).T.reshape(3, 1, -1).float())
-    lab = kornia.color.rgb_to_lab(srgb).reshape(3, -1).T.double().cpu().numpy()
-    clusters = min(num_basis, len(np.unique(lab.round(6), axis=0)))
-    if clusters > 1:
-        _, labels = kmeans2(lab, clusters, seed=seed, minit="++", missing="raise")
-    else:
-        labels = np.zeros(len(lab), dtype=np.int64)
-    one_hot = torch.zeros(known.shape[0], num_basis, dtype=colours.dtype, device=colours.device)
-    one_hot[torch.arange(known.shape[0]), torch.as_tensor(labels, device=colours.device)] = 1.0
-    weights[has_colour] = one_hot
-    return weights
+    lab = colours.new_zeros(colours.shape[0], 3)
+    if known.shape[0]:
+        scale = torch.quantile(known.max(-1).values.float(), 0.99).clamp_min(1e-12).to(known.dtype)
+        srgb = kornia.color.linear_rgb_to_rgb((known / scale).clamp(0, 1).T.reshape(3, 1, -1).float())
+        lab[has_colour] = kornia.color.rgb_to_lab(srgb).reshape(3, -1).T.to(colours.dtype)
+    return _one_hot_clusters(lab, has_colour, num_basis, seed)
 
 
-def _basis_columns(design: DesignRows, weights_of_rows: Tensor, num_bins: int) -> tuple[Tensor, Tensor]:
-    """Sparse rows of the basis QP: ``(N, 3B)`` column indices and values."""
+def unit_diffuse_bases(channels: int, num_bins: int, dtype=torch.float64, device=None) -> Tensor:
+    """``(C, C, M + 1)``: basis c is a Lambertian reflector of albedo 1 in channel c alone (its
+    weight at a vertex is that vertex's diffuse albedo in channel c)."""
+    bases = torch.zeros(channels, channels, num_bins + 1, dtype=dtype, device=device)
+    bases[torch.arange(channels), torch.arange(channels), 0] = 1.0
+    return bases
+
+
+def _basis_columns(design: DesignRows, weights_of_rows: Tensor, num_bins: int,
+                   diffuse: bool = True) -> tuple[Tensor, Tensor]:
+    """Sparse rows of the basis QP: ``(N, 3B)`` column indices and values (``diffuse=False``:
+    the diffuse columns are zero, so the ridge holds every ρd at 0)."""
     count, num_basis = weights_of_rows.shape
     offsets = torch.arange(num_basis, device=weights_of_rows.device) * (num_bins + 1)
     low = design.index_low.unsqueeze(-1)
     columns = torch.stack([offsets.expand(count, -1), offsets + 1 + low, offsets + 2 + low], dim=-1)
-    values = torch.stack([design.diffuse.unsqueeze(-1) * weights_of_rows, design.weight_low.unsqueeze(-1) * weights_of_rows,
+    diffuse_values = design.diffuse.unsqueeze(-1) * weights_of_rows * (1.0 if diffuse else 0.0)
+    values = torch.stack([diffuse_values, design.weight_low.unsqueeze(-1) * weights_of_rows,
                           design.weight_high.unsqueeze(-1) * weights_of_rows], dim=-1)
     return columns.reshape(count, -1), values.reshape(count, -1)
 
 
 def fit_basis(rows: ReflectanceRows, vertex: Tensor, weights: Tensor, options: ModelOptions,
-              initial: Optional[Tensor] = None, tol: float = 1e-9, max_iter: int = 20000, ridge: float = 1e-8):
+              initial: Optional[Tensor] = None, tol: float = 1e-9, max_iter: int = 20000, ridge: float = 1e-8,
+              fixed: Optional[Tensor] = None, fitted_diffuse: bool = True, proximal: float = 0.0):
     """Step 2: the basis BRDFs ``(B, C, M + 1)`` given per-vertex ``weights`` ``(P, B)``.
 
     ``ridge`` (relative to the mean diagonal of each channel's Gram matrix) adds
@@ -165,48 +207,159 @@ def fit_basis(rows: ReflectanceRows, vertex: Tensor, weights: Tensor, options: M
     determine (NDF bins no observation reaches, e.g. θh below the smallest observed
     half-angle, which would otherwise take any value the monotonicity allows); at 1e-8 it
     changes observed coefficients by far less than the noise. Not a smoothness term.
+
+    ``fixed``: optional ``(F, C, M + 1)`` bases kept as they are (the last F of the result;
+    their weights are the last F columns of ``weights``): their part of each observation is
+    subtracted from the target and only the first ``B - F`` bases are fitted (``initial``, if
+    given, holds all B). ``fitted_diffuse=False``: the fitted bases have ρd = 0.
+    ``proximal`` > 0 (with ``initial``): adds ``proximal · mean(diag) · ||f − f_initial||²``, a
+    trust region that holds the coefficients few observations reach (a bin seen only near
+    the mirror direction of one vertex, which would otherwise jump to whatever that sample
+    asks) near their previous values while well-observed ones move freely.
     Returns the basis and the solver's ``QuadraticProgramResult`` (one problem per channel).
     """
     from svflash.solvers import accumulate_normal_equations, basis_least_squares
 
+    target = rows.target
+    if fixed is not None and fixed.shape[0]:
+        count = fixed.shape[0]
+        known = torch.einsum("nfc,nf->nc", apply_design(rows.design, fixed.to(target)), weights[vertex, -count:])
+        target = target - known
+        weights = weights[:, :-count]
+        initial = None if initial is None else initial[:-count]
     num_basis, bins = weights.shape[1], options.num_bins
-    columns, values = _basis_columns(rows.design, weights[vertex], bins)
+    columns, values = _basis_columns(rows.design, weights[vertex], bins, fitted_diffuse)
     size = num_basis * (bins + 1)
-    equations = accumulate_normal_equations(columns, values, rows.target, rows.weight, size)
+    equations = accumulate_normal_equations(columns, values, target, rows.weight, size)
     gram = equations.channel_gram()
     scale = gram.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1e-300)
     gram = gram + ridge * scale.view(-1, 1, 1) * torch.eye(size, dtype=gram.dtype, device=gram.device)
     start = None if initial is None else initial.permute(1, 0, 2).reshape(initial.shape[1], -1).to(torch.float64)
-    result = basis_least_squares(gram, equations.rhs, cutoff_index(bins, options.cutoff),
+    rhs = equations.rhs
+    if proximal > 0 and start is not None:
+        gram = gram + proximal * scale.view(-1, 1, 1) * torch.eye(size, dtype=gram.dtype, device=gram.device)
+        rhs = rhs + proximal * scale.view(-1, 1) * start
+    result = basis_least_squares(gram, rhs, cutoff_index(bins, options.cutoff),
                                  num_bases=num_basis, constant=equations.constant, initial=start, tol=tol,
                                  max_iter=max_iter)
     channels = rows.target.shape[1]
     basis = result.solution.reshape(channels, num_basis, bins + 1).permute(1, 0, 2).contiguous()
-    return basis.to(weights.dtype), result
+    if not fitted_diffuse:
+        basis[:, :, 0] = 0.0
+    if fixed is not None and fixed.shape[0]:
+        basis = torch.cat([basis, fixed.to(basis)])
+    return basis.to(rows.target.dtype), result
+
+
+def _weights_problem(rows: ReflectanceRows, vertex: Tensor, basis: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The packed rows of the per-vertex weights problems: design ``(N C, B)``, target and
+    row weight ``(N C,)`` and the vertex of each row (float64; a row per observation and channel)."""
+    values = apply_design(rows.design, basis)  # (N, B, C)
+    count, num_basis, channels = values.shape
+    design = values.permute(0, 2, 1).reshape(count * channels, num_basis).to(torch.float64)
+    target = rows.target.reshape(count * channels).to(torch.float64)
+    weight = rows.weight.repeat_interleave(channels).to(torch.float64)
+    return design, target, weight, vertex.repeat_interleave(channels)
 
 
 def fit_weights(rows: ReflectanceRows, vertex: Tensor, basis: Tensor, num_vertices: int,
                 initial: Optional[Tensor] = None, method: str = "active_set", tol: float = 1e-10,
-                max_iter: int = 3000):
-    """Step 3: per-vertex simplex weights ``(P, B)`` given the basis (channels share a weight).
+                max_iter: int = 3000, diffuse_bases: int = 0, groups: Optional[Tensor] = None,
+                prior_strength: float = 0.0, rounds: int = 2):
+    """Step 3: per-vertex weights ``(P, B)`` given the basis (channels share a weight).
 
-    ``method``, ``tol``, ``max_iter``: as in ``svflash.solvers.simplex_quadratic_program``.
+    ``diffuse_bases`` = 0 (the paper's model): the weights lie on the simplex
+    (``svflash.solvers.simplex_quadratic_program`` with ``method``, ``tol``, ``max_iter``).
+    ``diffuse_bases`` = D > 0 (``brdf=free_diffuse``): the first B - D weights (the lobes')
+    lie on the simplex and the last D (the albedo on the unit diffuse bases) are
+    non-negative (``svflash.solvers.partial_simplex_quadratic_program``, exact).
 
-    Returns the weights and the solver result (``no_data`` flags vertices without rows).
+    A vertex seen only far from its highlights' peak says little about which lobe it has:
+    its tail samples are explained about as well by a sharper lobe and a brighter albedo.
+    With ``groups`` ``(P,)`` (long, e.g. clusters of similar albedo) and ``prior_strength``
+    > 0, each of ``rounds`` solves adds ``prior_strength · d̃ · ||w_p − w̄_g(p)||²`` over the
+    lobe weights, w̄_g the mean lobe weights of group g in the previous round (the first
+    round's: ``initial``'s, or an unregularised solve's), each vertex counted by ``d_p``, the
+    mean diagonal of its Gram matrix over the lobe weights, and ``d̃`` the median of ``d_p``:
+    a vertex that saw its highlight near the peak (large ``d_p``) keeps what its data say,
+    one that saw only tails takes the lobes of the vertices like it that did.
+
+    Returns the weights and the solver result (``no_data`` flags vertices without rows; they
+    get the uniform point, and 0 albedo).
     """
-    from svflash.solvers import ragged_simplex_least_squares
+    from svflash.solvers import partial_simplex_quadratic_program, ragged_normal_equations, ragged_simplex_least_squares
 
     values = apply_design(rows.design, basis)  # (N, B, C)
     count, num_basis, channels = values.shape
-    design = values.permute(0, 2, 1).reshape(count * channels, num_basis)
-    target = rows.target.reshape(count * channels)
-    weight = rows.weight.repeat_interleave(channels)
+    design = values.permute(0, 2, 1).reshape(count * channels, num_basis).to(torch.float64)
+    target = rows.target.reshape(count * channels).to(torch.float64)
+    weight = rows.weight.repeat_interleave(channels).to(torch.float64)
     group = vertex.repeat_interleave(channels)
-    result = ragged_simplex_least_squares(design.to(torch.float64), target.to(torch.float64),
-                                          weight.to(torch.float64), group, num_vertices,
-                                          initial=None if initial is None else initial.to(torch.float64),
-                                          method=method, tol=tol, max_iter=max_iter)
+    start = None if initial is None else initial.to(torch.float64)
+    if diffuse_bases == 0:
+        result = ragged_simplex_least_squares(design, target, weight, group, num_vertices, initial=start,
+                                              method=method, tol=tol, max_iter=max_iter)
+        return result.solution.to(basis.dtype), result
+    lobes = num_basis - diffuse_bases
+    gram, linear, constant, _ = ragged_normal_equations(design, target, weight, group, num_vertices)
+    use_prior = groups is not None and prior_strength > 0
+    result = None if use_prior and start is not None else \
+        partial_simplex_quadratic_program(gram, linear, lobes, constant, initial=start)
+    if use_prior:
+        evidence = gram.diagonal(dim1=-2, dim2=-1)[:, :lobes].mean(-1)                 # (P,) d_p
+        scale = prior_strength * evidence[evidence > 0].median() if bool((evidence > 0).any()) else evidence.new_zeros(())
+        penalty = torch.diag_embed(torch.cat([scale.expand(num_vertices, lobes),
+                                              torch.zeros_like(linear[:, lobes:])], -1))
+        solution = start if result is None else result.solution
+        groups = groups.to(gram.device)
+        size = int(groups.max()) + 1
+        for _ in range(max(1, rounds)):
+            mass = torch.zeros(size, dtype=gram.dtype, device=gram.device).index_add_(0, groups, evidence)
+            sums = torch.zeros(size, lobes, dtype=gram.dtype, device=gram.device).index_add_(
+                0, groups, solution[:, :lobes] * evidence.unsqueeze(-1))
+            means = torch.where(mass.unsqueeze(-1) > 0, sums / mass.clamp_min(1e-300).unsqueeze(-1),
+                                torch.full_like(sums, 1.0 / lobes))
+            pulled = torch.cat([linear[:, :lobes] + scale * means[groups], linear[:, lobes:]], -1)
+            result = partial_simplex_quadratic_program(gram + penalty, pulled, lobes, constant, initial=solution)
+            solution = result.solution
+    uniform = torch.cat([torch.full_like(result.solution[:, :lobes], 1.0 / lobes),
+                         torch.zeros_like(result.solution[:, lobes:])], dim=-1)
+    result.solution = torch.where(result.no_data.unsqueeze(-1), uniform, result.solution)
     return result.solution.to(basis.dtype), result
+
+
+def fit_diffuse_shape(observations: Observations, normals: Tensor, basis: Tensor, weights: Tensor,
+                      options: ModelOptions, scheme: str = "cos_sin", min_sin_half: float = 0.0) -> Tuple[float, float]:
+    """``(a, b)`` of the diffuse term's angular shape (``svflash.brdf.diffuse_factor``) that best
+    fits the observations with the basis and weights fixed: a weighted linear least squares in
+    the two unknowns, since the diffuse part of an observation is ``d (1 + a s1 + b s2)`` with
+    ``d`` its Lambertian value, ``s1 = F_L + F_V`` and ``s2 = F_L F_V``. The result keeps the
+    factor positive at every angle (it is scaled back toward 0 if needed)."""
+    lambertian = ModelOptions(options.num_bins, options.cutoff_degrees, options.fresnel, options.ior,
+                              options.diffuse_bases)
+    rows = reflectance_rows(observations, normals, lambertian, scheme, min_sin_half)
+    values = apply_design(rows.design, basis) * weights[observations.vertex].unsqueeze(-1)   # (N, B, C)
+    diffuse = (rows.design.diffuse.unsqueeze(-1) * weights[observations.vertex] @ basis[:, :, 0])   # (N, C)
+    other = values.sum(1) - diffuse
+    cos_view = (normals[observations.vertex] * observations.view).sum(-1)
+    grazing_light = (1 - rows.cos_light.clamp(0, 1)) ** 5
+    grazing_view = (1 - cos_view.clamp(0, 1)) ** 5
+    features = torch.stack([diffuse * (grazing_light + grazing_view).unsqueeze(-1),
+                            diffuse * (grazing_light * grazing_view).unsqueeze(-1)], dim=-1)      # (N, C, 2)
+    residual = rows.target - other - diffuse
+    weight = rows.weight.unsqueeze(-1).unsqueeze(-1)
+    gram = (features.unsqueeze(-1) * features.unsqueeze(-2) * weight.unsqueeze(-1)).sum((0, 1)).double()
+    rhs = (features * (residual.unsqueeze(-1) * weight)).sum((0, 1)).double()
+    if float(gram.diagonal().min()) <= 0:
+        return 0.0, 0.0
+    a, b = torch.linalg.solve(gram + 1e-12 * gram.diagonal().mean() * torch.eye(2, dtype=gram.dtype), rhs).tolist()
+    grid = torch.linspace(0, 1, 101, dtype=torch.float64)
+    for _ in range(40):   # keep 1 + a (x + y) + b x y > 0 for x, y in [0, 1]
+        x, y = grid.view(-1, 1), grid.view(1, -1)
+        if float((1 + a * (x + y) + b * x * y).min()) > 0.05:
+            break
+        a, b = 0.8 * a, 0.8 * b
+    return float(a), float(b)
 
 
 def tangent_frames(normals: Tensor) -> tuple[Tensor, Tensor]:
@@ -266,6 +419,7 @@ class RadianceResidual:
         self.cos_diff = (view.T * self.half).sum(0).clamp_min(1e-7)
         self.fresnel = schlick_fresnel(self.cos_diff, options.ior) if options.fresnel == "schlick" else None
         self.diffuse = tables[vertex, :, 0] / math.pi
+        self.retro = tuple(options.retro)
         self.table_rows = tables[:, :, 1:].permute(0, 2, 1).reshape(count * self.num_bins, channels).contiguous()
         self.offset = vertex * self.num_bins
 
@@ -289,7 +443,8 @@ class RadianceResidual:
         index = self.offset + low
         specular = (1.0 - frac).unsqueeze(-1) * self.table_rows.index_select(0, index) + \
             frac.unsqueeze(-1) * self.table_rows.index_select(0, index + 1)
-        value = torch.where(valid.unsqueeze(-1), self.diffuse, torch.zeros_like(self.diffuse)) + \
+        diffuse = self.diffuse * diffuse_factor(cos_light, cos_view, self.retro).unsqueeze(-1)
+        value = torch.where(valid.unsqueeze(-1), diffuse, torch.zeros_like(diffuse)) + \
             factor.unsqueeze(-1) * specular
         return (value * cos_light.clamp_min(0.0).unsqueeze(-1) - self.measured) * self.root_weight
 

@@ -27,6 +27,7 @@ __all__ = [
     "vgroove_shadowing",
     "schlick_fresnel",
     "design_rows",
+    "diffuse_factor",
     "apply_design",
     "dense_design",
     "evaluate_brdf",
@@ -64,7 +65,8 @@ class DesignRows(NamedTuple):
     ``diffuse·f_b[0] + weight_low·f_b[1+index_low] + weight_high·f_b[2+index_low]``.
 
     Attributes:
-        diffuse: 1/π where n·i > 0 and n·o > 0, else 0.
+        diffuse: 1/π (times ``diffuse_factor`` of the model's ``retro``) where n·i > 0 and
+            n·o > 0, else 0.
         index_low: long, lower NDF node index in ``[0, M-2]``.
         weight_low: specular weight at node ``index_low``: ``(1-frac)·G·F/(4(n·i)(n·o))``.
         weight_high: specular weight at node ``index_low+1``: ``frac·G·F/(4(n·i)(n·o))``.
@@ -175,6 +177,20 @@ def specular_geometry_factor(angles: HalfVectorAngles) -> Tensor:
     return torch.minimum(unshadowed, torch.minimum(masked, shadowed))
 
 
+def diffuse_factor(cos_light: Tensor, cos_view: Tensor, retro=(0.0, 0.0)) -> Tensor:
+    """``1 + a (F_L + F_V) + b F_L F_V`` with ``F = (1 - cos)^5`` (clamped to [0, 1]) and
+    ``retro = (a, b)``: the diffuse term's angular shape. ``(0, 0)`` is Lambertian; the Disney
+    diffuse's retro-reflection ``(1 + k F_L)(1 + k F_V)``, ``k = F_D90 - 1``, is ``(k, k²)``;
+    ``a < 0`` darkens grazing angles as a rough dielectric's Fresnel transmission does.
+    ``(...)`` cosines -> ``(...)``; 1 exactly when ``retro`` is ``(0, 0)``."""
+    a, b = float(retro[0]), float(retro[1])
+    if a == 0.0 and b == 0.0:
+        return torch.ones_like(cos_light)
+    grazing_light = (1.0 - cos_light.clamp(0.0, 1.0)) ** 5
+    grazing_view = (1.0 - cos_view.clamp(0.0, 1.0)) ** 5
+    return 1.0 + a * (grazing_light + grazing_view) + b * grazing_light * grazing_view
+
+
 def design_rows(
     light: Tensor,
     view: Tensor,
@@ -183,6 +199,7 @@ def design_rows(
     cutoff: float = DEFAULT_CUTOFF,
     fresnel: FresnelMode = "constant",
     ior: float = 1.5,
+    retro=(0.0, 0.0),
 ) -> DesignRows:
     """Sparse linear rows Φ of the basis coefficients for N observations.
 
@@ -194,6 +211,7 @@ def design_rows(
         cutoff: NDF cut-off half-angle in radians; rows beyond it have zero specular weights.
         fresnel: ``"constant"`` (F = 1, absorbed in ρs) or ``"schlick"``.
         ior: index of refraction for ``fresnel="schlick"``.
+        retro: ``(a, b)`` of the diffuse term's angular shape (:func:`diffuse_factor`).
 
     Returns:
         :class:`DesignRows` with fields ``(N,)`` (or ``(...)``).
@@ -203,7 +221,7 @@ def design_rows(
     specular_valid = valid & (angles.theta_h <= cutoff)
     zeros = torch.zeros_like(angles.cos_light)
 
-    diffuse = torch.where(valid, zeros + 1.0 / math.pi, zeros)
+    diffuse = torch.where(valid, diffuse_factor(angles.cos_light, angles.cos_view, retro) / math.pi, zeros)
     factor = specular_geometry_factor(angles) * _fresnel_factor(angles, fresnel, ior)
     factor = torch.where(specular_valid, factor, zeros)
 
@@ -266,6 +284,7 @@ def evaluate_brdf(
     cutoff: float = DEFAULT_CUTOFF,
     fresnel: FresnelMode = "constant",
     ior: float = 1.5,
+    retro=(0.0, 0.0),
 ) -> Tensor:
     """Blended BRDF value ``Σ_b w_b f_b(i, o)`` for arbitrary light/view/normal.
 
@@ -280,13 +299,14 @@ def evaluate_brdf(
         cutoff: NDF cut-off half-angle in radians.
         fresnel: ``"constant"`` or ``"schlick"``.
         ior: index of refraction for ``fresnel="schlick"``.
+        retro: the diffuse term's angular shape (:func:`diffuse_factor`).
 
     Returns:
         ``(N, C)`` BRDF values.
     """
     num_bins = basis.shape[-1] - 1
     rows = design_rows(light, view, normal, num_bins=num_bins, cutoff=cutoff,
-                       fresnel=fresnel, ior=ior)
+                       fresnel=fresnel, ior=ior, retro=retro)
     values = apply_design(rows, basis)  # (N, B, C)
     return (weights.unsqueeze(-1) * values).sum(dim=-2)
 
@@ -301,6 +321,7 @@ def shade(
     cutoff: float = DEFAULT_CUTOFF,
     fresnel: FresnelMode = "constant",
     ior: float = 1.5,
+    retro=(0.0, 0.0),
 ) -> Tensor:
     """Reflected radiance ``f(i, o) · E · max(n·i, 0)``.
 
@@ -311,12 +332,12 @@ def shade(
         view: ``(N, 3)`` unit directions toward the camera.
         normal: ``(N, 3)`` unit normals.
         irradiance: ``(N, C)`` or ``(N, 1)`` irradiance at the surface (e.g. E/d²).
-        cutoff, fresnel, ior: model options as in :func:`evaluate_brdf`.
+        cutoff, fresnel, ior, retro: model options as in :func:`evaluate_brdf`.
 
     Returns:
         ``(N, C)`` radiance.
     """
     brdf = evaluate_brdf(basis, weights, light, view, normal, cutoff=cutoff,
-                         fresnel=fresnel, ior=ior)
+                         fresnel=fresnel, ior=ior, retro=retro)
     cos_light = _dot(normal, light).clamp(min=0.0).unsqueeze(-1)
     return brdf * irradiance * cos_light

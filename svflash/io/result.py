@@ -8,6 +8,11 @@
          "cutoff_deg": 60.0, "fresnel": "constant" | "schlick", "ior": 1.5,
          "basis": [{"diffuse": [C], "specular": [[M] per channel]}, ... B entries]}
         BRDF of basis b: diffuse/pi + specular(theta_h) * G * F / (4 cos_i cos_o).
+        Optional (brdf=free_diffuse): "diffuse_bases": C: the last C bases are unit diffuse
+        reflectors of one channel each, so their weights are the vertex's albedo (>= 0); the
+        other weights lie on the simplex (absent: 0, all weights on the simplex); "retro":
+        [a, b]: every basis's diffuse term is scaled by 1 + a (F_L + F_V) + b F_L F_V,
+        F = (1 - cos)^5 of the light and view angles (absent: [0, 0], Lambertian).
 """
 from __future__ import annotations
 
@@ -80,6 +85,10 @@ def load_mesh(path: str | Path) -> dict:
     return result
 
 
+# model options beyond the paper's, written only when a model has them (absent: the paper's model)
+MODEL_KEYS = {"diffuse_bases": int, "retro": lambda value: [float(v) for v in value]}
+
+
 def save_basis(path: str | Path, basis: torch.Tensor, fresnel: str = "constant", ior: float = 1.5,
                cutoff_deg: float = 60.0) -> None:
     """Write basis BRDFs ``(B, C, M + 1)`` as documented in this module."""
@@ -125,6 +134,9 @@ def load_basis(path: str | Path) -> tuple[np.ndarray, dict]:
                       for b in document["basis"]])
     options = {"fresnel": document.get("fresnel", "constant"), "ior": float(document.get("ior", 1.5)),
                "cutoff_degrees": float(document.get("cutoff_deg", 60.0))}
+    for key, kind in MODEL_KEYS.items():
+        if key in document:
+            options[key] = kind(document[key])
     return basis, options
 
 
@@ -134,8 +146,10 @@ def save_result(directory: str | Path, state: State) -> None:
     save_mesh(directory / "mesh.ply", state.vertices, state.faces, state.normals, state.weights)
     if state.basis is not None:
         options = state.brdf_model
-        save_basis(directory / "basis.json", state.basis, options.get("fresnel", "constant"),
-                   options.get("ior", 1.5), options.get("cutoff_degrees", 60.0))
+        document = basis_document(state.basis, options.get("fresnel", "constant"), options.get("ior", 1.5),
+                                  options.get("cutoff_degrees", 60.0))
+        document.update({key: MODEL_KEYS[key](options[key]) for key in MODEL_KEYS if key in options})
+        write_basis_document(directory / "basis.json", document)
 
 
 def load_result(directory: str | Path, dtype=torch.float32, device="cpu") -> tuple[State, dict]:

@@ -431,7 +431,7 @@ def render_relit(state: State, intrinsics: Tensor, world_to_camera: Tensor, widt
     """
     if state.basis is None or state.weights is None:
         raise ValueError("cannot render a state without basis BRDFs and weights; run the brdf and weights stages")
-    brdf = BrdfOptions(**state.brdf_model) if brdf is None else brdf
+    brdf = BrdfOptions.of(state.brdf_model) if brdf is None else brdf
     caster = ShadowCaster(state.vertices, state.faces) if shadows is True else (shadows or None)
     surface, covered = visible_surface(state, intrinsics, world_to_camera, width, height, rasterizer)
     generator = torch.Generator().manual_seed(seed)

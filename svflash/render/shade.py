@@ -28,14 +28,27 @@ class PointLight:
 
 @dataclass(frozen=True)
 class BrdfOptions:
-    """Model options passed to ``svflash.brdf`` (the NDF cut-off and Fresnel variant)."""
+    """Model options passed to ``svflash.brdf`` (the NDF cut-off, the Fresnel variant and the
+    diffuse term's angular shape ``retro``, see ``svflash.brdf.diffuse_factor``)."""
     fresnel: str = "constant"
     ior: float = 1.5
     cutoff_degrees: float = 60.0
+    retro: tuple = (0.0, 0.0)
 
     def as_kwargs(self) -> dict:
         import math
-        return {"fresnel": self.fresnel, "ior": self.ior, "cutoff": math.radians(self.cutoff_degrees)}
+        return {"fresnel": self.fresnel, "ior": self.ior, "cutoff": math.radians(self.cutoff_degrees),
+                "retro": tuple(self.retro)}
+
+    @classmethod
+    def of(cls, brdf_model: dict) -> "BrdfOptions":
+        """The rendering options of a state's ``brdf_model`` (which may also hold fitting
+        options such as ``weights`` and ``diffuse_bases``, irrelevant to rendering)."""
+        names = {"fresnel", "ior", "cutoff_degrees", "retro"}
+        options = {key: value for key, value in brdf_model.items() if key in names}
+        if "retro" in options:
+            options["retro"] = tuple(float(v) for v in options["retro"])
+        return cls(**options)
 
 
 def pixel_rays(pixels: Tensor, intrinsics: Tensor, world_to_camera: Tensor) -> tuple[Tensor, Tensor]:
@@ -170,7 +183,7 @@ def render_view(state: State, intrinsics: Tensor, world_to_camera: Tensor, width
     """
     if state.basis is None or state.weights is None:
         raise ValueError("cannot render a state without basis BRDFs and weights; run the brdf and weights stages")
-    brdf = BrdfOptions(**state.brdf_model) if brdf is None else brdf
+    brdf = BrdfOptions.of(state.brdf_model) if brdf is None else brdf
     surface, covered = visible_surface(state, intrinsics, world_to_camera, width, height, rasterizer, chunk)
     channels = state.basis.shape[1]
     image = torch.zeros(channels, height, width, dtype=state.dtype, device=state.device)

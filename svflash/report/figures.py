@@ -147,7 +147,7 @@ def basis_spheres(basis: Tensor, model: dict, size: int = 96, light_degrees: flo
     from svflash.brdf import shade
     from svflash.render.shade import BrdfOptions
 
-    options = BrdfOptions(**model)
+    options = BrdfOptions.of(model)
     basis = basis.to(torch.float64)
     normals, disk = sphere_geometry(size)
     angle = math.radians(light_degrees)

@@ -854,6 +854,87 @@ def nonnegative_least_squares(design: Tensor, target: Tensor, row_weights: Optio
     return result
 
 
+def partial_simplex_kkt_residual(gram: Tensor, linear: Tensor, x: Tensor, simplex_size: int) -> Tensor:
+    """Relative KKT residual of points whose first ``simplex_size`` coordinates lie on the
+    simplex and whose others are non-negative: the larger of ``simplex_kkt_residual`` of the
+    simplex block (with the gradient of the whole problem) and ``|min(x_d, g_d)|`` of the rest,
+    over ``max|A| (1 + max x) + max|b|``. ``(P, n, n), (P, n), (P, n) -> (P,)``."""
+    gradient = batched_matvec(gram, x) - linear
+    w, g = x[:, :simplex_size], gradient[:, :simplex_size]
+    level = (g * w).sum(-1, keepdim=True) / w.sum(-1, keepdim=True).clamp_min(torch.finfo(x.dtype).tiny)
+    natural = torch.minimum(w, g - level).abs().amax(-1)
+    if x.shape[1] > simplex_size:
+        natural = torch.maximum(natural, torch.minimum(x[:, simplex_size:], gradient[:, simplex_size:]).abs().amax(-1))
+    largest = torch.maximum(gram.amax(dim=(-2, -1)), -gram.amin(dim=(-2, -1)))
+    magnitude = largest * (1 + x.abs().amax(-1)) + linear.abs().amax(-1)
+    return natural / magnitude.clamp_min(torch.finfo(x.dtype).tiny)
+
+
+def partial_simplex_quadratic_program(gram: Tensor, linear: Tensor, simplex_size: int,
+                                      constant: Optional[Tensor] = None, *, initial: Optional[Tensor] = None,
+                                      max_rounds: Optional[int] = None) -> QuadraticProgramResult:
+    """``min 1/2 x^T A x - b^T x + c`` with ``x = [w; d]``, ``w`` (the first ``simplex_size``
+    coordinates) on the simplex and ``d >= 0``, batched: ``(P, n, n), (P, n) -> (P, n)``.
+
+    The free part is eliminated exactly: for a set F of free ``d`` coordinates (the others
+    held at 0), ``d_F = A_FF^-1 (b_F - A_Fw w)`` and ``w`` solves the Schur-complement QP
+    ``min 1/2 w^T (A_ww - A_wF A_FF^-1 A_Fw) w - (b_w - A_wF A_FF^-1 b_F)^T w`` on the simplex,
+    by :func:`simplex_active_set` (exact). An active set on ``d`` follows: coordinates that
+    come out negative are held at 0, held ones whose gradient is negative are freed, until
+    nothing changes (at most ``max_rounds``, default ``2 (n - simplex_size) + 2``). ``A_FF``
+    gets a ridge of ``64 eps mean(diag A)`` (a ``d`` no row touches stays 0). ``residual`` is
+    :func:`partial_simplex_kkt_residual`; ``converged`` says it is at most ``1e-9``.
+    """
+    problems, size = linear.shape
+    free_size = size - simplex_size
+    if not 0 < simplex_size <= size:
+        raise ValueError(f"simplex_size must be in 1..{size}, got {simplex_size}")
+    if free_size == 0:
+        return simplex_quadratic_program(gram, linear, constant, initial=initial)
+    dtype = gram.dtype
+    ridge = (64 * torch.finfo(dtype).eps * _mean_diagonal(gram)).view(-1, 1, 1)
+    threshold = 64 * torch.finfo(dtype).eps * (gram.abs().amax(dim=(-2, -1)) + linear.abs().amax(-1))
+    eye = torch.eye(free_size, dtype=dtype, device=gram.device)
+    free = torch.ones(problems, free_size, dtype=torch.bool, device=gram.device)
+    w = torch.zeros(problems, simplex_size, dtype=dtype, device=gram.device)
+    d = torch.zeros(problems, free_size, dtype=dtype, device=gram.device)
+    start = None if initial is None else initial[:, :simplex_size].to(dtype)
+    max_rounds = 2 * free_size + 2 if max_rounds is None else max_rounds
+    rounds = torch.zeros(problems, dtype=torch.long, device=gram.device)
+    index = torch.arange(problems, device=gram.device)   # the problems whose free set changed
+    for _ in range(max_rounds):
+        g_, b_, free_ = gram[index], linear[index], free[index]
+        a_ww, a_wd = g_[:, :simplex_size, :simplex_size], g_[:, :simplex_size, simplex_size:]
+        a_dd, b_w, b_d = g_[:, simplex_size:, simplex_size:], b_[:, :simplex_size], b_[:, simplex_size:]
+        mask = free_.to(dtype)
+        inner = a_dd * (mask.unsqueeze(-1) * mask.unsqueeze(-2)) + torch.diag_embed(1 - mask) + ridge[index] * eye
+        coupling = a_wd * mask.unsqueeze(-2)                                   # (P, S, D), held columns 0
+        solved = torch.linalg.solve(inner, torch.cat([coupling.transpose(1, 2), (b_d * mask).unsqueeze(-1)], -1))
+        schur = a_ww - coupling @ solved[..., :simplex_size]
+        schur = 0.5 * (schur + schur.transpose(1, 2))
+        reduced = b_w - (coupling @ solved[..., simplex_size:])[..., 0]
+        w_ = simplex_active_set(schur, reduced, initial=None if start is None else start[index]).solution
+        d_ = (solved[..., simplex_size:] - solved[..., :simplex_size] @ w_.unsqueeze(-1))[..., 0] * mask
+        gradient = (a_wd.transpose(1, 2) @ w_.unsqueeze(-1))[..., 0] + batched_matvec(a_dd, d_) - b_d
+        hold = free_ & (d_ < 0)
+        release = ~free_ & (gradient < -threshold[index].unsqueeze(-1))
+        changed = (hold | release).any(-1)
+        w[index], d[index] = w_, d_
+        free[index] = (free_ & ~hold) | release
+        rounds[index] += changed.long()
+        start = w
+        index = index[changed]
+        if index.numel() == 0:
+            break
+    solution = torch.cat([w, d.clamp_min(0)], dim=-1)
+    residual = partial_simplex_kkt_residual(gram, linear, solution, simplex_size)
+    no_data = torch.diagonal(gram, dim1=-2, dim2=-1).abs().amax(-1) == 0
+    return QuadraticProgramResult(solution=solution, iterations=rounds, converged=residual <= 1e-9,
+                                  residual=residual, objective=quadratic_objective(gram, linear, solution, constant),
+                                  objective_stalled=torch.zeros_like(no_data),
+                                  lipschitz=torch.full_like(solution[:, 0], float("nan")), no_data=no_data)
+
+
 def basis_least_squares(gram: Tensor, rhs: Tensor, cutoff_index: Optional[int], *, num_bases: int,
                         constant: Optional[Tensor] = None, initial: Optional[Tensor] = None,
                         tol: float = 1e-10, max_iter: int = 20000, check_every: int = 25,

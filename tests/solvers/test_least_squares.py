@@ -644,3 +644,59 @@ def test_cuda_path_runs_and_agrees_with_cpu():
                                             num_bases * (bins + 1))
     result = basis_least_squares(equations.gram, equations.rhs, 7, num_bases=num_bases, constant=equations.constant)
     assert result.solution.is_cuda and torch.all(result.converged)
+
+
+# ---------------------------------------------------------------- simplex lobes with free albedo
+
+def partial_simplex_problems(problems, rows, lobes, channels, seed, conditioning=None):
+    """Rows like the free-diffuse weights problem: lobe values in every row, one albedo column
+    per row (its channel); some albedo truly 0, some channels never observed."""
+    design, target, weights = random_simplex_problems(problems, rows, lobes, seed, conditioning)
+    generator = torch.Generator().manual_seed(seed + 1)
+    channel = torch.randint(0, channels, (problems, rows), generator=generator)
+    albedo_columns = torch.nn.functional.one_hot(channel, channels).double() * 0.3
+    albedo = torch.rand(problems, channels, generator=generator, dtype=torch.float64)
+    albedo = albedo * (torch.rand(problems, channels, generator=generator) > 0.3)
+    design = torch.cat([design, albedo_columns], dim=-1)
+    target = target + torch.einsum("pkc,pc->pk", albedo_columns, albedo)
+    target = target - 0.2 * (torch.rand(problems, 1, generator=generator, dtype=torch.float64) < 0.2) * target.abs()
+    unobserved = torch.rand(problems, generator=generator) < 0.1       # a channel no row of the problem has
+    design[unobserved, :, lobes] = 0.0
+    return design, target, weights
+
+
+@pytest.mark.parametrize("conditioning", [None, 1e-3])
+def test_partial_simplex_matches_proxsuite(conditioning):
+    from svflash.solvers import partial_simplex_kkt_residual, partial_simplex_quadratic_program
+    from svflash.solvers.reference import proxsuite_qp
+
+    lobes, channels = 4, 3
+    design, target, weights = partial_simplex_problems(120, 30, lobes, channels, seed=3, conditioning=conditioning)
+    gram, linear, constant = weighted_normal_equations(design, target, weights)
+    result = partial_simplex_quadratic_program(gram, linear, lobes, constant)
+    assert bool(result.converged.all()), result.residual.max()
+    solution = result.solution
+    assert torch.all(solution >= 0)
+    assert torch.allclose(solution[:, :lobes].sum(-1), torch.ones(len(solution), dtype=torch.float64))
+    size = lobes + channels
+    equality = np.concatenate([np.ones(lobes), np.zeros(channels)])[None]
+    gaps = []
+    for p in range(len(gram)):
+        hessian, gradient = gram[p].numpy(), -linear[p].numpy()
+        reference = proxsuite_qp(hessian, gradient, equality, np.ones(1), np.eye(size), np.zeros(size))
+        objective = lambda x: 0.5 * x @ hessian @ x + gradient @ x
+        gaps.append((objective(solution[p].numpy()) - objective(reference)) / max(abs(objective(reference)), 1e-300))
+    assert max(gaps) < 1e-7, max(gaps)
+    assert float(partial_simplex_kkt_residual(gram, linear, solution, lobes).max()) < 1e-9
+    # albedo that is truly absent comes out 0 exactly where the unconstrained optimum is negative
+    assert int((solution[:, lobes:] == 0).sum()) > 0
+
+
+def test_partial_simplex_without_free_part_is_the_simplex_qp():
+    from svflash.solvers import partial_simplex_quadratic_program
+
+    design, target, weights = random_simplex_problems(50, 20, 5, seed=4)
+    gram, linear, constant = weighted_normal_equations(design, target, weights)
+    ours = partial_simplex_quadratic_program(gram, linear, 5, constant).solution
+    theirs = simplex_quadratic_program(gram, linear, constant).solution
+    assert torch.allclose(ours, theirs, atol=1e-10)
