@@ -154,7 +154,9 @@ def run_plugin(plugin: str, capture: Path, output: Path, iterations: int, init: 
         if intrinsics is not None:
             arguments += [f"init.camera_params=[{','.join(repr(v) for v in intrinsics)}]", "init.refine_intrinsics=false"]
     elif init == "mesh":
-        arguments = ["init=mesh", f"init.path={capture / 'ground_truth' / 'mesh.ply'}"]
+        from reflectance_scenes import true_mesh
+
+        arguments = ["init=mesh", f"init.path={true_mesh(capture)}"]
     else:
         arguments = [f"init={init}"]
     tick = time.perf_counter()

@@ -19,7 +19,8 @@ flash and 8 views lit by a point light 15 cm from the camera (``light_views``). 
 - ``hull``: ``svflash run`` as a user would (``init=auto``: the visual hull of the masks,
   the default geometry stage), plus ``--override`` arguments;
 - ``true_mesh``: the same stages from the true mesh with the geometry fixed
-  (``init=mesh init.path=ground_truth/mesh.ply geometry=none``): reflectance alone.
+  (``init=mesh init.path=ground_truth/working_mesh.ply geometry=none``, the true surface at
+  the pipeline's vertex density): reflectance alone.
 
 Scores (``benchmarks/scoring.py``): display PSNR (clip to [0, 1], gamma 1/2.2, inside the
 object) and linear PSNR on the held-out views (``test``) and under the unseen light
@@ -67,6 +68,12 @@ def scene_directory(root: Path, name: str, args) -> Path:
     return directory
 
 
+def true_mesh(capture: Path) -> Path:
+    """The true surface at the pipeline's vertex density (``working_mesh.ply``; older captures: ``mesh.ply``)."""
+    working = capture / "ground_truth" / "working_mesh.ply"
+    return working if working.is_file() else capture / "ground_truth" / "mesh.ply"
+
+
 def fit_seconds_per_iteration(metrics: dict) -> float:
     iterations = metrics["iterations"]
     if not iterations:
@@ -84,7 +91,7 @@ def run_variant(capture: Path, output: Path, brdf: str, start: str, overrides: L
 
     arguments = [f"brdf={brdf}", "progress=false", *overrides]
     if start == "true_mesh":
-        arguments += ["init=mesh", f"init.path={capture / 'ground_truth' / 'mesh.ply'}", "geometry=none"]
+        arguments += ["init=mesh", f"init.path={true_mesh(capture)}", "geometry=none"]
     tick = time.perf_counter()
     if reuse and (output / "metrics.json").is_file():
         metrics = json.loads((output / "metrics.json").read_text())

@@ -19,7 +19,10 @@ Writes, in the svflash capture format (README, "The capture directory"):
 - ``DIR/light_views/``: ``--light-photos`` other views lit by a point light 15 cm from the camera
   (in a random direction across the optical axis), not by the flash; ``lights.json`` gives
   each view's light in svflash render's per-image format (world frame).
-- ``DIR/ground_truth/``: ``mesh.ply`` (true vertices and normals), ``scene.json`` (the spec,
+- ``DIR/ground_truth/``: ``mesh.ply`` (true vertices and normals, as rendered: the shape
+  subdivided to ``edge``), ``working_mesh.ply`` (the same surface remeshed to about
+  ``WORKING_VERTICES`` vertices, the size of svflash's own meshes, for runs from the true
+  geometry that compare reflectance at the pipeline's vertex density), ``scene.json`` (the spec,
   each material's Mitsuba BSDF, the render settings), ``material_weights.npy`` ``(P, M)``
   (each vertex's blend of the M materials) and ``colours.npy`` ``(P, 3)`` (the texture colour
   at each vertex, for textured materials).
@@ -59,6 +62,7 @@ MESH_FILES = {"bunny": ("stanford-bunny.obj", "y"), "spot": ("spot.obj", "y"), "
 SHAPES = ("sphere", "bumpy_sphere", "torus", "ridged_torus", "twisted_box", *MESH_FILES)
 LIGHT_OFFSET = 0.15      # metres between the camera and the unseen light
 LIGHT_SEED_OFFSET = 2000  # light views use orbit_cameras(seed + this)
+WORKING_VERTICES = 40000  # svflash's default target_vertices
 
 
 # ------------------------------------------------------------------------------------ shapes
@@ -437,6 +441,10 @@ def render_scene(out, spec: dict, photos: int = 72, test_photos: int = 8, light_
     truth_dir = out / "ground_truth"
     save_mesh(truth_dir / "mesh.ply", torch.as_tensor(vertices), torch.as_tensor(faces),
               normals=torch.as_tensor(normals))
+    from svflash.geometry.surface import remesh
+
+    working_vertices, working_faces = remesh(vertices, faces, WORKING_VERTICES, "isotropic")
+    save_mesh(truth_dir / "working_mesh.ply", torch.as_tensor(working_vertices), torch.as_tensor(working_faces))
     np.save(truth_dir / "material_weights.npy", truth["weights"].astype(np.float32))
     np.save(truth_dir / "colours.npy", truth["colours"].astype(np.float32))
     settings = {"photos": photos, "test_photos": test_photos, "light_photos": light_photos,

@@ -2,8 +2,9 @@
 
 Shared by the benchmarks (geometry, reflectance_scenes). A views directory is in the capture
 format (``images/``, ``masks/``, ``sparse/0``, ``flash.yaml``), optionally with
-``lights.json`` (svflash render's per-image point lights): then each view is lit by its light
-with shadows cast by the reconstructed mesh, else by its flash.
+``lights.json`` (svflash render's per-image point lights): then each view is lit by its light,
+else by its flash; either way with shadows cast by the reconstructed mesh (svflash render's
+relighting), as the photo has them.
 
 Per view set:
 
@@ -49,21 +50,21 @@ def psnr_db(squared_error: float, count: int, peak: float) -> float:
 
 
 def _render(state, capture, index: int, light_position: Optional[list], caster, rasterizer):
-    """``(H, W, 3)`` numpy render of view ``index``: its flash, or a point light with shadows."""
+    """``(H, W, 3)`` numpy render of view ``index`` with shadows: lit by its flash, or by a point light."""
     from svflash.render.relight import render_relit
-    from svflash.render.shade import PointLight, flash_light, render_view
+    from svflash.render.shade import PointLight, flash_light
 
     intrinsics = capture.cameras.intrinsics[index]
     world_to_camera = capture.cameras.world_to_camera[index]
     width, height = capture.cameras.width, capture.cameras.height
     if light_position is None:
-        image, _ = render_view(state, intrinsics, world_to_camera, width, height, flash_light(capture, index),
-                               rasterizer=rasterizer)
+        light = flash_light(capture, index)
+        light = PointLight(light.position.to(state.dtype), light.intensity.to(state.dtype))
     else:
         light = PointLight(torch.as_tensor(light_position, dtype=state.dtype),
                            capture.flash.intensity[index].to(state.dtype))
-        image, _ = render_relit(state, intrinsics, world_to_camera, width, height, [light], shadows=caster,
-                                rasterizer=rasterizer)
+    image, _ = render_relit(state, intrinsics, world_to_camera, width, height, [light], shadows=caster,
+                            rasterizer=rasterizer)
     return image.permute(1, 2, 0).cpu().numpy()
 
 
@@ -80,7 +81,7 @@ def score_views(state, views: Path, renders_out: Optional[Path] = None) -> Dict[
     views = Path(views)
     capture = load_capture(views, dtype=state.dtype)
     lights = json.loads((views / "lights.json").read_text()) if (views / "lights.json").is_file() else None
-    caster = ShadowCaster(state.vertices, state.faces) if lights is not None else None
+    caster = ShadowCaster(state.vertices, state.faces)
     totals = {"linear": 0.0, "display": 0.0, "count": 0, "spurious": 0, "visible": 0}
     renders, photos, masks, peaks = [], [], [], []
     with Rasterizer(state.vertices, state.faces, capture.cameras.width, capture.cameras.height) as raster:

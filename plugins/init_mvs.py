@@ -6,15 +6,18 @@
    (``svflash.geometry.stereo``: texture-less windows, highlights and views where a window
    is hidden are left out).
 3. Depths that ``min_consistent`` other views confirm become oriented points. Where the hull
-   is right the stereo points only add their noise, so only the points deeper inside the
-   hull than ``min_inside`` (concavities the hull bridges) are kept; the hull's own surface
-   points stand everywhere else, except within ``bridge_radius`` of a kept stereo point
-   (the bridge over that concavity).
-4. Screened Poisson (``poisson_depth``) of those points, its largest piece, refined to
-   ``target_vertices``.
+   is right the stereo points only add their noise (on the bunny benchmark at 256 px: 0.1 mm
+   median, 0.5 mm at the 90th percentile, against the hull's 0.1 mm on its convex parts), so
+   only the points deeper inside the hull than ``min_inside`` are kept; the hull's own
+   surface points stand everywhere else, except within ``bridge_radius`` of a kept stereo
+   point (the bridge over a concavity). Screened Poisson (``mvs_poisson_depth``) of those
+   points is the stereo surface.
+4. The start mesh is the visual hull's (as ``init=visual_hull`` makes it); each vertex moves
+   inward along its normal to the stereo surface where that lies deeper than ``min_depth``
+   (a concavity), and stays where it does not (the hull is the better estimate there).
 
 The mesh reaches into concavities that the hull bridges wherever the photos have texture.
-``state.info`` records the stereo points, how many hull points filled in, and seconds.
+``state.info`` records the stereo points, the vertices moved, and seconds.
 """
 from __future__ import annotations
 
@@ -28,11 +31,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from svflash.config import value_range
+from svflash.config import choices, value_range
 from svflash.geometry.mesh import vertex_normals
-from svflash.geometry.stereo import (DepthMap, MatchOptions, choose_neighbours, consistent_depths, depth_normals,
-                                     fuse_depth_maps, matching_image, sweep_depth)
-from svflash.geometry.visual_hull import HullGrid, poisson_start_mesh
+from svflash.geometry.stereo import (DepthMap, MatchOptions, chromatic_axis, choose_neighbours, consistent_depths,
+                                     depth_normals, fuse_depth_maps, matching_image, sweep_depth)
+from svflash.geometry.visual_hull import HullGrid, VisualHullError, poisson_refine, poisson_start_mesh
 from svflash.progress import progress_bar
 from svflash.registry import register
 from svflash.stage import Stage
@@ -55,6 +58,27 @@ def hull_membership(grid: HullGrid, tolerance: float):
         return ((field_values(grid, points).cpu() < tolerance) & in_box).to(points.device)
 
     return inside
+
+
+def surface_depth_below(vertices: np.ndarray, faces: np.ndarray, surface_vertices: np.ndarray,
+                        surface_faces: np.ndarray, limit: float) -> np.ndarray:
+    """``(P,)`` how far inward along each vertex normal of a mesh another surface lies (the first
+    hit of the inward ray that faces outward, as the mesh does); 0 where none within ``limit``."""
+    import trimesh
+
+    normals = vertex_normals(torch.as_tensor(vertices), torch.as_tensor(faces)).numpy()
+    depth = np.zeros(len(vertices))
+    if len(surface_faces) == 0:
+        return depth
+    surface = trimesh.Trimesh(surface_vertices, surface_faces, process=False)
+    start = 1e-6 * limit
+    origins = vertices + start * normals
+    hits, rays, triangles = surface.ray.intersects_location(origins, -normals, multiple_hits=False)
+    distance = np.linalg.norm(hits - origins[rays], axis=1) - start
+    facing = (surface.face_normals[triangles] * normals[rays]).sum(-1) > 0.3
+    good = facing & (distance > 0) & (distance < limit)
+    depth[rays[good]] = distance[good]
+    return depth
 
 
 def concavity_points(points: np.ndarray, normals: np.ndarray, hull_points: np.ndarray, hull_normals: np.ndarray,
@@ -109,6 +133,9 @@ class MvsInit(Stage):
     class Config(VisualHullInit.Config):
         scale: float = value_range(0.5, 0.1, 1.0, help="photo size for matching (fraction of the capture's)")
         window: int = value_range(7, 3, 21, help="NCC window (pixels, odd)")
+        signal: str = choices("chroma", "luminance", help="what is matched: chromaticity (shading-invariant, the "
+                              "default) or luminance (grey textures)")
+        min_texture: float = value_range(0.02, 0.0, 1.0, help="windows whose values vary less (std) are not matched")
         neighbours: int = value_range(4, 1, 16, help="views each depth map is matched against")
         best_of: int = value_range(2, 1, 16, help="a candidate's score: mean of its best neighbours' NCC")
         steps: int = value_range(48, 4, 512, help="candidate depths per pixel")
@@ -123,13 +150,15 @@ class MvsInit(Stage):
         bridge_radius: float = value_range(0.02, 0.0, 1.0, help="hull points within this distance of a counted "
                                            "stereo point are dropped (fraction of the diagonal)")
         mvs_poisson_depth: int = value_range(8, 5, 12, help="octree depth of the Poisson surface of the points")
+        min_depth: float = value_range(0.01, 0.0, 1.0, help="a hull vertex moves in only where the stereo surface "
+                                       "lies deeper than this below it (fraction of the diagonal)")
 
     outputs = ("vertices", "faces", "normals", "basis", "weights", "observations", "iteration", "info")
 
     def match_options(self, diagonal: float) -> MatchOptions:
         cfg = self.cfg
         window = cfg.window + (1 - cfg.window % 2)
-        return MatchOptions(window=window, neighbours=cfg.neighbours, best_of=cfg.best_of, steps=cfg.steps,
+        return MatchOptions(window=window, signal=cfg.signal, min_texture=cfg.min_texture, neighbours=cfg.neighbours, best_of=cfg.best_of, steps=cfg.steps,
                             front_margin=cfg.front_margin * diagonal, max_depth=cfg.search_depth * diagonal,
                             min_ncc=cfg.min_ncc)
 
@@ -147,7 +176,8 @@ class MvsInit(Stage):
         intrinsics = intrinsics.to(dtype)
         world_to_camera = capture.cameras.world_to_camera.to(dtype)
         height, width = masks.shape[-2:]
-        images, usable = zip(*[matching_image(photo.to(dtype), mask, options.highlight_quantile)
+        axis = chromatic_axis(photos.to(dtype), masks) if options.signal == "chroma" else None
+        images, usable = zip(*[matching_image(photo.to(dtype), mask, options.highlight_quantile, options.signal, axis)
                                for photo, mask in zip(photos, masks)])
         images, usable = torch.stack(images), torch.stack(usable)
         centre = torch.as_tensor(0.5 * (hull_vertices.max(0) + hull_vertices.min(0)), dtype=dtype)
@@ -171,19 +201,25 @@ class MvsInit(Stage):
         hull_normals = vertex_normals(torch.as_tensor(hull_vertices), torch.as_tensor(hull_faces)).numpy()
         points, normals, fill, fill_normals = concavity_points(points, normals, hull_vertices, hull_normals, grid,
                                                                cfg.min_inside * diagonal, cfg.bridge_radius * diagonal)
-        all_points = np.concatenate([points, fill])
-        all_normals = np.concatenate([normals, fill_normals])
-        vertices, faces = poisson_start_mesh(all_points, all_normals, cfg.mvs_poisson_depth, cfg.target_vertices,
-                                             cfg.refine, screening=cfg.screening)
+        stereo_vertices, stereo_faces = poisson_start_mesh(np.concatenate([points, fill]),
+                                                           np.concatenate([normals, fill_normals]),
+                                                           cfg.mvs_poisson_depth, 0, "none", screening=cfg.screening)
+        vertices, faces = poisson_refine(hull_vertices, hull_faces, cfg.poisson_depth, cfg.target_vertices,
+                                         cfg.refine, screening=cfg.screening)
         if len(faces) == 0:
-            from svflash.geometry.visual_hull import VisualHullError
-            raise VisualHullError(f"screened Poisson (depth {cfg.mvs_poisson_depth}) returned no surface from "
-                                  f"{len(all_points)} stereo and hull points; try init=visual_hull")
+            raise VisualHullError(f"screened Poisson (depth {cfg.poisson_depth}) returned no surface from the "
+                                  f"hull's {len(hull_vertices)} vertices; try init=visual_hull init.poisson_depth=0")
+        depth_below = surface_depth_below(vertices, faces, stereo_vertices, stereo_faces, cfg.search_depth * diagonal)
+        push = np.where(depth_below > cfg.min_depth * diagonal, depth_below, 0.0)
+        vertices = vertices - push[:, None] * vertex_normals(torch.as_tensor(vertices), torch.as_tensor(faces)).numpy()
         info.update(vertices=int(len(vertices)), faces=int(len(faces)), stereo_points=int(len(points)),
                     stereo_pixels_matched=int((depths > 0).sum()), stereo_pixels_consistent=int(keep.sum()),
                     hull_points_kept=int(len(fill)), stereo_seconds=time.perf_counter() - tick,
-                    stereo_mean_score=float(scores.mean()) if len(scores) else 0.0)
-        log.info("init=mvs: %d of %d matched pixels consistent; %d stereo points inside the hull's concavities, "
-                 "%d hull points", int(keep.sum()), int((depths > 0).sum()), len(points), len(fill))
+                    stereo_mean_score=float(scores.mean()) if len(scores) else 0.0,
+                    vertices_moved_in=int((push > 0).sum()),
+                    mean_move_in=float(push[push > 0].mean()) if (push > 0).any() else 0.0)
+        log.info("init=mvs: %d of %d matched pixels consistent; %d stereo points inside the hull's concavities; "
+                 "%d of %d hull vertices moved in (mean %.3g)", int(keep.sum()), int((depths > 0).sum()), len(points),
+                 info["vertices_moved_in"], len(vertices), info["mean_move_in"])
         return State(vertices=torch.as_tensor(vertices, dtype=capture.dtype, device=capture.device),
                      faces=torch.as_tensor(faces, dtype=torch.long, device=capture.device), info=info)

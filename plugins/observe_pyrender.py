@@ -21,12 +21,13 @@ class PyrenderObserve(Stage):
         pixel_factor: float = value_range(1.0, 0.0, 50.0, help="depth tolerance in pixel footprints")
         supersample: int = value_range(2, 1, 4, help="depth map resolution / photo resolution")
         min_cos_view: float = value_range(0.0, -1.0, 1.0, help="minimum cosine between normal and view")
+        flash_shadows: bool = True  # drop samples in the shadow of the photo's own flash (a shadow ray each)
 
     outputs = ("observations", "info")
 
     def __call__(self, capture: Capture, state: State) -> State:
         options = VisibilityOptions(self.cfg.edge_factor, self.cfg.pixel_factor, self.cfg.min_cos_view,
-                                    self.cfg.platform, self.cfg.supersample)
+                                    self.cfg.platform, self.cfg.supersample, self.cfg.flash_shadows)
         observations = observe(capture, state.vertices, state.faces, options, progress=True)
         counts = observations.counts_per_vertex()
         info = dict(observations=len(observations),

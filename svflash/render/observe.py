@@ -8,6 +8,10 @@ that sample's ray meets the vertex's tangent plane (so grazing views need no loo
 tolerance): some sample of the 2x2 around the projection must lie in that range widened by
 ``tolerance``, and the sample containing the projection must show nothing in front of it;
 tolerance = max(edge_factor · mean edge length, pixel_factor · pixel footprint at that depth).
+With ``flash_shadows``, a sample is also dropped where the mesh blocks the way from the vertex
+to that photo's flash (a shadow ray, embree): the flash sits a few cm beside the lens, so it
+casts thin shadows along occluding contours and into concavities, dark samples that no
+reflectance explains.
 """
 from __future__ import annotations
 
@@ -31,6 +35,7 @@ class VisibilityOptions:
     min_cos_view: float = 0.0
     platform: str = "auto"
     supersample: int = 2
+    flash_shadows: bool = True
 
 
 def project_points(points: Tensor, intrinsics: Tensor, world_to_camera: Tensor):
@@ -191,7 +196,14 @@ def observe(capture: Capture, vertices: Tensor, faces: Tensor, options: Visibili
                                                                                                 vertices.dtype)
             visibility[k], _ = visible_in_photo(vertices, normals, depth_map, capture.masks[k], intrinsics,
                                                 world_to_camera, centres[k], edge_length, options)
-    return _pack_observations(capture, vertices, normals, visibility)
+    observations = _pack_observations(capture, vertices, normals, visibility)
+    if options.flash_shadows and len(observations):
+        from svflash.render.relight import ShadowCaster
+
+        lit = ShadowCaster(vertices, faces).visible(vertices[observations.vertex], normals[observations.vertex],
+                                                    observations.light, observations.light_distance)
+        observations = observations.select(lit.to(observations.vertex.device))
+    return observations
 
 
 def _pack_observations(capture: Capture, vertices: Tensor, normals: Tensor, visibility: Tensor) -> Observations:

@@ -31,7 +31,7 @@ def capture_and_truth():
 
     vertices, faces, in_dent = dented_sphere()
     generator = np.random.default_rng(0)
-    albedo = generator.uniform(0.1, 0.9, size=(len(vertices), 1)) * np.ones((1, 3))   # grey speckle texture
+    albedo = generator.uniform(0.1, 0.9, size=(len(vertices), 3))   # a speckle of colours
     state = State(vertices=torch.as_tensor(vertices), faces=torch.as_tensor(faces),
                   basis=unit_diffuse_bases(3, 90), weights=torch.as_tensor(albedo))
     count, resolution = 24, 128
@@ -62,6 +62,22 @@ def test_neighbours_lie_in_the_angle_range():
     chosen = stereo.choose_neighbours(centres, torch.zeros(3, dtype=torch.float64), 3, 5.0, 45.0)
     assert chosen[0] == [1, 2]          # 11.5 and 28.6 degrees; 86 and 0.06 degrees are out of range
     assert 4 not in chosen[0] and 3 not in chosen[0]
+
+
+def test_chromaticity_ignores_shading_and_its_axis_follows_the_texture():
+    generator = torch.Generator().manual_seed(0)
+    albedo = torch.rand(3, 20, 20, generator=generator, dtype=torch.float64) + 0.1
+    shading = torch.linspace(0.2, 1.0, 20, dtype=torch.float64).view(1, 1, 20)
+    assert torch.allclose(stereo.log_chromaticity(albedo * shading, floor=0.0), stereo.log_chromaticity(albedo, floor=0.0))
+    # texture that varies only from red to blue: the axis is log(r/mean) - log(g/mean) free of green
+    t = torch.linspace(0, 1, 400, dtype=torch.float64).view(20, 20)
+    photo = torch.stack([0.2 + 0.6 * t, torch.full_like(t, 0.4), 0.8 - 0.6 * t])
+    axis = stereo.chromatic_axis(photo[None], torch.ones(1, 20, 20, dtype=torch.bool))
+    values = stereo.matching_image(photo, torch.ones(20, 20, dtype=torch.bool), 1.0, "chroma", axis)[0]
+    chroma = stereo.log_chromaticity(photo).flatten(1)                         # (2, N)
+    across = torch.stack([-axis[1], axis[0]]) @ chroma
+    assert float(values.std()) > 10 * float(across.std())                    # the axis carries the texture
+    assert abs(float(torch.corrcoef(torch.stack([values.flatten(), t.flatten()]))[0, 1])) > 0.95
 
 
 def test_window_statistics_match_a_direct_computation():
@@ -103,9 +119,11 @@ def test_sweep_finds_the_dent_the_hull_bridges(capture_and_truth):
     hull_vertices, hull_faces = hull_surface(grid, 0.5)
     centres = capture.cameras.centres
     reference = int(torch.argmax(centres[:, 0] / centres.norm(dim=-1)))          # the camera nearest +x
-    options = stereo.MatchOptions(window=5, steps=40, front_margin=0.002, max_depth=0.02, min_ncc=0.6)
+    options = stereo.MatchOptions(window=5, steps=40, front_margin=0.002, max_depth=0.02, min_ncc=0.6,
+                                  signal="chroma", min_texture=0.02)
     neighbours = stereo.choose_neighbours(centres, torch.zeros(3, dtype=torch.float64), 4)
-    images, usable = zip(*[stereo.matching_image(p, m, 1.0) for p, m in zip(capture.photos, capture.masks)])
+    axis = stereo.chromatic_axis(capture.photos, capture.masks)
+    images, usable = zip(*[stereo.matching_image(p, m, 1.0, "chroma", axis) for p, m in zip(capture.photos, capture.masks)])
     images, usable = torch.stack(images), torch.stack(usable)
     k, pose = capture.cameras.intrinsics, capture.cameras.world_to_camera
     with Rasterizer(hull_vertices, hull_faces, 128, 128, face_ids=False) as raster:

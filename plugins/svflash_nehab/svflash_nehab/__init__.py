@@ -285,18 +285,66 @@ class NehabGeometry(Stage):
         silhouettes: bool = False  # then a uniform offset along the normals matching the masks' areas; with
         #                            the sub-pixel hull it no longer helps with exact poses, and hurts with SfM
         #                            poses (benchmarks/geometry.py --silhouettes true)
+        photometric: bool = False  # first move the positions along the normals to where the photos agree
+        #                            (svflash.geometry.photometric), then combine them with the normals
+        photometric_range: float = value_range(3.0, 0.0, 100.0, help="coarsest search, +- this many mean edge "
+                                               "lengths along the normal")
+        photometric_levels: int = value_range(3, 1, 8, help="coarse-to-fine levels, each a third of the last")
+        photometric_steps: int = value_range(7, 3, 64, help="candidate positions per level")
+        photometric_min_gain: float = value_range(0.05, 0.0, 1.0, help="a vertex moves only where its photo "
+                                                  "inconsistency falls by more than this fraction")
+        photometric_patch: int = value_range(3, 1, 9, help="points per side of the patch compared across photos")
 
     # the connectivity is fixed, so faces, normals and weights carry over unchanged; the
     # observations belong to the old positions and are dropped (the next observe remakes them)
     outputs = ("vertices", "observations", "info")
 
+    def photometric_anchor(self, capture: Capture, state: State) -> tuple[torch.Tensor, dict]:
+        """``(P, 3)`` positions moved along the geometric normals to where the photos agree with the
+        model (coarse to fine), and facts for the log; the state's own vertices where that fails."""
+        from svflash.geometry.mesh import mean_edge_length
+        from svflash.geometry.photometric import best_offsets, photometric_costs
+        from svflash.reflectance import ModelOptions, reflectance_rows
+        from svflash.render.shade import BrdfOptions
+
+        cfg = self.cfg
+        if state.observations is None or state.basis is None or state.weights is None or cfg.photometric_range <= 0:
+            return state.vertices, {"photometric_moved": 0}
+        normals = state.geometric_normals()
+        options = ModelOptions(num_bins=state.basis.shape[2] - 1, **state.brdf_model)
+        rows = reflectance_rows(state.observations, state.shading_normals(), options)
+        focal = float(capture.cameras.intrinsics[:, 0, 0].mean())
+        depth = float((capture.cameras.centres.mean(0) - state.vertices.mean(0)).norm())
+        spacing = depth / focal
+        edge = mean_edge_length(state.vertices, state.faces)
+        offset = torch.zeros(state.num_vertices, dtype=state.dtype, device=state.device)
+        gain = torch.zeros_like(offset)
+        for level in range(cfg.photometric_levels):
+            reach = cfg.photometric_range * edge / 3 ** level
+            candidates = torch.linspace(-reach, reach, cfg.photometric_steps | 1, dtype=state.dtype, device=state.device)
+            costs = photometric_costs(capture, state.observations, state.vertices + offset.unsqueeze(-1) * normals,
+                                      normals, state.shading_normals(), state.basis, state.weights, rows.weight,
+                                      candidates, cfg.photometric_patch, spacing,
+                                      BrdfOptions.of(state.brdf_model).as_kwargs())
+            step, level_gain = best_offsets(costs, candidates, cfg.photometric_min_gain if level == 0 else 0.0)
+            moving = (gain > 0) | (level_gain > 0) if level else level_gain > 0
+            offset = torch.where(moving, offset + step, offset)
+            gain = torch.where(moving, torch.maximum(gain, level_gain), gain)
+        moved = gain > 0
+        facts = {"photometric_moved": int(moved.sum()),
+                 "photometric_mean_offset": float(offset[moved].abs().mean()) if moved.any() else 0.0,
+                 "photometric_mean_gain": float(gain[moved].mean()) if moved.any() else 0.0}
+        return state.vertices + offset.unsqueeze(-1) * normals, facts
+
     def __call__(self, capture: Capture, state: State) -> State:
-        positions, facts = nehab_solve(state.vertices, state.faces, state.shading_normals(),
+        anchor, photometric = self.photometric_anchor(capture, state) if self.cfg.photometric else \
+            (state.vertices, {})
+        positions, facts = nehab_solve(anchor, state.faces, state.shading_normals(),
                                        self.cfg.position_weight, self.cfg.iterations, self.cfg.max_displacement,
                                        self.cfg.solver, self.cfg.motion)
         from svflash.geometry.silhouette import silhouette_step
 
         vertices = torch.as_tensor(positions, dtype=state.dtype, device=state.device)
         vertices, silhouette = silhouette_step(vertices, state.faces, capture, self.cfg.silhouettes)
-        info = {**{f"nehab_{key}": value for key, value in facts.items()}, **silhouette}
+        info = {**{f"nehab_{key}": value for key, value in facts.items()}, **silhouette, **photometric}
         return state.replace(vertices=vertices, observations=None, info=info)

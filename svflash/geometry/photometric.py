@@ -1,0 +1,125 @@
+"""Photo-consistency of the mesh: how far along its normal each vertex should move so that
+the photos agree with the current reflectance model there.
+
+For a vertex p at X with normal n, a candidate position ``X + t n`` carries a small patch of
+points q on its tangent plane (``patch`` x ``patch`` points, ``spacing`` apart, about a pixel
+footprint). In every photo k that saw p (the current observations), each patch point is
+projected and the photo sampled (bilinear): L_kq. The model predicts p's radiance in photo k,
+f_k (p's blended BRDF and shading normal under that photo's flash: its shading and its
+highlight, which move with the camera). At the right position every photo shows the same
+surface point at q, so L_kq / f_k is the same in all photos (the point's own albedo, up to
+the model's error); elsewhere each photo shows another point. The cost is that spread:
+
+    cost_p(t) = Σ_qc [Σ_k w L² − (Σ_k w L f)² / Σ_k w f²] / Σ_qck w L²
+
+with the observations' row weights w: per patch point and channel, the residual of the best
+single albedo. Texture inside the patch costs nothing; the fitted albedo at p does not enter
+(it was fitted from the misplaced samples). The best t of a
+uniform set of candidates in ``[-range, +range]`` (refined by a parabola through its
+neighbours' costs) is returned with the relative cost gain against t = 0; a vertex whose
+photos do not vary with t (no texture, too few photos) gains nothing and keeps t = 0.
+"""
+from __future__ import annotations
+
+from typing import Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from svflash.types import Capture, Observations
+
+__all__ = ["patch_offsets", "photometric_costs", "best_offsets"]
+
+
+def patch_offsets(normals: Tensor, size: int, spacing: float) -> Tensor:
+    """``(P, size², 3)`` offsets of a square patch of points on each vertex's tangent plane."""
+    from svflash.reflectance import tangent_frames
+
+    first, second = tangent_frames(normals)
+    steps = (torch.arange(size, dtype=normals.dtype, device=normals.device) - (size - 1) / 2) * spacing
+    u, v = torch.meshgrid(steps, steps, indexing="ij")
+    return u.reshape(1, -1, 1) * first.unsqueeze(1) + v.reshape(1, -1, 1) * second.unsqueeze(1)
+
+
+def _sample_photo(photo: Tensor, pixel: Tensor) -> Tensor:
+    """Bilinear samples ``(N, C)`` of ``photo`` ``(C, H, W)`` at ``pixel`` ``(N, 2)``; NaN outside."""
+    height, width = photo.shape[-2:]
+    grid = torch.stack([2 * pixel[:, 0] / width - 1, 2 * pixel[:, 1] / height - 1], dim=-1)
+    values = F.grid_sample(photo[None], grid.view(1, 1, -1, 2).to(photo.dtype), mode="bilinear",
+                           padding_mode="zeros", align_corners=False)[0, :, 0].T
+    inside = (pixel[:, 0] >= 0) & (pixel[:, 0] < width) & (pixel[:, 1] >= 0) & (pixel[:, 1] < height)
+    return torch.where(inside.unsqueeze(-1), values, torch.full_like(values, float("nan")))
+
+
+def photometric_costs(capture: Capture, observations: Observations, vertices: Tensor, normals: Tensor,
+                      shading_normals: Tensor, basis: Tensor, weights: Tensor, row_weight: Tensor,
+                      offsets: Tensor, patch: int = 3, spacing: float = 0.0, brdf_kwargs=None) -> Tensor:
+    """``(P, T)`` cost of moving each vertex by each of ``offsets`` ``(T,)`` along ``normals``.
+
+    Args:
+        capture: the photos the observations index.
+        observations: rows (vertex, photo) of the current mesh; ``row_weight`` ``(N,)`` their weights.
+        vertices, normals: ``(P, 3)`` positions and the unit directions of motion.
+        shading_normals: ``(P, 3)`` the model's normals; basis ``(B, C, M + 1)``; weights ``(P, B)``.
+        spacing: patch point spacing (scene units); patch: points per side.
+    Vertices without rows get cost 0 for every offset.
+    """
+    from svflash.brdf import shade
+    from svflash.render.observe import project_points
+
+    brdf_kwargs = brdf_kwargs or {}
+    count, steps = vertices.shape[0], offsets.shape[0]
+    vertex, photo = observations.vertex, observations.photo
+    used = row_weight > 0
+    vertex, photo, row_weight = vertex[used], photo[used], row_weight[used]
+    points_per = patch * patch
+    shape = patch_offsets(normals, patch, spacing)                                    # (P, Q, 3)
+    channels = capture.photos.shape[1]
+    predicted = shade(basis, weights[vertex], observations.light[used], observations.view[used],
+                      shading_normals[vertex], observations.irradiance[used], **brdf_kwargs)   # (N, C)
+    totals = torch.zeros(3, count, steps, points_per, channels, dtype=vertices.dtype, device=vertices.device)
+    rows_photo = photo.repeat_interleave(points_per)
+    rows_vertex = vertex.repeat_interleave(points_per)
+    rows_point = torch.arange(points_per, device=vertices.device).repeat(len(vertex))
+    rows_predicted = predicted.repeat_interleave(points_per, 0)
+    rows_weight = row_weight.repeat_interleave(points_per).unsqueeze(-1)
+    slot_index = rows_vertex * points_per + rows_point
+    by_photo = {k: (rows_photo == k).nonzero().squeeze(-1) for k in torch.unique(rows_photo).tolist()}
+    for step in range(steps):
+        moved = vertices + offsets[step] * normals                                    # (P, 3)
+        points = (moved[vertex].unsqueeze(1) + shape[vertex]).reshape(-1, 3)          # (N Q, 3)
+        measured = torch.empty(points.shape[0], channels, dtype=vertices.dtype, device=vertices.device)
+        for k, mine in by_photo.items():
+            pixel, _ = project_points(points[mine], capture.cameras.intrinsics[k].to(points),
+                                      capture.cameras.world_to_camera[k].to(points))
+            measured[mine] = _sample_photo(capture.photos[k].to(points), pixel)
+        w = rows_weight * torch.isfinite(measured).all(-1, keepdim=True)
+        measured = torch.nan_to_num(measured)
+        for slot, value in enumerate((measured * measured, measured * rows_predicted, rows_predicted * rows_predicted)):
+            flat = torch.zeros(count * points_per, channels, dtype=vertices.dtype, device=vertices.device)
+            flat.index_add_(0, slot_index, w * value)
+            totals[slot, :, step] = flat.view(count, points_per, channels)
+    energy, cross, model = totals
+    residual = (energy - cross.square() / model.clamp_min(1e-30)).sum((-2, -1))     # (P, T)
+    return residual / energy.sum((-2, -1)).clamp_min(1e-30)
+
+
+def best_offsets(costs: Tensor, offsets: Tensor, min_gain: float = 0.0) -> Tuple[Tensor, Tensor]:
+    """Per vertex the offset of least cost (a parabola through its neighbours refines it) and
+    the relative gain ``(cost(0) - cost(best)) / cost(0)``; vertices whose gain is at most
+    ``min_gain`` keep 0. ``costs`` ``(P, T)``, ``offsets`` ``(T,)`` uniform, containing 0."""
+    zero = int(torch.argmin(offsets.abs()))
+    best_cost, best = costs.min(-1)
+    steps = offsets.shape[0]
+    low = costs.gather(1, (best - 1).clamp_min(0).unsqueeze(-1))[:, 0]
+    high = costs.gather(1, (best + 1).clamp_max(steps - 1).unsqueeze(-1))[:, 0]
+    curvature = low + high - 2 * best_cost
+    inner = (best > 0) & (best < steps - 1) & (curvature > 1e-12)
+    shift = torch.where(inner, 0.5 * (low - high) / curvature.clamp_min(1e-12), torch.zeros_like(best_cost))
+    step = (offsets[-1] - offsets[0]) / max(1, steps - 1)
+    offset = offsets[best] + shift.clamp(-0.5, 0.5) * step
+    reference = costs[:, zero]
+    gain = (reference - best_cost) / reference.clamp_min(1e-30)
+    keep = gain > min_gain
+    return torch.where(keep, offset, torch.zeros_like(offset)), torch.where(keep, gain, torch.zeros_like(gain))
