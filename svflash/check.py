@@ -35,6 +35,8 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
+from svflash.config import output_path
+
 __all__ = ["CheckOptions", "command_check", "check_capture", "vertex_theta_h_range",
            "suggest_directions", "flash_snr_db", "fibonacci_sphere"]
 
@@ -43,9 +45,9 @@ __all__ = ["CheckOptions", "command_check", "check_capture", "vertex_theta_h_ran
 class CheckOptions:
     """Options of ``svflash check``."""
     capture: str = "???"
-    json: str = ""
+    json: str = output_path("file")
     mesh: str = ""
-    out: str = ""
+    out: str = output_path("dir")
     threshold_deg: float = field(default=10.0, metadata={"range": (0.0, 90.0)})
     directions: int = field(default=3, metadata={"range": (1, 32)})
     no_flash: str = ""
@@ -167,14 +169,14 @@ def _possible_brackets(plan) -> Dict[str, List[str]]:
 
 def _snr_pairs(plan, capture, no_flash_dir: Path) -> List[dict]:
     """SNR of every flash photo that has a no-flash photo of the same stem in ``no_flash_dir``."""
-    from svflash.io.capture import PHOTO_SUFFIXES, _read_file
+    from svflash.io.capture import _read_file, is_photo_file
     from svflash.io.exif import read_tags, relative_exposures
 
     if not no_flash_dir.is_dir():
         return []
     pairs = []
     index = {Path(name).stem: k for k, name in enumerate(capture.names)}
-    for path in sorted(p for p in no_flash_dir.iterdir() if p.suffix.lower() in PHOTO_SUFFIXES):
+    for path in sorted(p for p in no_flash_dir.iterdir() if is_photo_file(p)):
         k = index.get(path.stem)
         if k is None:
             pairs.append({"no_flash": path.name, "error": f"no photo named {path.stem}.* in images/ to pair with"})
@@ -244,8 +246,10 @@ def write_coverage_ply(path: Path, mesh: dict, minimum: np.ndarray, maximum: np.
     shape = trimesh.Trimesh(mesh["vertices"], mesh["faces"], process=False, vertex_colors=_theta_colours(minimum))
     for name, values in (("min_theta_h_deg", minimum), ("max_theta_h_deg", maximum)):
         shape.vertex_attributes[name] = np.where(np.isfinite(values), values, -1.0).astype(np.float32)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    shape.export(str(path))
+    from svflash.io.outputs import atomic_path
+
+    with atomic_path(path) as temporary:
+        shape.export(str(temporary))
 
 
 def write_coverage_png(path: Path, mesh: dict, coverage: dict, top: float = 45.0) -> None:
@@ -278,9 +282,13 @@ def write_coverage_png(path: Path, mesh: dict, coverage: dict, top: float = 45.0
     figure.suptitle(f"specular coverage: {coverage['lacking_fraction']:.0%} of vertices have no sample with "
                     f"θh ≤ {coverage['threshold_deg']:g}° (grey: never observed)\nred: suggested camera directions "
                     "(fraction of the lacking vertices each would cover)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    figure.savefig(path, dpi=100)
-    plt.close(figure)
+    from svflash.io.outputs import atomic_path
+
+    try:
+        with atomic_path(path) as temporary:
+            figure.savefig(temporary, dpi=100)
+    finally:
+        plt.close(figure)
 
 
 def check_capture(options: CheckOptions) -> tuple[dict, Optional[dict]]:
@@ -292,6 +300,7 @@ def check_capture(options: CheckOptions) -> tuple[dict, Optional[dict]]:
     from svflash.errors import UserError
     from svflash.io.capture import CaptureError, load_capture, plan_capture
     from svflash.io.colmap import ColmapError, find_model_dir, read_model
+    from svflash.io.outputs import check_output_path
     from svflash.io.result import load_mesh
 
     root = Path(options.capture)
@@ -299,9 +308,15 @@ def check_capture(options: CheckOptions) -> tuple[dict, Optional[dict]]:
         raise CaptureError(f"capture={root}: no such directory")
     if options.mesh and not Path(options.mesh).is_file():
         raise CaptureError(f"mesh={options.mesh}: no such file; give a mesh (.ply/.obj), e.g. a run's OUTPUT/mesh.ply")
+    mesh_path = Path(options.mesh) if options.mesh else root / "mesh.ply"
+    out = Path(options.out) if options.out else root / "check"
+    if mesh_path.is_file() and not options.out:
+        problem = check_output_path(out, "dir", "out")
+        if problem:
+            raise CaptureError(f"{problem} (the default out= of `svflash check` is inside the capture: pass out=DIR "
+                               "for the coverage maps)")
     report: dict = {"capture": str(root), "errors": [], "warnings": []}
-    plan = plan_capture(root)  # a bad capture.yaml / flash.yaml / tags stops here with the file and the fix
-    report["warnings"] += plan.notes
+    plan = plan_capture(root, report["errors"])  # what cannot be planned is listed, the rest still checked
     report["files"] = sum(len(files) for files in plan.groups.values())
     report["photos"] = len(plan.groups)
     report["brackets"] = {name: [f.name for f in files] for name, files in plan.groups.items() if len(files) > 1}
@@ -312,35 +327,42 @@ def check_capture(options: CheckOptions) -> tuple[dict, Optional[dict]]:
                                   "separate photos; set `brackets: auto` in capture.yaml to merge them")
     report["exposures"] = {name: {"relative_exposure": plan.exposures[name], "flash_gain": plan.flash_gain[name],
                                   **plan.tags[name].as_dict()} for name in plan.exposures}
-    model_dir = find_model_dir(root)
-    unregistered = []
-    if model_dir is None:
-        report["errors"].append(f"{root}: no COLMAP model in sparse/0")
-    else:
-        try:
+    planned = not report["errors"]
+    unregistered, posed = [], False
+    try:
+        model_dir = find_model_dir(root)
+        if model_dir is None:
+            report["errors"].append(f"{root}: no COLMAP model in sparse/0")
+        else:
             poses = read_model(model_dir)
             unregistered = [name for name, files in plan.groups.items() if not any(f.name in poses for f in files)]
-        except ColmapError as error:
-            report["errors"].append(str(error))
+            posed = bool(plan.groups) and not unregistered
+    except ColmapError as error:
+        report["errors"].append(str(error))
     report["unregistered"] = unregistered
     if unregistered:
         report["errors"].append(f"{len(unregistered)} photos have no pose: {', '.join(unregistered[:10])}")
     capture, coverage = None, None
-    if not report["errors"]:
+    if posed:
         try:
             capture = load_capture(root, dtype=torch.float64, progress=True, plan=plan)
         except UserError as error:
             report["errors"].append(str(error))
+    report["warnings"] += plan.notes
     if capture is not None:
         report["size"] = [capture.cameras.width, capture.cameras.height]
         report["saturated_fraction"] = _saturated_fractions(capture)
         no_flash_dir = Path(options.no_flash) if options.no_flash else root / "no_flash"
         report["flash_snr"] = _snr_pairs(plan, capture, no_flash_dir)
-        mesh_path = Path(options.mesh) if options.mesh else root / "mesh.ply"
-        if mesh_path.is_file():
-            mesh = load_mesh(mesh_path)
+        if mesh_path.is_file() and not planned:
+            report["warnings"].append("specular coverage not measured: fix the errors above first")
+        elif mesh_path.is_file():
+            try:
+                mesh = load_mesh(mesh_path)
+            except UserError as error:
+                report["errors"].append(str(error))
+                return report, None
             coverage = _coverage(capture, mesh, options.threshold_deg, options.directions)
-            out = Path(options.out) if options.out else root / "check"
             write_coverage_ply(out / "coverage.ply", mesh, coverage["min_theta_h_deg"], coverage["max_theta_h_deg"])
             write_coverage_png(out / "coverage.png", mesh, coverage)
             report["coverage"] = {key: value for key, value in coverage.items()
@@ -359,7 +381,8 @@ def _print_report(report: dict) -> None:
         lines.append(f"  brackets: {len(report['brackets'])} " +
                      ", ".join(f"{k} ({len(v)} files)" for k, v in list(report["brackets"].items())[:5]))
     exposures = [e["relative_exposure"] for e in report["exposures"].values()]
-    lines.append(f"  relative exposure: {min(exposures):.4g} .. {max(exposures):.4g}")
+    if exposures:
+        lines.append(f"  relative exposure: {min(exposures):.4g} .. {max(exposures):.4g}")
     if "saturated_fraction" in report:
         worst = sorted(report["saturated_fraction"].items(), key=lambda item: -item[1])[:3]
         lines.append("  saturated (in mask), worst: " + ", ".join(f"{n} {v:.2%}" for n, v in worst))
@@ -391,8 +414,9 @@ def command_check(arguments: List[str]) -> int:
     report, _ = check_capture(options)
     _print_report(report)
     if options.json:
-        Path(options.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(options.json).write_text(json.dumps(_json_ready(report), indent=1))
+        from svflash.io.outputs import write_text_atomic
+
+        write_text_atomic(options.json, json.dumps(_json_ready(report), indent=1))
     return 1 if report["errors"] else 0
 
 

@@ -10,7 +10,8 @@
     svflash check capture=DIR [json=FILE]
     svflash calibrate checkerboard=DIR balls=DIR ball_radius_mm=R [board=DIR] out=flash.yaml
 
-User mistakes (bad keys, values, files) print one error naming the key or file and exit 2.
+User mistakes (bad keys, values, files, paths that cannot be written) print one error naming
+the key or file and exit 2; Ctrl-C prints one line and exits 130.
 """
 from __future__ import annotations
 
@@ -21,6 +22,9 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import List, Optional
+
+from svflash.config import output_path
+from svflash.io.outputs import write_text_atomic
 
 __all__ = ["main"]
 
@@ -142,8 +146,9 @@ def _sweep_variants(overrides: List[str]) -> List[List[str]]:
     return variants
 
 
-def validate_run_overrides(overrides: List[str]) -> None:
-    """Compose and check the run config for every sweep value, before any work."""
+def validate_run_overrides(overrides: List[str]) -> list:
+    """Compose and check the run config for every sweep value, before any work; the composed
+    configs, one per variant (the first is the single run's)."""
     from hydra.errors import HydraException
     from omegaconf import OmegaConf
     from omegaconf.errors import OmegaConfBaseException
@@ -157,6 +162,7 @@ def validate_run_overrides(overrides: List[str]) -> None:
         variants = _sweep_variants(plain)
     except HydraException as error:
         raise ConfigError(f"cannot parse the overrides: {error}") from None
+    composed = []
     for variant in variants:
         try:
             cfg = _compose(variant)
@@ -176,6 +182,8 @@ def validate_run_overrides(overrides: List[str]) -> None:
         validate_fields(options)
         for kind in KINDS:
             stage_from_config(kind, groups[kind])
+        composed.append(cfg)
+    return composed
 
 
 def _explain_compose_error(error, overrides: List[str]) -> str:
@@ -215,41 +223,130 @@ def _unknown_key_message(key: str, overrides: List[str]) -> str:
     return f"unknown config key {key!r}{hint}"
 
 
+# Single runs are checked (and their capture loaded) before Hydra starts, so a refused run
+# leaves its output folder as it was; the job takes that check's result from here.
+_CHECKED_RUNS: dict = {}
+SWEEP_FAILURES = "SVFLASH_SWEEP_FAILURES"  # a folder where sweep jobs that fail leave their message
+
+
+def hydra_override(argument: str) -> str:
+    """``key=value`` in Hydra's override grammar: a value it cannot read unquoted (a path with
+    a space or a non-ASCII letter) is quoted, so `run` takes the paths `render` and `check` take."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    if argument.startswith("-") or "=" not in argument:
+        return argument
+    parser = OverridesParser.create()
+    key, value = argument.split("=", 1)
+    for candidate in [argument] + [f"{key}={quote}{value}{quote}" for quote in ("'", '"') if quote not in value]:
+        try:
+            parser.parse_override(candidate)
+            return candidate
+        except HydraException:
+            continue
+    return argument
+
+
+def _is_multirun(flags: List[str], overrides: List[str]) -> bool:
+    if "-m" in flags or "--multirun" in flags:
+        return True
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    with initialize_config_module(config_module="svflash_configs", version_base=None):
+        cfg = compose(config_name="config", overrides=overrides, return_hydra_config=True)
+    return str(cfg.hydra.mode) == "MULTIRUN"
+
+
 def _run_job(cfg) -> Optional[float]:
-    """The Hydra task: run one job; returns its best test RMSE (for sweepers)."""
+    """The Hydra task: run one job; returns its best test RMSE (for sweepers). A user error
+    stops a single run (exit 2); in a sweep it is reported and the other jobs go on."""
+    import os
+
     from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+    from omegaconf import OmegaConf
 
     from svflash.errors import UserError
+    from svflash.io.outputs import describe_os_error
+    from svflash.errors import INTERRUPTED
     from svflash.pipeline import run_pipeline
 
-    output = Path(HydraConfig.get().runtime.output_dir)
+    hydra_cfg = HydraConfig.get()
+    output = Path(hydra_cfg.runtime.output_dir)
+    checked = _CHECKED_RUNS.pop(str(output.resolve()), None)
+    start = checked[1] if checked and checked[0] == OmegaConf.to_container(cfg, resolve=True) else None
     try:
-        metrics = run_pipeline(cfg, output)
-    except UserError as error:
-        log.error("%s", error)  # into the run's log file
-        print(f"svflash: error: {error}", file=sys.stderr)
+        metrics = run_pipeline(cfg, output, start)
+    except (UserError, OSError) as error:
+        message = str(error) if isinstance(error, UserError) else describe_os_error(error)
+        log.error("%s", message)  # into the run's log file
+        if hydra_cfg.mode == RunMode.MULTIRUN:
+            name = f"job {hydra_cfg.job.num} ({hydra_cfg.job.override_dirname or 'no overrides'})"
+            print(f"svflash: error: {name}: {message}", file=sys.stderr)
+            failures = os.environ.get(SWEEP_FAILURES)
+            if failures:
+                Path(failures, f"{hydra_cfg.job.num}.txt").write_text(f"{name}: {message}")
+            return None
+        print(f"svflash: error: {message}", file=sys.stderr)
         raise SystemExit(2) from None
+    except KeyboardInterrupt:
+        log.error("%s", INTERRUPTED)
+        print(f"svflash: {INTERRUPTED}", file=sys.stderr)
+        raise SystemExit(130) from None
     values = [it.get("test_rmse") for it in metrics["iterations"] if it.get("test_rmse") is not None]
     return min(values) if values else None
 
 
 def command_run(arguments: List[str]) -> int:
+    import os
+    import tempfile
+
     import hydra
+    from omegaconf import OmegaConf
 
     from svflash.config import register_configs
+    from svflash.pipeline import check_run
 
+    arguments = [hydra_override(a) for a in arguments]
     flags, overrides = _split_run_arguments(arguments)
+    multirun = False
     if "--help" not in flags and "-h" not in flags and "--cfg" not in flags:
-        validate_run_overrides(overrides)
+        composed = validate_run_overrides(overrides)
+        multirun = _is_multirun(flags, overrides)
+        if multirun:
+            from svflash.io.capture import plan_capture
+            for capture in dict.fromkeys(str(cfg.capture) for cfg in composed):
+                plan_capture(capture)  # a capture every job would refuse stops the sweep before any job
+        else:
+            cfg = composed[0]
+            output = Path(cfg.output)
+            _CHECKED_RUNS[str(output.resolve())] = (OmegaConf.to_container(cfg, resolve=True), check_run(cfg, output))
     else:
         register_configs()
     task = hydra.main(version_base=None, config_path="pkg://svflash_configs", config_name="config")(_run_job)
     saved = sys.argv
     sys.argv = ["svflash run"] + arguments
+    failures = tempfile.mkdtemp(prefix="svflash_sweep_") if multirun else None
+    if failures:
+        os.environ[SWEEP_FAILURES] = failures
     try:
         task()
     finally:
         sys.argv = saved
+        _CHECKED_RUNS.clear()
+        if failures:
+            os.environ.pop(SWEEP_FAILURES, None)
+    if failures:
+        import shutil
+
+        messages = [path.read_text() for path in sorted(Path(failures).iterdir(), key=lambda p: int(p.stem))]
+        shutil.rmtree(failures, ignore_errors=True)
+        if messages:
+            shown = "; ".join(messages[:3]) + (f"; and {len(messages) - 3} more" if len(messages) > 3 else "")
+            return _fail(f"{len(messages)} sweep jobs failed (the others ran): {shown}")
     return 0
 
 
@@ -259,13 +356,14 @@ def command_run(arguments: List[str]) -> int:
 class RenderOptions:
     result: str = "???"
     cameras: str = ""
-    out: str = "???"
+    out: str = output_path("dir", "???")
     lights: str = ""
     flash: str = ""
     envmap: str = ""
     envmap_scale: float = dataclasses.field(default=1.0, metadata={"range": (0.0, None)})
     envmap_rotation_deg: float = 0.0
-    up: List[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 1.0])
+    up: List[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 1.0],
+                                        metadata={"length": 3, "range": (None, None)})
     samples: int = dataclasses.field(default=64, metadata={"range": (1, 1 << 16)})
     sampling: str = dataclasses.field(default="envmap", metadata={"choices": ("envmap", "mis")})
     shadows: bool = True
@@ -280,39 +378,46 @@ class RenderOptions:
     device: str = "auto"
     dtype: str = "float32"
     png: bool = True
-    exposure: float = 1.0
-    json: str = ""
+    exposure: float = dataclasses.field(default=1.0, metadata={"range": (0.0, None)})
+    json: str = output_path("file")
 
 
-def _read_lights(path: str) -> tuple[dict, list]:
+def _read_lights(path: str, dtype, device) -> tuple[dict, list]:
     """A lights file: per-image point lights ``{name: {position, intensity}}`` (returned
-    first) or a scene ``{"lights": [...]}`` for every view (returned second)."""
+    first, as name -> PointLight) or a scene ``{"lights": [...]}`` for every view (returned
+    second, the raw entries). Every entry is checked here, before any view is rendered."""
     from svflash.config import ConfigError
+    from svflash.render.relight import point_lights_from_json
 
     file = Path(path)
     try:
         data = json.loads(file.read_text())
     except FileNotFoundError:
         raise ConfigError(f"lights={path}: no such file") from None
-    except json.JSONDecodeError as error:
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise ConfigError(f"lights={path}: not valid JSON ({error})") from None
     if isinstance(data, dict) and isinstance(data.get("lights"), list):
         return {}, data["lights"]
     if not isinstance(data, dict):
         raise ConfigError(f"lights={path}: must map image names to {{\"position\": [x,y,z], \"intensity\": [r,g,b]}} "
                           "or be a scene file {\"lights\": [{\"type\": \"point\"|\"directional\"|\"envmap\", ...}]}")
-    for name, light in data.items():
-        if not isinstance(light, dict) or len(light.get("position", [])) != 3 or len(light.get("intensity", [])) != 3:
-            raise ConfigError(f"lights={path}: entry {name!r} needs position [x, y, z] and intensity [r, g, b]")
-    return data, []
+    return point_lights_from_json(data, path, dtype, device), []
+
+
+def _light_keys(name: str) -> tuple:
+    """The lights-file names that mean image ``name``: itself, ``<stem>.exr`` and ``<stem>``."""
+    stem = Path(name).stem
+    return name, f"{stem}.exr", stem
 
 
 def _light_for(lights: dict, name: str):
-    stem = Path(name).stem
-    for key in (name, f"{stem}.exr", stem):
-        if key in lights:
-            return lights[key]
-    return None
+    return next((lights[key] for key in _light_keys(name) if key in lights), None)
+
+
+def _unmatched_lights(lights: dict, names: List[str]) -> List[str]:
+    """Names of a per-image lights file that match no view (a typo lights nothing)."""
+    known = {key for name in names for key in _light_keys(name)}
+    return [name for name in lights if name not in known]
 
 
 def command_render(arguments: List[str]) -> int:
@@ -339,6 +444,9 @@ def command_render(arguments: List[str]) -> int:
     device = resolve_device(options.device)
     dtype = getattr(torch, options.dtype)
     state, _ = load_result(options.result, dtype=dtype, device=device)
+    if state.basis is None:
+        raise ConfigError(f"result={options.result}: has no basis.json and no weights; `svflash render` needs a "
+                          "result with reflectance (a run with the brdf and weights stages)")
     if options.turntable:
         views, model_dir = turntable_views(state.vertices, options.turntable, options.resolution,
                                            options.elevation_deg, options.fov_deg, options.up, dtype, device), None
@@ -347,7 +455,11 @@ def command_render(arguments: List[str]) -> int:
         views = [(name, torch.as_tensor(pose.intrinsics, dtype=dtype, device=device),
                   torch.as_tensor(pose.world_to_camera, dtype=dtype, device=device), pose.width, pose.height)
                  for name, pose in sorted(read_model(model_dir).items())]
-    per_image, scene = _read_lights(options.lights) if options.lights else ({}, [])
+    per_image, scene = _read_lights(options.lights, dtype, device) if options.lights else ({}, [])
+    unmatched = _unmatched_lights(per_image, [name for name, *_ in views])
+    if unmatched:
+        log.warning("lights=%s: %s match no camera's image name; those lights are not used", options.lights,
+                    ", ".join(unmatched[:5]) + (f" and {len(unmatched) - 5} more" if len(unmatched) > 5 else ""))
     scene_lights = lights_from_json(scene, options.lights, dtype, device, options.up) if scene else []
     if options.envmap:
         scene_lights.append(load_envmap(options.envmap, options.envmap_scale, options.envmap_rotation_deg,
@@ -379,15 +491,12 @@ def command_render(arguments: List[str]) -> int:
                                         samplers=samplers, sampling=options.sampling,
                                         progress=len(views) == 1)
             else:
-                light_spec = _light_for(per_image, name)
-                if light_spec is None:
+                light = _light_for(per_image, name)
+                if light is None:
                     rotation, translation = world_to_camera[:3, :3], world_to_camera[:3, 3]
                     local = torch.as_tensor(flash["position"], dtype=dtype, device=device)
                     position = rotation.T @ (local - translation)
                     light = PointLight(position, torch.as_tensor(flash["intensity"], dtype=dtype, device=device))
-                else:
-                    light = PointLight(torch.as_tensor(light_spec["position"], dtype=dtype, device=device),
-                                       torch.as_tensor(light_spec["intensity"], dtype=dtype, device=device))
                 image, _ = render_view(state, intrinsics, world_to_camera, width, height, light,
                                        rasterizer=rasterizers[size])
             array = image.permute(1, 2, 0).cpu().numpy()
@@ -406,7 +515,7 @@ def command_render(arguments: List[str]) -> int:
         summary["gif"] = str(out / "turntable.gif")
     print(f"rendered {len(written)} views into {out}")
     if options.json:
-        Path(options.json).write_text(json.dumps(summary, indent=1))
+        write_text_atomic(options.json, json.dumps(summary, indent=1))
     return 0
 
 
@@ -427,7 +536,7 @@ def command_synth(arguments: List[str]) -> int:
     print(f"wrote a synthetic capture of {summary['photos']} photos ({summary['vertices']} vertices) "
           f"to {summary['out']}; ground truth in {summary['out']}/ground_truth")
     if options.json:
-        Path(options.json).write_text(json.dumps(summary, indent=1))
+        write_text_atomic(options.json, json.dumps(summary, indent=1))
     return 0
 
 
@@ -435,7 +544,7 @@ def command_synth(arguments: List[str]) -> int:
 
 @dataclass
 class PluginsOptions:
-    json: str = ""
+    json: str = output_path("file")
 
 
 def command_plugins(arguments: List[str]) -> int:
@@ -455,7 +564,7 @@ def command_plugins(arguments: List[str]) -> int:
     for failure in failures:
         print(f"\nplugin {failure.entry_point!r} from {failure.distribution} failed to load: {failure.error}")
     if options.json:
-        Path(options.json).write_text(json.dumps({
+        write_text_atomic(options.json, json.dumps({
             "stages": [{"kind": s.kind, "name": s.name, "distribution": s.distribution, "source": s.source,
                         "summary": s.summary} for s in stages],
             "failed": [{"entry_point": f.entry_point, "distribution": f.distribution, "error": f.error}
@@ -490,11 +599,19 @@ def main(argv: Optional[List[str]] = None) -> int:
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s] %(message)s", datefmt="%H:%M:%S")
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
     from svflash.errors import UserError
+    from svflash.io.outputs import describe_os_error
 
     try:
         return HANDLERS[command](arguments)
     except UserError as error:
         return _fail(str(error))
+    except OSError as error:  # a path that cannot be written or read (full disk, read-only, ...)
+        return _fail(describe_os_error(error))
+    except KeyboardInterrupt:
+        from svflash.errors import INTERRUPTED
+
+        print(f"svflash: {INTERRUPTED if command == 'run' else 'interrupted'}", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -10,17 +10,20 @@ metadata (``field(default=1.0, metadata={"range": (0.1, 4.0)})``) and are checke
 from __future__ import annotations
 
 from svflash.errors import UserError
+from svflash.registry import KINDS
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, field
 from typing import Any, List, Optional
 
 __all__ = ["ConfigError", "PipelineConfig", "RunConfig", "SKIP", "validate_fields", "register_configs",
-           "stage_config", "choices", "value_range"]
+           "stage_config", "choices", "value_range", "output_path"]
 
 SKIP = "none"
 OPTIONAL_KINDS = ("brdf", "weights", "normals", "geometry")
+LOOP_KINDS = KINDS[1:]  # the kinds an iteration may run (init runs once, before the loop)
 
 
 class ConfigError(UserError, ValueError):
@@ -38,6 +41,12 @@ def value_range(default, low=None, high=None, help: str = ""):
     return field(default=default, metadata={"range": (low, high), "help": help})
 
 
+def output_path(kind: str = "file", default: str = "", help: str = ""):
+    """A path field naming an output ``kind`` ``"file"`` or ``"dir"``, checked to be writable
+    before any work (``""``: not given)."""
+    return field(default=default, metadata={"output": kind, "help": help})
+
+
 def _describe_range(low, high) -> str:
     if low is not None and high is not None:
         return f"between {low} and {high}"
@@ -45,7 +54,12 @@ def _describe_range(low, high) -> str:
 
 
 def validate_fields(cfg: Any, prefix: str = "") -> None:
-    """Check ranges, choices and types of a config dataclass instance (recursively)."""
+    """Check ranges, choices, types and output paths of a config dataclass instance (recursively).
+
+    Field metadata: ``choices``; ``item_choices`` (the values a list's elements may take); ``range`` ``(low, high)`` inclusive, None = unbounded (a list's
+    every element); ``positive`` (> 0, a list's every element); ``length``, ``min_length`` (of a list);
+    ``output`` ``"file"`` or ``"dir"``: a path that must be writable (checked before any work,
+    nothing is created; ``""`` means not given)."""
     hints = typing.get_type_hints(type(cfg))
     for f in dataclasses.fields(cfg):
         key = f"{prefix}.{f.name}" if prefix else f.name
@@ -56,12 +70,44 @@ def validate_fields(cfg: Any, prefix: str = "") -> None:
         allowed = f.metadata.get("choices")
         if allowed is not None and value not in allowed:
             raise ConfigError(f"{key}={value!r} is not allowed; choose one of: {', '.join(map(str, allowed))}")
-        bounds = f.metadata.get("range")
-        if bounds is not None and value is not None:
-            low, high = bounds
-            if (low is not None and value < low) or (high is not None and value > high):
-                raise ConfigError(f"{key}={value!r} is out of range; it must be {_describe_range(low, high)}")
+        each = f.metadata.get("item_choices")
+        unknown = [item for item in (value or []) if item not in each] if each is not None else []
+        if unknown:
+            raise ConfigError(f"{key}: {unknown[0]!r} is not allowed; use some of: {', '.join(map(str, each))}")
         _check_type(key, value, hints.get(f.name))
+        _check_values(key, value, f.metadata)
+        kind = f.metadata.get("output")
+        if kind and value:
+            from svflash.io.outputs import check_output_path
+            problem = check_output_path(value, kind, key)
+            if problem:
+                raise ConfigError(problem)
+
+
+def _check_values(key: str, value, metadata) -> None:
+    """``range``, ``positive`` and ``length`` of a number or of every number of a list."""
+    items = list(value) if isinstance(value, (list, tuple)) else [value]
+    length = metadata.get("length")
+    if length is not None and len(items) != length:
+        raise ConfigError(f"{key}={value!r} must be a list of {length} numbers")
+    if len(items) < metadata.get("min_length", 0):
+        raise ConfigError(f"{key}={value!r} must hold at least {metadata['min_length']} value")
+    bounds = metadata.get("range")
+    positive = metadata.get("positive")
+    subject = "every value" if isinstance(value, (list, tuple)) else "it"
+    for item in items:
+        if item is None or (bounds is None and not positive):
+            continue
+        if isinstance(item, bool) or not isinstance(item, (int, float)):
+            raise ConfigError(f"{key}={value!r} must hold numbers")
+        if not math.isfinite(item):
+            raise ConfigError(f"{key}={value!r} must be finite")
+        if positive and not item > 0:
+            raise ConfigError(f"{key}={value!r} is out of range; {subject} must be > 0")
+        if bounds is not None:
+            low, high = bounds
+            if (low is not None and item < low) or (high is not None and item > high):
+                raise ConfigError(f"{key}={value!r} is out of range; {subject} must be {_describe_range(low, high)}")
 
 
 def _check_type(key: str, value, hint) -> None:
@@ -79,7 +125,9 @@ def _check_type(key: str, value, hint) -> None:
 @dataclass
 class PipelineConfig:
     """How the stages are run."""
-    stages: List[str] = field(default_factory=lambda: ["observe", "brdf", "weights", "normals", "geometry"])
+    stages: List[str] = field(default_factory=lambda: ["observe", "brdf", "weights", "normals", "geometry"],
+                              metadata={"item_choices": LOOP_KINDS,
+                                        "help": "the stage kinds of one iteration, in order"})
     max_iterations: int = value_range(3, 1, 1000, help="alternation iterations at most")
     test_fraction: float = value_range(0.1, 0.0, 0.9, help="fraction of photos held out")
     split_seed: int = 0
@@ -94,7 +142,7 @@ class PipelineConfig:
 class RunConfig:
     """The root config of ``svflash run``."""
     capture: str = "???"
-    output: str = "???"
+    output: str = field(default="???", metadata={"output": "dir"})
     device: str = choices("auto", "cpu", "cuda")
     dtype: str = choices("float32", "float64")
     seed: int = 0
@@ -150,6 +198,10 @@ def stage_from_config(kind: str, node) -> Optional[object]:
     if name == SKIP:
         return None
     cls = registry.get_stage(kind, name)
+    unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls.Config)})
+    if unknown:
+        allowed = ", ".join([f.name for f in dataclasses.fields(cls.Config)] + ["name"])
+        raise ConfigError(f"unknown config key '{kind}.{unknown[0]}'; allowed keys there: {allowed}")
     config = cls.Config(**values)
     validate_fields(config, kind)
     return cls(config)

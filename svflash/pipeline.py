@@ -10,21 +10,38 @@ loop stops when the test RMSE rises (the best iteration's state is kept) or at
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import logging
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, Optional
 
 import torch
 
+from svflash.errors import UserError
 from svflash.types import Capture, State
 
-__all__ = ["split_photos", "resolve_device", "run_pipeline", "CHECKPOINT_DIR"]
+__all__ = ["split_photos", "resolve_device", "run_pipeline", "check_run", "RunStart", "RunError",
+           "run_fingerprint", "fingerprint_difference", "CHECKPOINT_DIR", "FINGERPRINT_FILE", "RUN_OUTPUTS"]
 
 log = logging.getLogger("svflash")
 CHECKPOINT_DIR = "checkpoints"
+FINGERPRINT_FILE = "fingerprint.json"
+# What `svflash run` writes into its output (removed when a run starts afresh there); svflash.log
+# (appended by every invocation) and Hydra's .hydra/ are not results.
+RUN_OUTPUTS = ("metrics.json", "mesh.ply", "basis.json", "init_mesh.ply", "iterations.png", "report.html",
+               "config.yaml", FINGERPRINT_FILE, CHECKPOINT_DIR, "sfm")
+# Outputs that hold work: an output folder with one of them resumes only a run of the same fingerprint.
+PROGRESS_FILES = ("metrics.json", "mesh.ply", "basis.json", f"{CHECKPOINT_DIR}/latest.pt")
+# Config keys that do not change the result (left out of the fingerprint).
+NEUTRAL_KEYS = ("capture", "output", "progress", "pipeline.resume")
+
+
+class RunError(UserError):
+    """An output folder cannot be used for this run; the message names it and the fix."""
 
 
 def split_photos(count: int, test_fraction: float, seed: int) -> torch.Tensor:
@@ -65,23 +82,202 @@ def _summarise_info(info: dict) -> dict:
 
 
 def _checkpoint(output: Path, state: State, metrics: dict, best: Optional[State]) -> None:
-    directory = output / CHECKPOINT_DIR
-    directory.mkdir(parents=True, exist_ok=True)
+    """``checkpoints/latest.pt``, written whole or not at all (serialised in memory first, so a
+    full disk is an ``OSError`` naming the file and leaves nothing behind)."""
+    from svflash.io.outputs import write_bytes_atomic
+
     payload = {"state": dataclasses.replace(state, observations=None), "metrics": metrics,
                "best": None if best is None else dataclasses.replace(best, observations=None)}
-    temporary = directory / "latest.pt.tmp"
-    torch.save(payload, temporary)
-    temporary.replace(directory / "latest.pt")
+    buffer = io.BytesIO()
+    torch.save(payload, buffer)
+    write_bytes_atomic(output / CHECKPOINT_DIR / "latest.pt", buffer.getvalue())
 
 
 def _load_checkpoint(output: Path, device, dtype):
     path = output / CHECKPOINT_DIR / "latest.pt"
     if not path.is_file():
         return None
-    payload = torch.load(path, weights_only=False, map_location=device)
-    state = payload["state"].to(device, dtype)
-    best = payload["best"].to(device, dtype) if payload["best"] is not None else None
-    return state, payload["metrics"], best
+    try:
+        payload = torch.load(path, weights_only=False, map_location=device)
+        state = payload["state"].to(device, dtype)
+        best = payload["best"].to(device, dtype) if payload["best"] is not None else None
+        metrics = payload["metrics"]
+    except Exception as error:  # noqa: BLE001 - any unreadable checkpoint is the same user problem
+        reason = (str(error).splitlines() or [""])[0][:120]
+        raise RunError(f"{path}: the checkpoint cannot be read ({type(error).__name__}: {reason}); rerun with "
+                       "pipeline.resume=false to start again (or use a new output=)") from None
+    return state, metrics, best
+
+
+def run_fingerprint(cfg, plan) -> dict:
+    """What a result depends on: the resolved config without ``NEUTRAL_KEYS``, and the
+    capture's input files (``capture_inputs``) with their sizes and modification times."""
+    from omegaconf import OmegaConf
+
+    from svflash.io.capture import capture_inputs
+
+    config = OmegaConf.to_container(cfg, resolve=True) if not isinstance(cfg, dict) else dict(cfg)
+    for dotted in NEUTRAL_KEYS:
+        *parents, last = dotted.split(".")
+        node = config
+        for parent in parents:
+            node = node.get(parent, {}) if isinstance(node, dict) else {}
+        if isinstance(node, dict):
+            node.pop(last, None)
+    files = {}
+    for path in capture_inputs(plan):
+        stat = path.stat()
+        files[path.relative_to(plan.root).as_posix()] = [stat.st_size, stat.st_mtime_ns]
+    return {"format": "svflash-fingerprint", "version": 1, "config": config, "capture": files}
+
+
+def _flatten(tree, prefix: str = "") -> dict:
+    if not isinstance(tree, dict):
+        return {prefix: tree}
+    flat = {}
+    for key, value in tree.items():
+        flat.update(_flatten(value, f"{prefix}.{key}" if prefix else str(key)))
+    return flat
+
+
+def fingerprint_difference(stored: dict, current: dict) -> Optional[str]:
+    """What differs between two fingerprints, in a few words (None when they are equal)."""
+    old, new = _flatten(stored.get("config", {})), _flatten(current.get("config", {}))
+    changed = [f"{key}: {old.get(key, '(unset)')} -> {new.get(key, '(unset)')}" for key in sorted(set(old) | set(new))
+               if old.get(key) != new.get(key)]
+    if changed:
+        return "config " + "; ".join(changed[:3]) + (f" and {len(changed) - 3} more" if len(changed) > 3 else "")
+    old, new = stored.get("capture", {}), current.get("capture", {})
+    notes = []
+    for label, names in (("changed", [n for n in new if n in old and list(old[n]) != list(new[n])]),
+                         ("added", [n for n in new if n not in old]), ("removed", [n for n in old if n not in new])):
+        if names:
+            notes.append(f"{len(names)} {label} ({', '.join(sorted(names)[:3])}{' ...' if len(names) > 3 else ''})")
+    return ("capture files " + ", ".join(notes)) if notes else None
+
+
+def _read_fingerprint(output: Path) -> dict:
+    path = output / FINGERPRINT_FILE
+    fix = "use a new output=DIR, or pipeline.resume=false to start again in it"
+    if not path.is_file():
+        raise RunError(f"{output}: holds a run without {FINGERPRINT_FILE} (the record of its config and capture: "
+                       f"an older svflash made it); {fix}")
+    try:
+        stored = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise RunError(f"{path}: cannot be read ({error}); {fix}") from None
+    if not isinstance(stored, dict) or stored.get("format") != "svflash-fingerprint":
+        raise RunError(f"{path}: not an svflash fingerprint; {fix}")
+    return stored
+
+
+def resume_decision(output: Path, fingerprint: dict, resume: bool) -> bool:
+    """Whether this run continues the one in ``output`` (True) or starts afresh (False). A
+    folder holding work (``PROGRESS_FILES``) resumes only a run of the same fingerprint;
+    another one is an error telling to use a new output or ``pipeline.resume=false``."""
+    if not resume or not any((output / name).exists() for name in PROGRESS_FILES):
+        return False
+    difference = fingerprint_difference(_read_fingerprint(output), fingerprint)
+    if difference:
+        raise RunError(f"{output}: holds a run of another config or capture ({difference}); use a new output=DIR, "
+                       "or pipeline.resume=false to start again in it")
+    return True
+
+
+class _HeldWarnings(logging.Handler):
+    """Keeps the ``svflash`` logger's warnings while the checks run (before Hydra sets up the
+    run's log file), so that ``run_pipeline`` logs them into it."""
+
+    def __init__(self):
+        super().__init__(logging.WARNING)
+        self.messages: list = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.messages.append(record.getMessage())
+
+    def __enter__(self):
+        self.propagate = log.propagate
+        log.addHandler(self)
+        log.propagate = False
+        return self
+
+    def __exit__(self, *_):
+        log.removeHandler(self)
+        log.propagate = self.propagate
+
+
+@dataclass
+class RunStart:
+    """What the checks before any work found (``check_run``).
+
+    Attributes:
+        stages: kind -> the stage instance (None for ``none``).
+        plan: the capture's plan (files, flash, options; no pixels).
+        fingerprint: ``run_fingerprint`` of this config and capture.
+        resume: whether the output holds this run to continue (else it starts afresh).
+        capture: the loaded and checked capture when it has poses (None when the init stage
+            must pose it first, e.g. SfM).
+        warnings: what the checks warned about (logged by ``run_pipeline``).
+    """
+    stages: dict
+    plan: object
+    fingerprint: dict
+    resume: bool
+    capture: Optional[Capture] = None
+    warnings: list = dataclasses.field(default_factory=list)
+
+
+def build_stages(cfg) -> dict:
+    """kind -> stage instance (None for a skipped kind); init and observe are required."""
+    from svflash.config import ConfigError, stage_from_config
+    from svflash.registry import KINDS
+
+    stages = {kind: stage_from_config(kind, cfg[kind]) for kind in KINDS}
+    for kind in ("init", "observe"):
+        if stages[kind] is None:
+            raise ConfigError(f"{kind}=none is not allowed: every run needs an {kind} stage")
+    return stages
+
+
+def check_run(cfg, output: Path, load: bool = True) -> RunStart:
+    """Every check that can run before any work: the stages' configs, the capture's plan
+    (flash.yaml, capture.yaml, photos, tags), the output folder against the resume
+    fingerprint, and, when the capture has poses and ``load``, its photos, masks and poses."""
+    from svflash.io.capture import load_capture, plan_capture
+    from svflash.io.colmap import find_model_dir
+
+    output = Path(output)
+    stages = build_stages(cfg)
+    with _HeldWarnings() as held:
+        plan = plan_capture(cfg.capture)
+        fingerprint = run_fingerprint(cfg, plan)
+        resume = resume_decision(output, fingerprint, bool(cfg.pipeline.resume))
+        capture = None
+        if load and find_model_dir(plan.root) is not None:
+            capture = load_capture(plan.root, dtype=getattr(torch, cfg.dtype), device=resolve_device(cfg.device),
+                                   progress=cfg.progress, plan=plan)
+    return RunStart(stages, plan, fingerprint, resume, capture, held.messages)
+
+
+def _clear_run_outputs(output: Path) -> None:
+    """Remove an earlier run's outputs (``RUN_OUTPUTS``) so a fresh start leaves none stale."""
+    import shutil
+
+    for name in RUN_OUTPUTS:
+        path = output / name
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path)
+        elif path.exists() or path.is_symlink():
+            path.unlink()
+
+
+def _finished_metrics(output: Path) -> Optional[dict]:
+    """The metrics of a finished result in ``output`` (metrics.json is written last), else None."""
+    try:
+        metrics = json.loads((output / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return metrics if isinstance(metrics, dict) and metrics.get("stopped") else None
 
 
 def mean_normal_angle(state: State) -> float:
@@ -109,12 +305,22 @@ def _photometric(state: State, capture: Capture, progress: bool) -> Dict[str, Op
     if state.basis is None or state.weights is None:
         return {"train_rmse": None, "test_rmse": None, "test_psnr_db": None}
     train = photometric_error(state, capture, capture.train, progress=progress)
-    result = {"train_rmse": train["rmse"], "test_rmse": None, "test_psnr_db": None,
-              "train_psnr_db": train["psnr_db"]}
+    result = {"train_rmse": _measured(train["rmse"], "training"), "test_rmse": None, "test_psnr_db": None,
+              "train_psnr_db": _measured(train["psnr_db"], None)}
     if capture.test.any():
         test = photometric_error(state, capture, capture.test, progress=progress)
-        result.update(test_rmse=test["rmse"], test_psnr_db=test["psnr_db"])
+        result.update(test_rmse=_measured(test["rmse"], "held-out"), test_psnr_db=_measured(test["psnr_db"], None))
     return result
+
+
+def _measured(value: float, which: Optional[str]) -> Optional[float]:
+    """A finite metric, or None (NaN: no pixel to compare, said once as a warning for ``which``)."""
+    if math.isfinite(value):
+        return value
+    if which and math.isnan(value):
+        log.warning("no %s pixel is both inside a mask and unclipped: no %s RMSE (check the masks and the "
+                    "saturation)", which, which)
+    return None if math.isnan(value) else value
 
 
 def patience_spent(iteration: int, best_iteration: int, patience: int) -> bool:
@@ -122,8 +328,14 @@ def patience_spent(iteration: int, best_iteration: int, patience: int) -> bool:
     return iteration - best_iteration >= patience
 
 
-def run_pipeline(cfg, output: Path) -> dict:
+def run_pipeline(cfg, output: Path, start: Optional[RunStart] = None) -> dict:
     """Run the configured reconstruction and write its outputs into ``output``.
+
+    Nothing in ``output`` is touched before the checks of ``check_run`` pass (``start``: their
+    result when the caller ran them already). A fresh start removes an earlier run's outputs;
+    a resume continues from the last checkpoint, or returns at once when the result is
+    finished. Every file is written atomically; ``config.yaml`` and ``fingerprint.json`` once,
+    when a run starts.
 
     Args:
         cfg: the composed run config (``svflash.config.RunConfig`` layout, DictConfig).
@@ -132,36 +344,44 @@ def run_pipeline(cfg, output: Path) -> dict:
     """
     from omegaconf import OmegaConf
 
-    from svflash.config import stage_from_config
     from svflash.io.capture import load_capture
-    from svflash.io.result import save_result
-    from svflash.registry import KINDS
-
+    from svflash.io.outputs import write_text_atomic
+    from svflash.io.result import save_mesh, save_result
     from svflash.progress import set_enabled
 
     output = Path(output)
-    output.mkdir(parents=True, exist_ok=True)
     set_enabled(cfg.progress)
     torch.manual_seed(cfg.seed)
     device = resolve_device(cfg.device)
     dtype = getattr(torch, cfg.dtype)
-    stages = {kind: stage_from_config(kind, cfg[kind]) for kind in KINDS}
-    for kind in ("init", "observe"):
-        if stages[kind] is None:
-            from svflash.config import ConfigError
-            raise ConfigError(f"{kind}=none is not allowed: every run needs an {kind} stage")
-    (output / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
-
+    start = start if start is not None else check_run(cfg, output)
+    stages = start.stages
+    for message in start.warnings:
+        log.warning("%s", message)
     started = time.perf_counter()
+    if start.resume:
+        finished = _finished_metrics(output)
+        if finished is not None:
+            log.info("%s already holds the finished result of this config and capture; nothing to do "
+                     "(pipeline.resume=false starts again)", output)
+            return finished
+    else:
+        _clear_run_outputs(output)
+        write_text_atomic(output / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+        write_text_atomic(output / FINGERPRINT_FILE, json.dumps(start.fingerprint, indent=1))
+
     capture_dir = type(stages["init"]).prepare(cfg.capture, output, stages["init"].cfg, cfg.progress)
-    capture = load_capture(capture_dir, dtype=dtype, device=device, progress=cfg.progress)
+    if start.capture is not None and Path(capture_dir) == Path(start.plan.root):
+        capture = start.capture
+    else:
+        capture = load_capture(capture_dir, dtype=dtype, device=device, progress=cfg.progress)
     capture = capture.with_split(split_photos(len(capture), cfg.pipeline.test_fraction, cfg.pipeline.split_seed))
     train_capture = capture.subset(capture.train)
     log.info("capture %s: %d photos (%d train, %d test), %dx%d, on %s/%s", cfg.capture, len(capture),
              int(capture.train.sum()), int(capture.test.sum()), capture.cameras.width, capture.cameras.height,
              device, cfg.dtype)
 
-    resumed = _load_checkpoint(output, device, dtype) if cfg.pipeline.resume else None
+    resumed = _load_checkpoint(output, device, dtype) if start.resume else None
     if resumed is not None:
         state, metrics, best = resumed
         log.info("resuming from %s after iteration %d", output / CHECKPOINT_DIR, state.iteration)
@@ -173,10 +393,10 @@ def run_pipeline(cfg, output: Path) -> dict:
         tick = time.perf_counter()
         state = stages["init"](train_capture, None)
         metrics["init"] = {"seconds": time.perf_counter() - tick, **_summarise_info(state.info)}
-        from svflash.io.result import save_mesh
         save_mesh(output / "init_mesh.ply", state.vertices, state.faces)
         log.info("init=%s: %d vertices, %d faces (%.1f s)", stages["init"].name, state.num_vertices,
                  len(state.faces), metrics["init"]["seconds"])
+    earlier_seconds = float(metrics.get("seconds_total") or 0.0)  # the invocations before this one
 
     best_test = min((it["test_rmse"] for it in metrics["iterations"] if it.get("test_rmse") is not None),
                     default=math.inf)
@@ -209,8 +429,9 @@ def run_pipeline(cfg, output: Path) -> dict:
         test_rmse = record.get("test_rmse")
         if test_rmse is not None:
             log.info("iteration %d: train RMSE %.5g, test RMSE %.5g (test PSNR %.2f dB)", record["iteration"],
-                     record["train_rmse"], test_rmse, record["test_psnr_db"])
-        if test_rmse is None or test_rmse <= best_test:
+                     record["train_rmse"] if record["train_rmse"] is not None else math.nan, test_rmse,
+                     record["test_psnr_db"] if record["test_psnr_db"] is not None else math.nan)
+        if test_rmse is None or test_rmse <= best_test or best is None:
             best, best_test = state, (test_rmse if test_rmse is not None else best_test)
         elif cfg.pipeline.stop_when_test_rises:
             if patience_spent(record["iteration"], best.iteration, cfg.pipeline.patience):
@@ -221,17 +442,18 @@ def run_pipeline(cfg, output: Path) -> dict:
                 log.info("test RMSE rose at iteration %d (best: iteration %d); going on (pipeline.patience=%d)",
                          record["iteration"], best.iteration, cfg.pipeline.patience)
         metrics["stopped"] = stopped
+        metrics["seconds_total"] = earlier_seconds + time.perf_counter() - started
         _checkpoint(output, state, metrics, best)
     if stopped is None:
         metrics["stopped"] = {"reason": "max_iterations", "iteration": state.iteration,
                               "best_iteration": (best or state).iteration}
     final = state if cfg.pipeline.keep == "last" or best is None else best
     metrics["best_iteration"] = final.iteration
-    metrics["seconds_total"] = metrics.get("seconds_total", 0.0) + time.perf_counter() - started
+    metrics["seconds_total"] = earlier_seconds + time.perf_counter() - started
     save_result(output, final)
-    (output / "metrics.json").write_text(json.dumps(_json_ready(metrics), indent=1))
     from svflash.plots import plot_iterations
     plot_iterations(metrics, output / "iterations.png")
+    write_text_atomic(output / "metrics.json", json.dumps(_json_ready(metrics), indent=1))  # last: marks it finished
     log.info("wrote %s (mesh.ply%s, metrics.json, config.yaml) in %.1f s", output,
              ", basis.json" if final.basis is not None else "", metrics["seconds_total"])
     return metrics

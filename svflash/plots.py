@@ -41,6 +41,10 @@ def plot_iterations(metrics: dict, path: str | Path) -> Path:
         axis.xaxis.set_major_locator(MaxNLocator(integer=True))
         axis.grid(alpha=0.3)
     path = Path(path)
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
+    from svflash.io.outputs import atomic_path
+    try:
+        with atomic_path(path) as temporary:
+            figure.savefig(temporary, dpi=110)
+    finally:
+        plt.close(figure)
     return path

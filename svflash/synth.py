@@ -16,6 +16,7 @@ import numpy as np
 import torch
 import yaml
 
+from svflash.config import choices, output_path, value_range
 from svflash.geometry.mesh import vertex_normals
 from svflash.types import Cameras, Capture, Flash, State
 
@@ -27,24 +28,25 @@ PROCEDURAL_SHAPES = ("sphere", "bumpy_sphere", "torus", "twisted_box")
 
 @dataclass
 class SynthOptions:
-    """Options of ``svflash synth`` (also its ``key=value`` arguments)."""
+    """Options of ``svflash synth`` (also its ``key=value`` arguments; ranges checked before any work)."""
     mesh: str = "bumpy_sphere"
-    out: str = "???"
-    num_photos: int = 24
-    resolution: int = 256
-    num_basis: int = 3
-    size: float = 0.1
-    distance: float = 0.35
-    fov_degrees: float = 30.0
-    flash_offset: List[float] = field(default_factory=lambda: [0.02, 0.0, 0.0])
-    flash_intensity: float = 0.06
-    noise: float = 0.005
-    exposures: List[float] = field(default_factory=lambda: [1.0])
-    format: str = "exr"
-    subdivisions: int = 5
+    out: str = output_path("dir", "???")
+    num_photos: int = value_range(24, 1, 100000)
+    resolution: int = value_range(256, 8, 8192)
+    num_basis: int = value_range(3, 1, 64)
+    size: float = field(default=0.1, metadata={"positive": True})
+    distance: float = field(default=0.35, metadata={"positive": True})
+    fov_degrees: float = value_range(30.0, 1.0, 170.0)
+    flash_offset: List[float] = field(default_factory=lambda: [0.02, 0.0, 0.0],
+                                      metadata={"length": 3, "range": (None, None)})
+    flash_intensity: float = field(default=0.06, metadata={"positive": True})
+    noise: float = value_range(0.005, 0.0, None)
+    exposures: List[float] = field(default_factory=lambda: [1.0], metadata={"positive": True, "min_length": 1})
+    format: str = choices("exr", "png16", "png8")
+    subdivisions: int = value_range(5, 0, 7)
     seed: int = 0
     half: bool = False
-    json: str = ""
+    json: str = output_path("file")
 
 
 def procedural_mesh(shape: str, subdivisions: int = 5) -> tuple[np.ndarray, np.ndarray]:
@@ -163,12 +165,14 @@ def make_capture(options: SynthOptions, progress: bool = True) -> dict:
 
     from svflash.io.colmap import write_model
     from svflash.io.images import write_exr, write_png
+    from svflash.io.outputs import write_text_atomic
     from svflash.io.result import save_mesh, save_result
     from svflash.render.rasterize import Rasterizer
     from svflash.render.shade import flash_light, render_view
 
-    if options.format not in ("exr", "png16", "png8"):
-        raise ValueError(f"format={options.format!r}; choose exr, png16 or png8")
+    from svflash.config import validate_fields
+
+    validate_fields(options)
     out = Path(options.out)
     vertices, faces = load_synth_mesh(options.mesh, options.size, options.subdivisions)
     state = ground_truth_state(vertices, faces, options.num_basis, options.seed)
@@ -213,14 +217,14 @@ def make_capture(options: SynthOptions, progress: bool = True) -> dict:
                 brackets[names[k]] = members
     write_model(out / "sparse" / "0", file_names, cameras.intrinsics.numpy(), cameras.world_to_camera.numpy(),
                 options.resolution, options.resolution)
-    (out / "flash.yaml").write_text(yaml.safe_dump({"position": [float(v) for v in options.flash_offset],
+    write_text_atomic(out / "flash.yaml", yaml.safe_dump({"position": [float(v) for v in options.flash_offset],
                                                     "intensity": [float(options.flash_intensity)] * 3}))
     capture_yaml = {"units": "m", "colour_space": "srgb" if options.format == "png8" else "linear"}
     if len(exposures) > 1 or exposures[0] != 1.0:
         capture_yaml["exposures"] = exposure_of
     if brackets:
         capture_yaml["brackets"] = brackets
-    (out / "capture.yaml").write_text(yaml.safe_dump(capture_yaml))
+    write_text_atomic(out / "capture.yaml", yaml.safe_dump(capture_yaml))
     save_mesh(out / "mesh.ply", state.vertices, state.faces)  # the given mesh for init=mesh
     save_result(out / "ground_truth", state)
     return {"out": str(out), "photos": count, "vertices": int(len(vertices)), "faces": int(len(faces)),

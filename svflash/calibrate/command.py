@@ -23,7 +23,8 @@ from svflash.calibrate.chrome_ball import (BallObservation, centre_on_board, clo
 from svflash.calibrate.intrinsics import (CalibrationError, Intrinsics, board_pose, calibrate_intrinsics,
                                           colmap_matrix, find_corners, list_photos, parse_pattern, pixel_rays,
                                           read_grey)
-from svflash.config import choices, value_range
+from svflash.config import choices, output_path, value_range
+from svflash.io.outputs import write_text_atomic
 
 __all__ = ["CalibrateOptions", "FlashEstimate", "estimate_flash", "write_flash_yaml", "command_calibrate"]
 
@@ -44,9 +45,9 @@ class CalibrateOptions:
     min_ball_radius_px: float = value_range(8.0, 2.0, None)
     falloff_bins: int = value_range(8, 2, 90)
     units: str = choices("m", "cm", "mm")
-    intensity: List[float] = field(default_factory=lambda: [1.0, 1.0, 1.0])
-    out: str = "flash.yaml"
-    report: str = ""                # default: calibration.json beside out
+    intensity: List[float] = field(default_factory=lambda: [1.0, 1.0, 1.0], metadata={"length": 3, "positive": True})
+    out: str = output_path("file", "flash.yaml")
+    report: str = output_path("file")  # default: calibration.json beside out
     progress: bool = True
 
 
@@ -119,8 +120,7 @@ def write_flash_yaml(path: Path, position_mm: np.ndarray, intensity: List[float]
             "intensity": [float(v) for v in intensity]}
     if falloff is not None:
         data["falloff"] = {"angles_deg": [float(a) for a in falloff[0]], "values": [float(v) for v in falloff[1]]}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(f"# svflash calibrate: the flash in the camera frame (x right, y down, z forward), {units}\n"
+    write_text_atomic(path, f"# svflash calibrate: the flash in the camera frame (x right, y down, z forward), {units}\n"
                     + yaml.safe_dump(data, default_flow_style=None, sort_keys=False))
 
 
@@ -167,7 +167,6 @@ def command_calibrate(arguments: List[str]) -> int:
         print(f"flash at {np.round(flash.position, 2).tolist()} mm in the camera frame from {len(flash.residuals)} "
               f"lines; residual RMS {summary['residual_mm_rms']:.3f} mm, max {summary['residual_mm_max']:.3f} mm; "
               f"wrote {out}")
-    report_path.parent.mkdir(parents=True, exist_ok=True)
-    report_path.write_text(json.dumps(report, indent=1))
+    write_text_atomic(report_path, json.dumps(report, indent=1))
     print(f"wrote {report_path}")
     return 0

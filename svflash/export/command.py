@@ -29,7 +29,8 @@ from typing import List
 
 import numpy as np
 
-from svflash.config import choices, value_range
+from svflash.config import choices, output_path, value_range
+from svflash.io.outputs import atomic_path, write_text_atomic
 
 __all__ = ["ExportOptions", "export_result", "command_export"]
 
@@ -39,10 +40,10 @@ DILATION_TEXELS = 4
 @dataclass
 class ExportOptions:
     result: str = "???"
-    out: str = "???"
+    out: str = output_path("dir", "???")
     format: str = choices("all", "exr", "gltf", "ply", help="what to write")
     resolution: int = value_range(1024, 16, 16384, help="texture width = height in texels")
-    json: str = ""
+    json: str = output_path("file")
     progress: bool = True
 
 
@@ -92,8 +93,8 @@ def _write_ply(path: Path, state, fields: dict) -> None:
     columns["roughness"] = fields["gltf"]["roughness"]
     for name, values in columns.items():
         mesh.vertex_attributes[name] = np.asarray(values, np.float32)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    mesh.export(str(path))
+    with atomic_path(path) as temporary:
+        mesh.export(str(temporary))
 
 
 def _write_obj(path: Path, atlas, normals: np.ndarray) -> None:
@@ -103,7 +104,7 @@ def _write_obj(path: Path, atlas, normals: np.ndarray) -> None:
     lines += [f"vt {u:.9g} {1.0 - v:.9g}" for u, v in atlas.uvs]
     lines += [f"vn {x:.7g} {y:.7g} {z:.7g}" for x, y, z in normals]
     lines += ["f " + " ".join(f"{i}/{i}/{i}" for i in face + 1) for face in atlas.faces]
-    path.write_text("\n".join(lines) + "\n")
+    write_text_atomic(path, "\n".join(lines) + "\n")
 
 
 def _bake(atlas, fields: dict, resolution: int) -> dict:
@@ -237,8 +238,7 @@ def command_export(arguments: List[str]) -> int:
     summary = export_result(options.result, options.out, _formats(options.format), options.resolution,
                             progress=options.progress)
     if options.json:
-        Path(options.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(options.json).write_text(json.dumps(summary, indent=1))
+        write_text_atomic(options.json, json.dumps(summary, indent=1))
     print(f"svflash export: wrote {len(summary['files'])} files to {options.out} in {summary['seconds']:.1f} s "
           f"(vertex GGX fit error mean {summary['vertex_fit_error']['mean']:.3f})")
     return 0

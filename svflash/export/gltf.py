@@ -122,5 +122,7 @@ def write_glb(path: str | Path, vertices: np.ndarray, faces: np.ndarray, normals
     gltf.scene = 0
     gltf.buffers.append(Buffer(byteLength=len(blob.data)))
     gltf.set_binary_blob(bytes(blob.data))
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    gltf.save_binary(str(path))
+    from svflash.io.outputs import atomic_path
+
+    with atomic_path(path) as temporary:
+        gltf.save_binary(str(temporary))

@@ -32,8 +32,9 @@ from svflash.io.radiometry import apply_response, group_brackets, merge_exposure
 from svflash.io.raw import RAW_COLOURS, RAW_SUFFIXES, is_raw, read_raw
 from svflash.types import Cameras, Capture, Flash
 
-__all__ = ["CaptureError", "CaptureOptions", "CapturePlan", "load_capture", "read_flash",
-           "read_capture_options", "list_images", "bracket_groups", "plan_capture", "PHOTO_SUFFIXES"]
+__all__ = ["CaptureError", "CaptureOptions", "CapturePlan", "load_capture", "read_flash", "read_capture_options",
+           "list_images", "is_photo_file", "bracket_groups", "plan_capture", "capture_inputs", "photo_problem",
+           "PHOTO_SUFFIXES"]
 
 UNITS = ("m", "cm", "mm", "unit")
 COLOUR_SPACES = ("srgb", "linear")
@@ -55,19 +56,22 @@ def _warn(message: str) -> None:
 
 @dataclass
 class CaptureOptions:
-    """The contents of ``capture.yaml`` (all optional)."""
-    units: str = "unit"
-    colour_space: str = "srgb"
+    """The contents of ``capture.yaml`` (all optional); ranges and choices in the field metadata
+    are checked by ``read_capture_options``."""
+    units: str = field(default="unit", metadata={"choices": UNITS})
+    colour_space: str = field(default="srgb", metadata={"choices": COLOUR_SPACES})
     exposures: Dict[str, float] = field(default_factory=dict)
     brackets: Union[Dict[str, List[str]], str] = field(default_factory=dict)
-    saturation: float = 0.99
-    black: float = 0.002
+    saturation: float = field(default=0.99, metadata={"range": (0.0, 1.0), "positive": True})
+    black: float = field(default=0.002, metadata={"range": (0.0, 1.0)})
     tags: Dict[str, dict] = field(default_factory=dict)  # per file: exposure_time, iso, f_number, flash_ev ...
-    exposure_factors: List[str] = field(default_factory=lambda: ["time", "iso", "aperture"])  # what exposure is
+    exposure_factors: List[str] = field(default_factory=lambda: ["time", "iso", "aperture"],  # what exposure is
+                                        metadata={"item_choices": tuple(EXPOSURE_FACTORS)})
     raw_white_balance: Optional[List[float]] = None  # R, G, B multipliers for RAW; None = the camera's as-shot
-    raw_colour: str = "camera"  # RAW output: camera RGB or linear sRGB primaries
+    raw_colour: str = field(default="camera", metadata={"choices": RAW_COLOURS})  # camera RGB or linear sRGB
     response: str = ""  # 8-bit decoding: "" (colour_space), "recover" (from a bracket) or a 256x3 CSV
-    bracket_gap_seconds: float = 2.0  # `brackets: auto`: most seconds between one photo's end and the next
+    bracket_gap_seconds: float = field(default=2.0, metadata={"range": (0.0, None)})  # `brackets: auto`: most
+    # seconds between one photo's end and the next
 
 
 def _read_yaml(path: Path) -> dict:
@@ -81,11 +85,8 @@ def _read_yaml(path: Path) -> dict:
 
 
 def _vector(path: Path, key: str, value, length: int) -> np.ndarray:
-    try:
-        array = np.asarray(value, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
-        array = np.zeros(0)
-    if array.shape != (length,) or not np.isfinite(array).all():
+    array = _numbers(value)
+    if array is None or array.shape != (length,) or not np.isfinite(array).all():
         raise CaptureError(f"{path}: `{key}` must be a list of {length} finite numbers, got {value!r}")
     return array
 
@@ -109,17 +110,42 @@ def read_flash(path: Path) -> dict:
         raise CaptureError(f"{path}: `intensity` must be positive in every channel")
     falloff = data.get("falloff")
     if falloff is not None:
-        if not isinstance(falloff, dict) or set(falloff) != {"angles_deg", "values"}:
-            raise CaptureError(f"{path}: `falloff` must have `angles_deg` and `values` lists of equal length")
-        angles = np.asarray(falloff["angles_deg"], dtype=np.float64)
-        values = np.asarray(falloff["values"], dtype=np.float64)
-        if angles.shape != values.shape or angles.size < 2 or (np.diff(angles) <= 0).any():
-            raise CaptureError(f"{path}: `falloff.angles_deg` must increase and match `falloff.values` in length")
-        flash["falloff"] = (np.radians(angles), values)
+        flash["falloff"] = _falloff_table(path, falloff)
     return flash
 
 
+def _falloff_table(path: Path, falloff) -> tuple:
+    """flash.yaml's ``falloff`` as (angles in radians, values): angles increasing in [0, 180)
+    degrees, values finite and >= 0, not all 0."""
+    if not isinstance(falloff, dict) or set(falloff) != {"angles_deg", "values"}:
+        raise CaptureError(f"{path}: `falloff` must have `angles_deg` and `values` lists of equal length")
+    angles = _numbers(falloff["angles_deg"])
+    values = _numbers(falloff["values"])
+    if angles is None or values is None or angles.shape != values.shape or angles.size < 2 or \
+            (np.diff(angles) <= 0).any():
+        raise CaptureError(f"{path}: `falloff.angles_deg` must increase and match `falloff.values` in length")
+    if not np.isfinite(angles).all() or angles[0] < 0 or angles[-1] >= 180:
+        raise CaptureError(f"{path}: `falloff.angles_deg` must be finite angles from the camera axis in [0, 180), "
+                           f"got {falloff['angles_deg']!r}")
+    if not np.isfinite(values).all() or (values < 0).any() or not (values > 0).any():
+        raise CaptureError(f"{path}: `falloff.values` must be finite, >= 0 and not all 0 (the flash's relative "
+                           f"intensity at each angle, 1 on the axis), got {falloff['values']!r}")
+    return np.radians(angles), values
+
+
+def _numbers(value) -> Optional[np.ndarray]:
+    """A flat float array of a list of numbers, or None when it is not one."""
+    if not isinstance(value, (list, tuple)) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                        for v in value):
+        return None
+    return np.asarray(value, dtype=np.float64)
+
+
 def read_capture_options(path: Path) -> CaptureOptions:
+    """``capture.yaml`` (defaults when it is absent); a wrong key, type or value is an error
+    naming the file, the key and what is allowed."""
+    from svflash.config import ConfigError, validate_fields
+
     if not path.is_file():
         return CaptureOptions()
     data = _read_yaml(path)
@@ -128,26 +154,46 @@ def read_capture_options(path: Path) -> CaptureOptions:
     if unknown:
         raise CaptureError(f"{path}: unknown keys {sorted(unknown)}; allowed: {', '.join(sorted(known))}")
     options = CaptureOptions(**data)
-    if options.units not in UNITS:
-        raise CaptureError(f"{path}: units={options.units!r}; choose one of {', '.join(UNITS)}")
-    if options.colour_space not in COLOUR_SPACES:
-        raise CaptureError(f"{path}: colour_space={options.colour_space!r}; choose one of {', '.join(COLOUR_SPACES)}")
-    if options.raw_colour not in RAW_COLOURS:
-        raise CaptureError(f"{path}: raw_colour={options.raw_colour!r}; choose one of {', '.join(RAW_COLOURS)}")
+    for key in ("exposures", "tags"):
+        if not isinstance(getattr(options, key), dict):
+            raise CaptureError(f"{path}: `{key}` must be a mapping of file names, got {getattr(options, key)!r}")
+    if not isinstance(options.exposure_factors, list):
+        raise CaptureError(f"{path}: `exposure_factors` must be a list such as [time, iso, aperture]")
+    try:
+        validate_fields(options)
+    except ConfigError as error:
+        raise CaptureError(f"{path}: {error}") from None
+    bad = {name: value for name, value in options.exposures.items()
+           if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0)}
+    if bad:
+        name, value = next(iter(bad.items()))
+        raise CaptureError(f"{path}: exposure of {name} must be a positive number, got {value!r}")
     if isinstance(options.brackets, str) and options.brackets != "auto":
         raise CaptureError(f"{path}: brackets={options.brackets!r}; write `auto` (group by timestamp and name "
                            "sequence) or a mapping {name: [file, file, ...]}")
-    if options.raw_white_balance is not None and (len(options.raw_white_balance) not in (3, 4) or
-                                                  min(options.raw_white_balance) <= 0):
+    if not isinstance(options.brackets, (str, dict)) or (isinstance(options.brackets, dict) and not all(
+            isinstance(files, list) and files and all(isinstance(f, str) for f in files)
+            for files in options.brackets.values())):
+        raise CaptureError(f"{path}: `brackets` must be `auto` or a mapping {{name: [file, file, ...]}}")
+    white = options.raw_white_balance
+    if white is not None and (_numbers(white) is None or len(white) not in (3, 4) or
+                              not (np.isfinite(white).all() and min(white) > 0)):
         raise CaptureError(f"{path}: raw_white_balance must be 3 positive numbers (R, G, B multipliers), "
                            f"got {options.raw_white_balance!r}")
+    if options.black >= options.saturation:
+        raise CaptureError(f"{path}: black={options.black} must be below saturation={options.saturation}")
     return options
+
+
+def is_photo_file(path: Path) -> bool:
+    """A regular file with a photo suffix, not hidden (``._x.exr`` resource forks, partial writes)."""
+    return path.suffix.lower() in PHOTO_SUFFIXES and not path.name.startswith(".") and path.is_file()
 
 
 def list_images(images_dir: Path) -> List[Path]:
     if not images_dir.is_dir():
         raise CaptureError(f"{images_dir}: missing; put the photos in an `images/` folder")
-    files = sorted(p for p in images_dir.iterdir() if p.suffix.lower() in PHOTO_SUFFIXES)
+    files = sorted(p for p in images_dir.iterdir() if is_photo_file(p))
     if not files:
         raise CaptureError(f"{images_dir}: holds no photos ({', '.join(IMAGE_SUFFIXES)} or camera RAW)")
     return files
@@ -170,13 +216,6 @@ def bracket_groups(files: List[Path], options: CaptureOptions, options_path: Pat
         if f.name not in used:
             grouped[f.name] = [f]
     return dict(sorted(grouped.items()))
-
-
-def _exposure(name: str, options: CaptureOptions, options_path: Path) -> float:
-    value = float(options.exposures.get(name, 1.0))
-    if not (value > 0 and math.isfinite(value)):
-        raise CaptureError(f"{options_path}: exposure of {name} must be positive, got {value}")
-    return value
 
 
 @dataclass
@@ -228,7 +267,10 @@ def _tag_exposures(files: List[Path], tags: Dict[str, PhotoTags], options: Captu
                    options_path: Path, notes: List[str]) -> Dict[str, float]:
     """Relative exposures: capture.yaml's ``exposures`` when given, else from the tags."""
     if options.exposures:
-        return {f.name: _exposure(f.name, options, options_path) for f in files}
+        unknown = sorted(set(options.exposures) - {f.name for f in files})
+        if unknown:
+            raise CaptureError(f"{options_path}: gives exposures for {unknown[:5]}, not found in images/")
+        return {f.name: float(options.exposures.get(f.name, 1.0)) for f in files}
     names = [f.name for f in files]
     try:
         values, absent = relative_exposures(names, [tags[n] for n in names], options.exposure_factors, options_path)
@@ -242,24 +284,43 @@ def _tag_exposures(files: List[Path], tags: Dict[str, PhotoTags], options: Captu
     return dict(zip(names, values.tolist()))
 
 
-def plan_capture(root: str | Path) -> CapturePlan:
-    """Read capture.yaml, flash.yaml, the file list, tags, exposures and bracket groups (no pixels)."""
+PLACEHOLDER_FLASH = {"position": np.zeros(3), "intensity": np.ones(3)}  # what `check` assumes without flash.yaml
+
+
+def plan_capture(root: str | Path, problems: Optional[List[str]] = None) -> CapturePlan:
+    """Read capture.yaml, flash.yaml, the file list, tags, exposures and bracket groups (no pixels).
+
+    ``problems``: when given (``svflash check``), each part that fails is appended to it as a
+    message and replaced by its default (no capture.yaml, a placeholder flash, no photos, no
+    tags, exposure 1, single photos), so that everything else is still planned; without it the
+    first problem is raised.
+    """
+    def attempt(read, fallback):
+        if problems is None:
+            return read()
+        try:
+            return read()
+        except CaptureError as error:
+            problems.append(str(error))
+            return fallback() if callable(fallback) else fallback
+
     root = Path(root)
     if not root.is_dir():
         raise CaptureError(f"{root}: capture directory not found")
     options_path = root / "capture.yaml"
-    options = read_capture_options(options_path)
-    flash = read_flash(root / "flash.yaml")
-    files = list_images(root / "images")
+    options = attempt(lambda: read_capture_options(options_path), CaptureOptions)
+    flash = attempt(lambda: read_flash(root / "flash.yaml"), dict(PLACEHOLDER_FLASH))
+    files = attempt(lambda: list_images(root / "images"), list)
     notes: List[str] = []
-    tags = _file_tags(files, options, root, options_path)
-    exposures = _tag_exposures(files, tags, options, options_path, notes)
+    tags = attempt(lambda: _file_tags(files, options, root, options_path), lambda: {f.name: PhotoTags() for f in files})
+    exposures = attempt(lambda: _tag_exposures(files, tags, options, options_path, notes),
+                        lambda: {f.name: 1.0 for f in files})
     if options.brackets == "auto":
         automatic = group_brackets([f.name for f in files], [tags[f.name].timestamp for f in files],
                                    [tags[f.name].exposure_time for f in files], [exposures[f.name] for f in files],
                                    options.bracket_gap_seconds)
         options = CaptureOptions(**{**options.__dict__, "brackets": {g[0]: g for g in automatic if len(g) > 1}})
-    groups = bracket_groups(files, options, options_path)
+    groups = attempt(lambda: bracket_groups(files, options, options_path), lambda: {f.name: [f] for f in files})
     not_fired = [f.name for f in files if tags[f.name].flash_fired is False]
     if not_fired:
         shown = ", ".join(not_fired[:5]) + (f" and {len(not_fired) - 5} more" if len(not_fired) > 5 else "")
@@ -277,6 +338,19 @@ def plan_capture(root: str | Path) -> CapturePlan:
         _warn(note)
     flash_gain = {f.name: 2.0 ** tags[f.name].flash_ev for f in files}
     return CapturePlan(root, options, options_path, flash, groups, tags, exposures, flash_gain, notes)
+
+
+def capture_inputs(plan: CapturePlan) -> List[Path]:
+    """Every file a run reads from the capture: its photos, the capture folder's own files
+    (flash.yaml, capture.yaml, exposures.csv, a mesh, a response table ...) and everything
+    under ``masks/`` and ``sparse/``, sorted (the resume fingerprint's files)."""
+    root = plan.root
+    files = {f for members in plan.groups.values() for f in members}
+    files.update(p for p in root.iterdir() if p.is_file())
+    for folder in (root / "masks", root / "sparse"):
+        if folder.is_dir():
+            files.update(p for p in folder.rglob("*") if p.is_file())
+    return sorted(files)
 
 
 def _is_eight_bit(path: Path) -> bool:
@@ -410,6 +484,9 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
                 mask = np.ones((height, width), bool)
         else:
             mask = np.ones((height, width), bool)
+        problem = photo_problem(radiance, confidence, mask, options.saturation)
+        if problem:
+            raise CaptureError(f"{members[0]}: {problem}")
         names.append(name)
         photos.append(torch.from_numpy(np.ascontiguousarray(radiance.transpose(2, 0, 1))))
         masks.append(torch.from_numpy(mask))
@@ -420,6 +497,9 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
     size = _common_size(sizes)
     if mask_errors:
         raise CaptureError(mask_errors[0])
+    for note in mask_notes(names, masks, root / "masks") + grey_notes(names, photos):
+        plan.notes.append(note)
+        _warn(note)
     for name, (first, pose_size) in pose_sizes.items():
         if pose_size != size:
             raise CaptureError(f"{first}: is {size[0]}x{size[1]} but its COLMAP camera is "
@@ -436,6 +516,55 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
                       cameras=cameras, flash=flash_model, train=torch.ones(count, dtype=torch.bool),
                       confidence=torch.stack(confidences).to(dtype), units=options.units, source=str(root))
     return capture.to(device=device)
+
+
+NEGATIVE_TOLERANCE = 0.01  # negatives down to 1% of a photo's peak pass: noise around a subtracted black level
+
+
+def photo_problem(radiance: np.ndarray, confidence: np.ndarray, mask: np.ndarray, saturation: float) -> Optional[str]:
+    """Why a photo cannot be used, judged inside its mask, or None: values clearly below 0
+    (radiance cannot be negative), all 0 (a black photo), or every pixel clipped.
+
+    Args:
+        radiance: ``(H, W, 3)`` linear; confidence: ``(H, W)`` (0 = clipped); mask: ``(H, W)`` bool.
+    """
+    if not mask.any():
+        return None  # an empty mask is a warning (mask_notes), all empty an error
+    inside = radiance[mask]
+    peak, lowest = float(inside.max()), float(inside.min())
+    if lowest < -NEGATIVE_TOLERANCE * max(peak, 0.0):
+        count = int((inside < -NEGATIVE_TOLERANCE * max(peak, 0.0)).any(-1).sum())
+        return (f"{count} pixels inside its mask are negative (down to {lowest:.3g}; its peak is {peak:.3g}): a photo "
+                "must hold linear radiance >= 0; re-export it without an offset")
+    if peak <= 0.0:
+        return ("every pixel inside its mask is 0 (an all-black photo: the flash did not fire, the lens was covered "
+                "or the exposure is wrong); remove the photo or shoot it again")
+    if not (confidence[mask] > 0).any():
+        return (f"every pixel inside its mask is clipped (saturated; capture.yaml's saturation is {saturation}); "
+                "shoot it darker (exposure or flash power), add a darker bracket, or remove it")
+    return None
+
+
+def mask_notes(names: List[str], masks: List[torch.Tensor], masks_dir: Path) -> List[str]:
+    """Warnings for photos whose mask is empty; an error when every mask is."""
+    empty = [name for name, mask in zip(names, masks) if not bool(mask.any())]
+    if empty and len(empty) == len(names):
+        raise CaptureError(f"{masks_dir}: every mask is empty (no nonzero pixel); a mask marks the object with "
+                           "nonzero values: fix the masks, or remove masks/ to use whole photos")
+    if not empty:
+        return []
+    shown = ", ".join(empty[:5]) + (f" and {len(empty) - 5} more" if len(empty) > 5 else "")
+    return [f"{shown}: the mask is empty, so the photo adds nothing; fix its mask in {masks_dir} or remove the photo"]
+
+
+def grey_notes(names: List[str], photos: List[torch.Tensor]) -> List[str]:
+    """A warning when some photos are grey (one channel, or three equal ones) and others colour."""
+    grey = [name for name, photo in zip(names, photos) if torch.equal(photo[0], photo[1]) and torch.equal(photo[1], photo[2])]
+    if not grey or len(grey) == len(names):
+        return []
+    shown = ", ".join(grey[:5]) + (f" and {len(grey) - 5} more" if len(grey) > 5 else "")
+    return [f"{shown}: grey (a single-channel image, or three equal channels) among {len(names) - len(grey)} colour "
+            "photos; it is used as the same value in R, G and B: re-export it in colour"]
 
 
 def _common_size(sizes: Dict[str, tuple]) -> tuple:

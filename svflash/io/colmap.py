@@ -35,11 +35,28 @@ class CameraPose:
         return camera_centres(self.world_to_camera)
 
 
+MODEL_PARTS = ("cameras", "images", "points3D")
+
+
+def _model_parts(directory: Path) -> set:
+    """Which of cameras, images, points3D ``directory`` holds (as .txt or .bin)."""
+    return {part for part in MODEL_PARTS if any((directory / f"{part}.{ext}").is_file() for ext in ("txt", "bin"))}
+
+
 def find_model_dir(root: Path) -> Path | None:
-    """``root/sparse/0`` or ``root/sparse`` if it holds a model, else None."""
+    """``root/sparse/0`` or ``root/sparse`` if it holds a model, else None. A model with some of
+    its files missing (or an empty ``sparse/0``) is an error naming what is missing, not "no
+    model": SfM must not run over a model the user meant to give."""
     for candidate in (root / "sparse" / "0", root / "sparse", root):
-        if any((candidate / f"cameras.{ext}").is_file() for ext in ("txt", "bin")):
-            return candidate
+        parts = _model_parts(candidate)
+        meant = bool(parts) if candidate == root else (bool(parts) or candidate.name == "0" and candidate.is_dir())
+        if not meant:
+            continue
+        missing = [part for part in MODEL_PARTS if part not in parts]
+        if missing:
+            raise ColmapError(f"{candidate}: incomplete COLMAP model, {', '.join(f'{m}.txt/.bin' for m in missing)} "
+                              "missing; add them (COLMAP writes all three), or remove the folder to run SfM")
+        return candidate
     return None
 
 
@@ -55,7 +72,24 @@ def _intrinsics(camera, model_dir: Path, image_name: str) -> np.ndarray:
     elif model not in PINHOLE_MODELS:
         raise ColmapError(f"{model_dir}: camera model {model} of {image_name} is not supported; "
                           f"use one of {', '.join(PINHOLE_MODELS + DISTORTED_MODELS)}")
-    return np.asarray(camera.calibration_matrix(), dtype=np.float64)
+    matrix = np.asarray(camera.calibration_matrix(), dtype=np.float64)
+    if not np.isfinite(params).all() or matrix[0, 0] <= 0 or matrix[1, 1] <= 0 or \
+            min(int(camera.width), int(camera.height)) <= 0:
+        raise ColmapError(f"{model_dir}: camera {camera.camera_id} of {image_name} has invalid intrinsics "
+                          f"(size {camera.width}x{camera.height}, parameters {params.tolist()}): the focal length "
+                          "must be positive and every value finite")
+    return matrix
+
+
+def _check_pose(model_dir: Path, image_name: str, quaternion: np.ndarray, translation: np.ndarray) -> None:
+    """A pose's rotation must be a unit quaternion (a zero one would be read as no rotation)
+    and its numbers finite."""
+    norm = float(np.linalg.norm(quaternion))
+    if not (np.isfinite(quaternion).all() and np.isfinite(translation).all()):
+        raise ColmapError(f"{model_dir}: the pose of {image_name} has NaN or infinite values; re-run SfM or fix it")
+    if abs(norm - 1.0) > 1e-3:
+        raise ColmapError(f"{model_dir}: the rotation of {image_name} is not a unit quaternion (norm {norm:.4g}: "
+                          "QW QX QY QZ must have length 1); re-run SfM or fix the pose")
 
 
 def read_model(model_dir: str | Path) -> Dict[str, CameraPose]:
@@ -73,8 +107,11 @@ def read_model(model_dir: str | Path) -> Dict[str, CameraPose]:
         if hasattr(image, "has_pose") and not image.has_pose:
             continue
         camera = reconstruction.cameras[image.camera_id]
+        pose = image.cam_from_world()
+        _check_pose(model_dir, image.name, np.asarray(pose.rotation.quat, dtype=np.float64),
+                    np.asarray(pose.translation, dtype=np.float64))
         world_to_camera = np.eye(4)
-        world_to_camera[:3, :] = np.asarray(image.cam_from_world().matrix(), dtype=np.float64)
+        world_to_camera[:3, :] = np.asarray(pose.matrix(), dtype=np.float64)
         poses[image.name] = CameraPose(_intrinsics(camera, model_dir, image.name), world_to_camera,
                                        int(camera.width), int(camera.height))
     return poses

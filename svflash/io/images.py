@@ -6,6 +6,7 @@ EXR through OpenEXR (linear by definition); PNG, TIFF and JPEG through OpenCV (8
 from __future__ import annotations
 
 from svflash.errors import UserError
+from svflash.io.outputs import atomic_path
 
 from pathlib import Path
 
@@ -135,9 +136,8 @@ def write_exr(path: str | Path, image: np.ndarray) -> None:
     image = np.ascontiguousarray(np.asarray(image, dtype=np.float32))
     name = "RGB" if image.ndim == 3 else "Y"
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    with OpenEXR.File(header, {name: image}) as exr:
-        exr.write(str(path))
+    with atomic_path(path) as temporary, OpenEXR.File(header, {name: image}) as exr:
+        exr.write(str(temporary))
 
 
 def _png_data(image: np.ndarray, srgb: bool, bits: int, exposure: float) -> np.ndarray:
@@ -154,9 +154,9 @@ def write_png(path: str | Path, image: np.ndarray, *, srgb: bool = True, bits: i
     """Write linear ``(H, W, 3)`` / ``(H, W)`` as PNG (sRGB-encoded by default), clipped at 1."""
     import cv2
 
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), _png_data(image, srgb, bits, exposure)):
-        raise ImageError(f"{path}: could not write the PNG")
+    with atomic_path(path) as temporary:
+        if not cv2.imwrite(str(temporary), _png_data(image, srgb, bits, exposure)):
+            raise ImageError(f"{path}: could not write the PNG (is the disk full, or the folder read-only?)")
 
 
 def encode_png(image: np.ndarray, *, srgb: bool = True, bits: int = 8, exposure: float = 1.0) -> bytes:

@@ -48,8 +48,10 @@ def save_mesh(path: str | Path, vertices, faces, normals=None, weights=None) -> 
     if weights is not None:
         for b, values in enumerate(_numpy(weights).T):
             mesh.vertex_attributes[f"weight_{b}"] = values.astype(np.float32)
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    mesh.export(str(path))
+    from svflash.io.outputs import atomic_path
+
+    with atomic_path(path) as temporary:
+        mesh.export(str(temporary))
 
 
 def load_mesh(path: str | Path) -> dict:
@@ -88,8 +90,9 @@ def save_basis(path: str | Path, basis: torch.Tensor, fresnel: str = "constant",
 
 def write_basis_document(path: str | Path, document: dict) -> None:
     """Write a ``basis_document`` (possibly with extra keys) as ``basis.json``."""
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    Path(path).write_text(json.dumps(document, indent=1))
+    from svflash.io.outputs import write_text_atomic
+
+    write_text_atomic(path, json.dumps(document, indent=1))
 
 
 def basis_document(basis: torch.Tensor, fresnel: str = "constant", ior: float = 1.5, cutoff_deg: float = 60.0) -> dict:
@@ -119,12 +122,21 @@ def load_basis(path: str | Path) -> tuple[np.ndarray, dict]:
         document = json.loads(path.read_text())
     except json.JSONDecodeError as error:
         raise ResultError(f"{path}: not valid JSON ({error})") from error
-    if document.get("format") != BASIS_FORMAT:
-        raise ResultError(f"{path}: not an svflash basis file (format {document.get('format')!r})")
-    basis = np.stack([np.concatenate([np.asarray(b["diffuse"])[:, None], np.asarray(b["specular"])], axis=1)
-                      for b in document["basis"]])
-    options = {"fresnel": document.get("fresnel", "constant"), "ior": float(document.get("ior", 1.5)),
-               "cutoff_degrees": float(document.get("cutoff_deg", 60.0))}
+    if not isinstance(document, dict) or document.get("format") != BASIS_FORMAT:
+        found = document.get("format") if isinstance(document, dict) else None
+        raise ResultError(f"{path}: not an svflash basis file (format {found!r})")
+    try:
+        basis = np.stack([np.concatenate([np.asarray(b["diffuse"], dtype=np.float64)[:, None],
+                                          np.asarray(b["specular"], dtype=np.float64)], axis=1)
+                          for b in document["basis"]])
+        options = {"fresnel": str(document.get("fresnel", "constant")), "ior": float(document.get("ior", 1.5)),
+                   "cutoff_degrees": float(document.get("cutoff_deg", 60.0))}
+    except (KeyError, TypeError, ValueError, IndexError) as error:
+        raise ResultError(f"{path}: malformed basis file ({type(error).__name__}: {error}); write it again with "
+                          "`svflash run` (or `svflash export`)") from None
+    if basis.ndim != 3 or basis.shape[2] < 3 or not np.isfinite(basis).all():
+        raise ResultError(f"{path}: the basis tables must be finite, {basis.shape[1] if basis.ndim == 3 else 'C'} "
+                          "channels of a diffuse value and at least 2 NDF bins each")
     return basis, options
 
 
@@ -148,6 +160,14 @@ def load_result(directory: str | Path, dtype=torch.float32, device="cpu") -> tup
     basis, options = (None, {})
     if (directory / "basis.json").is_file():
         basis, options = load_basis(directory / "basis.json")
+    weights = mesh.get("weights")
+    if (basis is None) != (weights is None):
+        missing = "basis.json is missing" if basis is None else "mesh.ply has no weight_* attributes"
+        raise ResultError(f"{directory}: {missing} (a result has both or neither); use the whole output of "
+                          "`svflash run`, or run it again")
+    if basis is not None and len(basis) != weights.shape[1]:
+        raise ResultError(f"{directory}: basis.json has {len(basis)} bases but mesh.ply has {weights.shape[1]} "
+                          "weights per vertex; the two files come from different runs: use one run's output")
 
     def tensor(array):
         return None if array is None else torch.as_tensor(array, dtype=dtype, device=device)

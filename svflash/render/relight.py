@@ -35,7 +35,8 @@ from svflash.types import State, camera_centres
 __all__ = ["DirectionalLight", "EnvironmentMap", "EnvmapSampler", "LightsError", "Light", "envmap_frame",
            "load_envmap", "pixel_directions", "uv_to_direction", "direction_to_uv", "lookup_envmap",
            "build_sampler", "sample_envmap", "envmap_pdf", "cosine_hemisphere", "sample_uniforms", "ShadowCaster",
-           "estimate_envmap", "shade_surface", "render_relit", "luminance", "headlight", "lights_from_json"]
+           "estimate_envmap", "shade_surface", "render_relit", "luminance", "headlight", "lights_from_json",
+           "point_lights_from_json"]
 
 LUMINANCE = (0.2126, 0.7152, 0.0722)  # Rec. 709
 
@@ -463,6 +464,30 @@ def _paint_background(image: Tensor, covered: Tensor, env: EnvironmentMap, intri
     image[:, ys, xs] = lookup_envmap(env, directions).T.to(image)
 
 
+def _light_vector(entry: dict, key: str, where: str, dtype, device, non_negative: bool = False) -> Tensor:
+    """``entry[key]`` as a tensor of 3 finite numbers (>= 0 with ``non_negative``); else an
+    error naming ``where`` (the file and the entry)."""
+    value = entry.get(key)
+    if not isinstance(value, (list, tuple)) or len(value) != 3 or \
+            not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value):
+        raise LightsError(f"{where} needs {key}: [3 finite numbers], got {value!r}")
+    if non_negative and min(value) < 0:
+        raise LightsError(f"{where}: {key} {value} is negative; light cannot be negative, give values >= 0")
+    return torch.as_tensor(value, dtype=dtype, device=device)
+
+
+def point_lights_from_json(entries: dict, source: str, dtype=torch.float32, device=None) -> dict:
+    """Image name -> ``PointLight`` from a per-image lights file ``{name: {position, intensity}}``."""
+    lights = {}
+    for name, entry in entries.items():
+        where = f"{source}: entry {name!r}"
+        if not isinstance(entry, dict):
+            raise LightsError(f"{where} needs position [x, y, z] and intensity [r, g, b]")
+        lights[name] = PointLight(_light_vector(entry, "position", where, dtype, device),
+                                  _light_vector(entry, "intensity", where, dtype, device, non_negative=True))
+    return lights
+
+
 def lights_from_json(entries: List[dict], source: str, dtype=torch.float32, device=None,
                      up: Sequence[float] = (0.0, 0.0, 1.0)) -> List[Light]:
     """Lights from a scene lights file's ``"lights"`` list (see the README); ``source`` is
@@ -470,22 +495,18 @@ def lights_from_json(entries: List[dict], source: str, dtype=torch.float32, devi
     base = Path(source).parent
     lights: List[Light] = []
 
-    def vector(entry, key, index, size=3):
-        value = entry.get(key)
-        if not isinstance(value, (list, tuple)) or len(value) != size or \
-                not all(isinstance(v, (int, float)) for v in value):
-            raise LightsError(f"{source}: lights[{index}] ({entry.get('type')}) needs {key}: [{size} numbers]")
-        return torch.as_tensor(value, dtype=dtype, device=device)
-
     for index, entry in enumerate(entries):
         kind = entry.get("type") if isinstance(entry, dict) else None
+        where = f"{source}: lights[{index}] ({kind})"
         if kind == "point":
-            lights.append(PointLight(vector(entry, "position", index), vector(entry, "intensity", index)))
+            lights.append(PointLight(_light_vector(entry, "position", where, dtype, device),
+                                     _light_vector(entry, "intensity", where, dtype, device, non_negative=True)))
         elif kind == "directional":
-            direction = vector(entry, "direction", index)
+            direction = _light_vector(entry, "direction", where, dtype, device)
             if float(direction.norm()) == 0:
                 raise LightsError(f"{source}: lights[{index}] direction is zero")
-            lights.append(DirectionalLight(direction, vector(entry, "irradiance", index)))
+            lights.append(DirectionalLight(direction, _light_vector(entry, "irradiance", where, dtype, device,
+                                                                    non_negative=True)))
         elif kind == "envmap":
             if not isinstance(entry.get("path"), str):
                 raise LightsError(f"{source}: lights[{index}] (envmap) needs path: \"map.exr\"")
@@ -494,8 +515,13 @@ def lights_from_json(entries: List[dict], source: str, dtype=torch.float32, devi
             entry_up = entry.get("up", list(up))
             if not isinstance(entry_up, (list, tuple)) or len(entry_up) != 3:
                 raise LightsError(f"{source}: lights[{index}] up must be [x, y, z]")
-            lights.append(load_envmap(path, float(entry.get("scale", 1.0)), float(entry.get("rotation_deg", 0.0)),
-                                      entry_up, dtype, device))
+            _light_vector({"up": entry_up}, "up", where, dtype, device)
+            scale, rotation = entry.get("scale", 1.0), entry.get("rotation_deg", 0.0)
+            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                       for v in (scale, rotation)) or scale < 0:
+                raise LightsError(f"{where}: scale must be a number >= 0 and rotation_deg a number, "
+                                  f"got {scale!r}, {rotation!r}")
+            lights.append(load_envmap(path, float(scale), float(rotation), entry_up, dtype, device))
         else:
             raise LightsError(f"{source}: lights[{index}] has type {kind!r}; use point, directional or envmap")
     return lights

@@ -10,7 +10,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import List
 
-from svflash.config import value_range
+from svflash.config import output_path, value_range
+from svflash.io.outputs import write_bytes_atomic, write_text_atomic
 
 __all__ = ["ReportOptions", "SweepReportOptions", "command_report", "command_sweep_report"]
 
@@ -18,7 +19,7 @@ __all__ = ["ReportOptions", "SweepReportOptions", "command_report", "command_swe
 @dataclass
 class ReportOptions:
     result: str = "???"
-    out: str = ""          # default: RESULT/report.html
+    out: str = output_path("file")  # default: RESULT/report.html
     capture: str = ""      # default: config.yaml's capture (or RESULT/sfm/capture)
     views: int = value_range(3, 0, 50, help="training and held-out photos shown (each)")
     device: str = "cpu"
@@ -27,9 +28,9 @@ class ReportOptions:
 @dataclass
 class SweepReportOptions:
     dir: str = "???"
-    out: str = ""          # default: DIR (writes sweep.csv, sweep.md, sweep.png, sweep.html)
+    out: str = output_path("dir")  # default: DIR (writes sweep.csv, sweep.md, sweep.png, sweep.html)
     key: str = ""          # default: the override that varies
-    json: str = ""
+    json: str = output_path("file")
 
 
 def command_report(arguments: List[str]) -> int:
@@ -40,8 +41,7 @@ def command_report(arguments: List[str]) -> int:
     result = Path(options.result)
     page, facts = build_run_report(result, options.capture, options.views, options.device)
     out = Path(options.out) if options.out else result / "report.html"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(page, encoding="utf-8")
+    write_text_atomic(out, page)
     print(f"wrote {out} ({len(page) / 1e6:.1f} MB, {len(facts['views'])} views re-rendered from {facts['capture']})")
     return 0
 
@@ -60,17 +60,16 @@ def command_sweep_report(arguments: List[str]) -> int:
     options = parse_options(SweepReportOptions, _with_positional_dir(arguments), "sweep-report")
     report = build_sweep_report(Path(options.dir), options.key)
     out = Path(options.out) if options.out else Path(options.dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "sweep.csv").write_text(report["csv"])
-    (out / "sweep.md").write_text(report["markdown"])
-    (out / "sweep.png").write_bytes(report["png"])
-    (out / "sweep.html").write_text(report["html"], encoding="utf-8")
+    write_text_atomic(out / "sweep.csv", report["csv"])
+    write_text_atomic(out / "sweep.md", report["markdown"])
+    write_bytes_atomic(out / "sweep.png", report["png"])
+    write_text_atomic(out / "sweep.html", report["html"])
     print(report["markdown"], end="")
     failed = sum(job.status != "ok" for job in report["jobs"])
     print(f"\n{len(report['jobs'])} jobs ({failed} without metrics); test RMSE against {report['key']} "
           f"({'numeric' if report['numeric'] else 'categorical'} axis); wrote sweep.csv, sweep.md, sweep.png, "
           f"sweep.html in {out}")
     if options.json:
-        Path(options.json).write_text(json.dumps({"key": report["key"], "columns": report["columns"],
+        write_text_atomic(options.json, json.dumps({"key": report["key"], "columns": report["columns"],
                                                   "rows": report["rows"]}, indent=1))
     return 0

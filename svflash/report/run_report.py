@@ -21,8 +21,8 @@ import torch
 
 from svflash.errors import UserError
 
-__all__ = ["ReportError", "REQUIRED_FILES", "SECTION_IDS", "read_run", "resolve_capture_dir", "pick_evenly",
-           "final_record", "build_run_report"]
+__all__ = ["ReportError", "REQUIRED_FILES", "SECTION_IDS", "read_run", "resolve_capture_dir", "run_split",
+           "pick_evenly", "final_record", "build_run_report"]
 
 REQUIRED_FILES = ("mesh.ply", "basis.json", "metrics.json", "config.yaml")
 SECTION_IDS = ("summary", "views", "curves", "basis", "weights", "timings", "config")
@@ -203,6 +203,20 @@ def _config_section(result_dir: Path):
     return Section("config", "Config", preformatted((result_dir / "config.yaml").read_text()))
 
 
+def run_split(names, metrics: dict, config: dict) -> torch.Tensor:
+    """``(K,)`` bool train mask of the photos ``names`` as the run split them: a photo is
+    training when metrics.json lists it under ``photos.train``, else held out (it was not
+    fitted). Results without that list get the split recomputed from the config."""
+    from svflash.pipeline import split_photos
+
+    train = (metrics.get("photos") or {}).get("train")
+    if isinstance(train, list):
+        fitted = set(train)
+        return torch.tensor([name in fitted for name in names], dtype=torch.bool)
+    pipeline = config.get("pipeline") or {}
+    return split_photos(len(names), float(pipeline.get("test_fraction", 0.1)), int(pipeline.get("split_seed", 0)))
+
+
 def build_run_report(result_dir: str | Path, capture: str = "", views: int = 3,
                      device: str = "cpu") -> tuple[str, dict]:
     """The report page of a finished run and a few facts (``views``: per-view RMSE rows).
@@ -214,7 +228,7 @@ def build_run_report(result_dir: str | Path, capture: str = "", views: int = 3,
     """
     from svflash.io.capture import load_capture
     from svflash.io.result import load_result
-    from svflash.pipeline import resolve_device, split_photos
+    from svflash.pipeline import resolve_device
     from svflash.report.html import html_page
 
     result_dir = Path(result_dir)
@@ -227,9 +241,7 @@ def build_run_report(result_dir: str | Path, capture: str = "", views: int = 3,
         raise ReportError(f"{result_dir / 'mesh.ply'}: has no blending weights; the report needs a run with "
                           "the brdf and weights stages")
     loaded = load_capture(capture_dir, dtype=dtype, device=target, progress=True)
-    pipeline = config.get("pipeline") or {}
-    loaded = loaded.with_split(split_photos(len(loaded), float(pipeline.get("test_fraction", 0.1)),
-                                            int(pipeline.get("split_seed", 0))))
+    loaded = loaded.with_split(run_split(loaded.names, metrics, config))
     views_section, view_rows = _views_section(state, loaded, views)
     test = loaded.test.nonzero().squeeze(-1).tolist()
     sections = [_summary_section(result_dir, capture_dir, metrics, config, state, loaded), views_section,

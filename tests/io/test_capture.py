@@ -111,7 +111,7 @@ def break_capture(base: Path, tmp_path: Path, how: str) -> Path:
     ("no_flash", "flash.yaml: missing. Write it with `position: [x, y, z]`"),
     ("bad_flash", "`position` must be a list of 3 finite numbers"),
     ("no_model", "no COLMAP model in sparse/0"),
-    ("bad_units", "units='furlong'; choose one of m, cm, mm, unit"),
+    ("bad_units", "units='furlong' is not allowed; choose one of: m, cm, mm, unit"),
 ])
 def test_bad_input_names_the_file_and_the_fix(tmp_path, synthetic_capture, how, message):
     capture = break_capture(synthetic_capture, tmp_path, how)
