@@ -323,7 +323,12 @@ def command_run(arguments: List[str]) -> int:
         else:
             cfg = composed[0]
             output = Path(cfg.output)
-            _CHECKED_RUNS[str(output.resolve())] = (OmegaConf.to_container(cfg, resolve=True), check_run(cfg, output))
+            start = check_run(cfg, output)
+            if start.finished is not None:  # nothing to do: Hydra would only rewrite .hydra/ and the log
+                from svflash.pipeline import finished_message
+                log.info("%s", finished_message(output))
+                return 0
+            _CHECKED_RUNS[str(output.resolve())] = (OmegaConf.to_container(cfg, resolve=True), start)
     else:
         register_configs()
     task = hydra.main(version_base=None, config_path="pkg://svflash_configs", config_name="config")(_run_job)

@@ -217,6 +217,8 @@ class RunStart:
         resume: whether the output holds this run to continue (else it starts afresh).
         capture: the loaded and checked capture when it has poses (None when the init stage
             must pose it first, e.g. SfM).
+        finished: the metrics of the finished result the output holds (when resuming one).
+        resumed: the checkpoint to continue from, ``(state, metrics, best)`` (when resuming).
         warnings: what the checks warned about (logged by ``run_pipeline``).
     """
     stages: dict
@@ -224,6 +226,8 @@ class RunStart:
     fingerprint: dict
     resume: bool
     capture: Optional[Capture] = None
+    finished: Optional[dict] = None
+    resumed: Optional[tuple] = None
     warnings: list = dataclasses.field(default_factory=list)
 
 
@@ -242,21 +246,24 @@ def build_stages(cfg) -> dict:
 def check_run(cfg, output: Path, load: bool = True) -> RunStart:
     """Every check that can run before any work: the stages' configs, the capture's plan
     (flash.yaml, capture.yaml, photos, tags), the output folder against the resume
-    fingerprint, and, when the capture has poses and ``load``, its photos, masks and poses."""
+    fingerprint and its checkpoint, and, when the capture has poses and ``load``, its photos,
+    masks and poses (not for a finished result, which has nothing left to do)."""
     from svflash.io.capture import load_capture, plan_capture
     from svflash.io.colmap import find_model_dir
 
     output = Path(output)
     stages = build_stages(cfg)
+    device, dtype = resolve_device(cfg.device), getattr(torch, cfg.dtype)
     with _HeldWarnings() as held:
         plan = plan_capture(cfg.capture)
         fingerprint = run_fingerprint(cfg, plan)
         resume = resume_decision(output, fingerprint, bool(cfg.pipeline.resume))
+        finished = _finished_metrics(output) if resume else None
+        resumed = _load_checkpoint(output, device, dtype) if resume and finished is None else None
         capture = None
-        if load and find_model_dir(plan.root) is not None:
-            capture = load_capture(plan.root, dtype=getattr(torch, cfg.dtype), device=resolve_device(cfg.device),
-                                   progress=cfg.progress, plan=plan)
-    return RunStart(stages, plan, fingerprint, resume, capture, held.messages)
+        if load and finished is None and find_model_dir(plan.root) is not None:
+            capture = load_capture(plan.root, dtype=dtype, device=device, progress=cfg.progress, plan=plan)
+    return RunStart(stages, plan, fingerprint, resume, capture, finished, resumed, held.messages)
 
 
 def _clear_run_outputs(output: Path) -> None:
@@ -269,6 +276,11 @@ def _clear_run_outputs(output: Path) -> None:
             shutil.rmtree(path)
         elif path.exists() or path.is_symlink():
             path.unlink()
+
+
+def finished_message(output: Path) -> str:
+    return (f"{output} already holds the finished result of this config and capture; nothing to do "
+            "(pipeline.resume=false starts again)")
 
 
 def _finished_metrics(output: Path) -> Optional[dict]:
@@ -359,13 +371,10 @@ def run_pipeline(cfg, output: Path, start: Optional[RunStart] = None) -> dict:
     for message in start.warnings:
         log.warning("%s", message)
     started = time.perf_counter()
-    if start.resume:
-        finished = _finished_metrics(output)
-        if finished is not None:
-            log.info("%s already holds the finished result of this config and capture; nothing to do "
-                     "(pipeline.resume=false starts again)", output)
-            return finished
-    else:
+    if start.finished is not None:
+        log.info("%s", finished_message(output))
+        return start.finished
+    if not start.resume:
         _clear_run_outputs(output)
         write_text_atomic(output / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
         write_text_atomic(output / FINGERPRINT_FILE, json.dumps(start.fingerprint, indent=1))
@@ -381,7 +390,7 @@ def run_pipeline(cfg, output: Path, start: Optional[RunStart] = None) -> dict:
              int(capture.train.sum()), int(capture.test.sum()), capture.cameras.width, capture.cameras.height,
              device, cfg.dtype)
 
-    resumed = _load_checkpoint(output, device, dtype) if start.resume else None
+    resumed = start.resumed
     if resumed is not None:
         state, metrics, best = resumed
         log.info("resuming from %s after iteration %d", output / CHECKPOINT_DIR, state.iteration)

@@ -8,7 +8,7 @@ import pytest
 
 os.environ.setdefault("SVFLASH_GL", "osmesa")
 
-from support import REPO, SHARED_DATA, make_synthetic, register_plugin_distribution  # noqa: F401
+from support import FINISHED_RUN_OVERRIDES, REPO, SHARED_DATA, make_synthetic, register_plugin_distribution  # noqa: F401
 
 
 @pytest.fixture(scope="session")
@@ -22,3 +22,13 @@ def small_scene():
     from svflash.testing import small_scene as make
 
     return make()
+
+
+@pytest.fixture(scope="session")
+def finished_run(synthetic_capture, tmp_path_factory):
+    """A finished tiny `svflash run` (2 bases, one iteration) of ``synthetic_capture``."""
+    from svflash.api import run
+
+    output = tmp_path_factory.mktemp("report") / "run"
+    run(synthetic_capture, output, FINISHED_RUN_OVERRIDES)
+    return output

@@ -4,10 +4,15 @@ sub-folders have conftest files too."""
 from __future__ import annotations
 
 import os
+from fractions import Fraction
 from pathlib import Path
+
+import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
+BLACK, WHITE = 200, 4000  # the raw levels of ``write_dng``'s files
+FINISHED_RUN_OVERRIDES = ["brdf.num_basis=2", "pipeline.max_iterations=1", "progress=false"]  # conftest's finished_run
 
 
 def make_synthetic(directory: Path, **overrides) -> Path:
@@ -36,3 +41,34 @@ def register_plugin_distribution(plugin_dir: Path, root: Path) -> dict:
     entry_points = parser["options.entry_points"]["svflash.plugins"].strip()
     (info / "entry_points.txt").write_text(f"[svflash.plugins]\n{entry_points}\n")
     return dict(os.environ, PYTHONPATH=os.pathsep.join([str(root), str(plugin_dir)]))
+
+
+def _rational(value: float) -> tuple:
+    fraction = Fraction(value).limit_denominator(1_000_000)
+    return fraction.numerator, fraction.denominator
+
+
+def write_dng(path: Path, mosaic: np.ndarray, *, black: int = BLACK, white: int = WHITE,
+              neutral=(1.0, 1.0, 1.0), exposure_time=None, iso=None, f_number=None) -> Path:
+    """A minimal RGGB DNG (uncompressed CFA, 16-bit) with tifffile; rawpy reads it exactly."""
+    import tifffile
+
+    tags = [(33421, "H", 2, (2, 2)), (33422, "B", 4, (0, 1, 1, 2)), (50706, "B", 4, (1, 4, 0, 0)),
+            (50708, "s", 0, "svflash test"), (50714, "H", 1, black), (50717, "H", 1, white),
+            (50728, "2I", 3, tuple(v for n in neutral for v in _rational(n))),
+            (50721, "2i", 9, (1, 1, 0, 1, 0, 1, 0, 1, 1, 1, 0, 1, 0, 1, 0, 1, 1, 1))]
+    if exposure_time is not None:
+        tags.append((33434, "2I", 1, _rational(exposure_time)))
+    if f_number is not None:
+        tags.append((33437, "2I", 1, _rational(f_number)))
+    if iso is not None:
+        tags.append((34855, "H", 1, int(iso)))
+    tifffile.imwrite(path, np.asarray(mosaic, np.uint16), photometric=32803, extratags=tags)
+    return path
+
+
+def uniform_mosaic(height: int, width: int, red: int, green: int, blue: int) -> np.ndarray:
+    """``(H, W)`` RGGB mosaic with one raw value per colour."""
+    mosaic = np.empty((height, width), np.uint16)
+    mosaic[0::2, 0::2], mosaic[0::2, 1::2], mosaic[1::2, 0::2], mosaic[1::2, 1::2] = red, green, green, blue
+    return mosaic

@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import re
 import shutil
-from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
 
-from support import SHARED_DATA
+from support import BLACK, SHARED_DATA, WHITE, uniform_mosaic, write_dng
 from svflash.io.capture import CaptureError, load_capture, plan_capture
 from svflash.io.colmap import read_model, write_model
 from svflash.io.exif import read_tags
@@ -20,38 +19,6 @@ from svflash.io.images import ImageError, read_image
 from svflash.io.raw import read_raw, saturation_mask
 
 RAW_DIR = SHARED_DATA / "raw"
-BLACK, WHITE = 200, 4000
-
-
-def _rational(value: float) -> tuple:
-    fraction = Fraction(value).limit_denominator(1_000_000)
-    return fraction.numerator, fraction.denominator
-
-
-def write_dng(path: Path, mosaic: np.ndarray, *, black: int = BLACK, white: int = WHITE,
-              neutral=(1.0, 1.0, 1.0), exposure_time=None, iso=None, f_number=None) -> Path:
-    """A minimal RGGB DNG (uncompressed CFA, 16-bit) with tifffile; rawpy reads it exactly."""
-    import tifffile
-
-    tags = [(33421, "H", 2, (2, 2)), (33422, "B", 4, (0, 1, 1, 2)), (50706, "B", 4, (1, 4, 0, 0)),
-            (50708, "s", 0, "svflash test"), (50714, "H", 1, black), (50717, "H", 1, white),
-            (50728, "2I", 3, tuple(v for n in neutral for v in _rational(n))),
-            (50721, "2i", 9, (1, 1, 0, 1, 0, 1, 0, 1, 1, 1, 0, 1, 0, 1, 0, 1, 1, 1))]
-    if exposure_time is not None:
-        tags.append((33434, "2I", 1, _rational(exposure_time)))
-    if f_number is not None:
-        tags.append((33437, "2I", 1, _rational(f_number)))
-    if iso is not None:
-        tags.append((34855, "H", 1, int(iso)))
-    tifffile.imwrite(path, np.asarray(mosaic, np.uint16), photometric=32803, extratags=tags)
-    return path
-
-
-def uniform_mosaic(height: int, width: int, red: int, green: int, blue: int) -> np.ndarray:
-    """``(H, W)`` RGGB mosaic with one raw value per colour."""
-    mosaic = np.empty((height, width), np.uint16)
-    mosaic[0::2, 0::2], mosaic[0::2, 1::2], mosaic[1::2, 0::2], mosaic[1::2, 1::2] = red, green, green, blue
-    return mosaic
 
 
 def test_linear_pipeline_matches_the_closed_form(tmp_path):

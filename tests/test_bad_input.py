@@ -1,0 +1,521 @@
+"""Bad input and faults as a new user meets them (issue 14): never a wrong answer with exit 0.
+
+One table: each case breaks a copy of the synthetic capture, of a finished run, or an
+argument, runs one command in this process and checks that it stops with exit status 2
+(1 for `svflash check`, whose report lists errors; 130 for Ctrl-C), that exactly one line
+says so and names the file or key, that no traceback is printed, and that the files of the
+finished run in OUT are byte for byte as they were. The cases named after an issue item
+("1 ...", "3 ...") were wrong or crashed before; "works" cases already stopped cleanly.
+Then the behaviours that are not refusals: resume, sweeps, Ctrl-C of a real run, warnings.
+"""
+from __future__ import annotations
+
+import errno
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from support import FINISHED_RUN_OVERRIDES, uniform_mosaic, write_dng
+from svflash.cli import main
+from svflash.io.images import read_image, write_exr, write_png
+
+RUN = FINISHED_RUN_OVERRIDES  # the finished run's overrides: the same command resumes it
+
+
+@dataclass
+class Paths:
+    """What a case works on: ``capture`` (a copy it may break), ``clean`` (the session's
+    capture, never changed), ``out`` (a copy of a finished run whose files must not change),
+    ``tmp`` (an empty folder)."""
+    capture: Path
+    clean: Path
+    out: Path
+    tmp: Path
+    monkeypatch: pytest.MonkeyPatch
+
+
+CASES = {}
+
+
+def case(name: str, code: int = 2):
+    """Register ``build(paths) -> (argv, [texts the error line must contain])``."""
+    def register(build):
+        CASES[name] = (build, code)
+        return build
+    return register
+
+
+def run_args(capture, out, *extra):
+    return ["run", f"capture={capture}", f"output={out}", *RUN, *extra]
+
+
+def rewrite_photo(capture: Path, name: str, change) -> Path:
+    path = capture / "images" / name
+    write_exr(path, change(read_image(path)))
+    return path
+
+
+def edit_text(path: Path, change) -> None:
+    path.write_text(change(path.read_text()))
+
+
+def zero_first_quaternion(model: Path) -> None:
+    """Set QW QX QY QZ of the first pose to 0 wherever the text model stores poses."""
+    for name, start in (("images.txt", 1), ("frames.txt", 2)):
+        path = model / name
+        if not path.is_file():
+            continue
+        lines = path.read_text().splitlines()
+        first = next(i for i, line in enumerate(lines) if line and not line.startswith("#"))
+        parts = lines[first].split()
+        parts[start:start + 4] = ["0", "0", "0", "0"]
+        lines[first] = " ".join(parts)
+        path.write_text("\n".join(lines) + "\n")
+
+
+def as_png16(capture: Path, white=()) -> None:
+    """Turn the EXR photos into linear 16-bit PNGs (clipped at 1); the photos in ``white`` all 1."""
+    for path in sorted((capture / "images").glob("*.exr")):
+        image = np.ones_like(read_image(path)) if path.stem in white else read_image(path)
+        write_png(path.with_suffix(".png"), image, srgb=False, bits=16)
+        path.unlink()
+    edit_text(capture / "sparse" / "0" / "images.txt", lambda text: text.replace(".exr", ".png"))
+
+
+def lights_file(folder: Path, data) -> Path:
+    path = folder / "lights.json"
+    path.write_text(json.dumps(data))
+    return path
+
+
+def render_args(paths: Paths, *extra):
+    return ["render", f"result={paths.out}", f"cameras={paths.clean / 'sparse' / '0'}", f"out={paths.tmp / 'views'}",
+            "png=false", *extra]
+
+
+# --- 1. reusing an output folder returned the old result -------------------------------
+
+@case("1 reused output, another config")
+def _(p):
+    return run_args(p.clean, p.out, "brdf.num_basis=3"), [str(p.out), "brdf.num_basis: 2 -> 3", "pipeline.resume=false"]
+
+
+@case("1 reused output, another capture")
+def _(p):
+    rewrite_photo(p.capture, "view_003.exr", lambda image: image * 1.01)
+    return run_args(p.capture, p.out), [str(p.out), "view_003.exr", "pipeline.resume=false"]
+
+
+# --- 2. a failed run damaged a finished one ----------------------------------------------
+
+@case("2 photo without a pose, resume=false")
+def _(p):
+    shutil.copy(p.capture / "images" / "view_000.exr", p.capture / "images" / "extra_photo.exr")
+    return run_args(p.capture, p.out, "pipeline.resume=false"), ["extra_photo.exr", "has no pose"]
+
+
+@case("2 photo without a pose, into the finished output")
+def _(p):
+    shutil.copy(p.capture / "images" / "view_000.exr", p.capture / "images" / "extra_photo.exr")
+    return run_args(p.capture, p.out), ["extra_photo.exr", "pipeline.resume=false"]
+
+
+# --- 3. invalid values that passed -------------------------------------------------------
+
+def falloff(p, values):
+    flash = yaml.safe_load((p.capture / "flash.yaml").read_text())
+    flash["falloff"] = {"angles_deg": [0, 30, 60], "values": values}
+    (p.capture / "flash.yaml").write_text(yaml.safe_dump(flash))
+
+
+@case("3 falloff negative")
+def _(p):
+    falloff(p, [1.0, -0.5, 0.2])
+    return run_args(p.capture, p.out, "pipeline.resume=false"), ["flash.yaml", "falloff.values"]
+
+
+@case("3 falloff NaN")
+def _(p):
+    falloff(p, [1.0, float("nan"), 0.2])
+    return run_args(p.capture, p.out, "pipeline.resume=false"), ["flash.yaml", "falloff.values"]
+
+
+@case("3 falloff negative, check", code=1)
+def _(p):
+    falloff(p, [1.0, -0.5, 0.2])
+    return ["check", f"capture={p.capture}"], ["flash.yaml", "falloff.values"]
+
+
+@case("3 negative pixels")
+def _(p):
+    rewrite_photo(p.capture, "view_002.exr", lambda image: -image)
+    return run_args(p.capture, p.out, "pipeline.resume=false"), ["view_002.exr", "negative"]
+
+
+@case("3 zero quaternion")
+def _(p):
+    zero_first_quaternion(p.capture / "sparse" / "0")
+    return run_args(p.capture, p.out, "pipeline.resume=false"), ["sparse/0", "view_000.exr", "unit quaternion"]
+
+
+@case("3 all-black photos")
+def _(p):
+    for path in sorted((p.capture / "images").glob("*.exr")):
+        rewrite_photo(p.capture, path.name, np.zeros_like)
+    return run_args(p.capture, p.out, "pipeline.resume=false"), ["view_000.exr", "all-black"]
+
+
+@case("3 negative light intensity")
+def _(p):
+    lights = lights_file(p.tmp, {"view_001.exr": {"position": [0, 0, 1], "intensity": [-1, 1, 1]}})
+    return render_args(p, f"lights={lights}"), [str(lights), "view_001.exr", "negative"]
+
+
+@case("3 synth exposures=[0]")
+def _(p):
+    return ["synth", f"out={p.tmp / 's'}", "exposures=[0]"], ["exposures=[0"]
+
+
+@case("3 synth noise=-1")
+def _(p):
+    return ["synth", f"out={p.tmp / 's'}", "noise=-1"], ["noise=-1"]
+
+
+@case("3 saturation 2.5")
+def _(p):
+    (p.capture / "capture.yaml").write_text("units: m\ncolour_space: linear\nsaturation: 2.5\n")
+    return run_args(p.capture, p.out, "pipeline.resume=false"), ["capture.yaml", "saturation=2.5"]
+
+
+# --- 5. crashes after work had begun -----------------------------------------------------
+
+@case("5 fully saturated photo")
+def _(p):
+    as_png16(p.capture, white=("view_004",))
+    return run_args(p.capture, p.out, "pipeline.resume=false"), ["view_004.png", "clipped"]
+
+
+@case("5 unknown stage kind")
+def _(p):
+    return run_args(p.clean, p.out, "pipeline.stages=[observe,banana]"), ["pipeline.stages", "'banana'"]
+
+
+# --- 6. tracebacks instead of one line ---------------------------------------------------
+
+@case("6 run output= is a file")
+def _(p):
+    return run_args(p.clean, p.out / "mesh.ply"), ["output=", "mesh.ply", "is a file"]
+
+
+@case("6 run output= read-only")
+def _(p):
+    locked = p.tmp / "locked"
+    locked.mkdir()
+    real = os.access
+    p.monkeypatch.setattr(os, "access", lambda path, mode, **kw: False if Path(path) == locked else real(path, mode))
+    return run_args(p.clean, locked / "out"), ["output=", "not writable"]
+
+
+@case("6 render out= is a file")
+def _(p):
+    return ["render", f"result={p.out}", "turntable=1", f"out={p.out / 'mesh.ply'}"], ["out=", "is a file"]
+
+
+@case("6 render json= is a folder")
+def _(p):
+    return render_args(p, f"json={p.tmp}"), ["json=", "is a folder"]
+
+
+@case("6 synth out= is a file")
+def _(p):
+    return ["synth", f"out={p.out / 'mesh.ply'}"], ["out=", "is a file"]
+
+
+@case("6 export out= is a file")
+def _(p):
+    return ["export", f"result={p.out}", f"out={p.out / 'mesh.ply'}"], ["out=", "is a file"]
+
+
+@case("6 check json= is a folder")
+def _(p):
+    return ["check", f"capture={p.clean}", f"json={p.tmp}"], ["json=", "is a folder"]
+
+
+@case("6 plugins json= is a folder")
+def _(p):
+    return ["plugins", f"json={p.tmp}"], ["json=", "is a folder"]
+
+
+@case("6 report out= is a folder")
+def _(p):
+    return ["report", f"result={p.out}", f"out={p.tmp}"], ["out=", "is a folder"]
+
+
+@case("6 sweep-report out= is a file")
+def _(p):
+    return ["sweep-report", str(p.tmp), f"out={p.out / 'mesh.ply'}"], ["out=", "is a file"]
+
+
+@case("6 calibrate out= is a folder")
+def _(p):
+    return ["calibrate", f"checkerboard={p.tmp}", f"out={p.tmp}"], ["out=", "is a folder"]
+
+
+@case("6 render onto a full disk")
+def _(p):
+    real = os.replace
+
+    def full(source, target, *args, **kwargs):
+        if Path(target).parent == p.tmp / "views":
+            raise OSError(errno.ENOSPC, "No space left on device", str(target))
+        return real(source, target, *args, **kwargs)
+    p.monkeypatch.setattr("svflash.io.outputs.os.replace", full)
+    return render_args(p), ["view_000.exr", "the disk is full"]
+
+
+@case("6 check on a read-only capture")
+def _(p):
+    shutil.copy(p.capture / "ground_truth" / "mesh.ply", p.capture / "mesh.ply")
+    real = os.access
+    p.monkeypatch.setattr(os, "access", lambda path, mode, **kw: False if Path(path) == p.capture else real(path, mode))
+    return ["check", f"capture={p.capture}"], ["check", "pass out=DIR"]
+
+
+@case("6 corrupt checkpoint")
+def _(p):
+    (p.out / "metrics.json").unlink()  # not finished: the run resumes from its checkpoint
+    checkpoint = p.out / "checkpoints" / "latest.pt"
+    checkpoint.write_bytes(checkpoint.read_bytes()[:1000])
+    return run_args(p.clean, p.out), ["latest.pt", "pipeline.resume=false"]
+
+
+@case("6 render without basis.json")
+def _(p):
+    (p.out / "basis.json").unlink()
+    return render_args(p), ["basis.json is missing"]
+
+
+@case("6 export without basis.json")
+def _(p):
+    (p.out / "basis.json").unlink()
+    return ["export", f"result={p.out}", f"out={p.tmp / 'export'}"], ["basis.json is missing"]
+
+
+@case("6 render, basis count differs from the mesh")
+def _(p):
+    document = json.loads((p.out / "basis.json").read_text())
+    document["basis"], document["num_basis"] = document["basis"][:1], 1
+    (p.out / "basis.json").write_text(json.dumps(document))
+    return render_args(p), ["basis.json has 1 bases", "2 weights"]
+
+
+@case("6 string intensity in a lights file")
+def _(p):
+    lights = lights_file(p.tmp, {"view_005.exr": {"position": [0, 0, 1], "intensity": ["bright", 1, 1]}})
+    return render_args(p, f"lights={lights}"), [str(lights), "view_005.exr", "intensity"]
+
+
+@case("6 synth num_photos=0")
+def _(p):
+    return ["synth", f"out={p.tmp / 's'}", "num_photos=0"], ["num_photos=0"]
+
+
+@case("6 synth resolution=0")
+def _(p):
+    return ["synth", f"out={p.tmp / 's'}", "resolution=0"], ["resolution=0"]
+
+
+@case("6 synth format=jpg")
+def _(p):
+    return ["synth", f"out={p.tmp / 's'}", "format=jpg"], ["format='jpg'", "exr, png16, png8"]
+
+
+@case("6 +brdf.foo=1")
+def _(p):
+    return run_args(p.clean, p.out, "+brdf.foo=1"), ["brdf.foo", "num_basis"]
+
+
+@case("6 Ctrl-C in render", code=130)
+def _(p):
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+    p.monkeypatch.setattr("svflash.render.shade.render_view", interrupt)
+    return render_args(p), ["interrupted"]
+
+
+# --- 7. misleading messages --------------------------------------------------------------
+
+@case("7 every mask empty")
+def _(p):
+    for path in (p.capture / "masks").glob("*.png"):
+        write_png(path, np.zeros((96, 96)), srgb=False)
+    return run_args(p.capture, p.out, "pipeline.resume=false"), ["masks", "every mask is empty"]
+
+
+@case("7 incomplete sparse/0")
+def _(p):
+    (p.capture / "sparse" / "0" / "cameras.txt").unlink()
+    return run_args(p.capture, p.out, "pipeline.resume=false"), ["sparse/0", "incomplete", "cameras"]
+
+
+@case("7 paths with a space and non-ASCII letters")
+def _(p):
+    capture = shutil.copytree(p.clean, p.tmp / "my captures" / "tête")
+    out = shutil.copytree(p.out, p.tmp / "résultats 1")
+    p.out = out  # the copy must stay unchanged
+    return run_args(capture, out, "brdf.num_basis=3"), [str(out), "brdf.num_basis: 2 -> 3"]
+
+
+# --- 8. check stopped at the first missing file ------------------------------------------
+
+@case("8 check: RAW photos without flash.yaml", code=1)
+def _(p):
+    raw = p.tmp / "raw"
+    (raw / "images").mkdir(parents=True)
+    for k in range(2):
+        write_dng(raw / "images" / f"IMG_{k}.dng", uniform_mosaic(16, 16, 900, 1200, 800),
+                  exposure_time=0.01, iso=100, f_number=4.0)
+    return ["check", f"capture={raw}"], ["flash.yaml: missing"]
+
+
+# --- cases that already worked -----------------------------------------------------------
+
+@case("works: missing images/")
+def _(p):
+    shutil.rmtree(p.capture / "images")
+    return run_args(p.capture, p.out, "pipeline.resume=false"), ["images", "missing"]
+
+
+@case("works: unreadable photo")
+def _(p):
+    (p.capture / "images" / "view_002.exr").write_bytes(b"not an exr at all")
+    return run_args(p.capture, p.out, "pipeline.resume=false"), ["view_002.exr", "cannot be read"]
+
+
+@case("works: truncated photo")
+def _(p):
+    path = p.capture / "images" / "view_002.exr"
+    path.write_bytes(path.read_bytes()[:2000])
+    return run_args(p.capture, p.out, "pipeline.resume=false"), ["view_002.exr", "cannot be read"]
+
+
+@case("works: mask of another size")
+def _(p):
+    write_png(p.capture / "masks" / "view_001.png", np.ones((10, 12)), srgb=False)
+    return run_args(p.capture, p.out, "pipeline.resume=false"), ["view_001.png", "mask is 12x10"]
+
+
+@case("works: missing mask")
+def _(p):
+    (p.capture / "masks" / "view_001.png").unlink()
+    return run_args(p.capture, p.out, "pipeline.resume=false"), ["masks", "view_001.exr"]
+
+
+@case("works: NaN pixels")
+def _(p):
+    def poke(image):
+        image[3, 4, 1] = np.nan
+        return image
+    rewrite_photo(p.capture, "view_004.exr", poke)
+    return run_args(p.capture, p.out, "pipeline.resume=false"), ["view_004.exr", "NaN"]
+
+
+@case("works: missing flash.yaml")
+def _(p):
+    (p.capture / "flash.yaml").unlink()
+    return run_args(p.capture, p.out, "pipeline.resume=false"), ["flash.yaml: missing"]
+
+
+@case("works: flash.yaml position of 2 numbers")
+def _(p):
+    (p.capture / "flash.yaml").write_text("position: [0, 0]\nintensity: [1, 1, 1]\n")
+    return run_args(p.capture, p.out, "pipeline.resume=false"), ["flash.yaml", "`position`"]
+
+
+@case("works: unknown units")
+def _(p):
+    (p.capture / "capture.yaml").write_text("units: furlong\n")
+    return run_args(p.capture, p.out, "pipeline.resume=false"), ["capture.yaml", "units='furlong'"]
+
+
+@case("works: unknown config key")
+def _(p):
+    return run_args(p.clean, p.out, "observe.foo=1"), ["observe.foo"]
+
+
+@case("works: value out of range")
+def _(p):
+    return run_args(p.clean, p.out, "brdf.num_basis=0"), ["brdf.num_basis=0"]
+
+
+@case("works: no such capture")
+def _(p):
+    return run_args(p.tmp / "nowhere", p.out), ["capture=", "no such directory"]
+
+
+@case("works: render of a folder without a result")
+def _(p):
+    return ["render", f"result={p.tmp}", "turntable=1", f"out={p.tmp / 'views'}"], ["no mesh.ply"]
+
+
+@case("works: lights file that is not JSON")
+def _(p):
+    (p.tmp / "lights.json").write_text("{nope")
+    return render_args(p, f"lights={p.tmp / 'lights.json'}"), ["lights=", "not valid JSON"]
+
+
+def error_lines(text: str) -> list:
+    """The lines a person reads: progress bars (carriage-return redraws) left out."""
+    return [line.split("\r")[-1].strip() for line in text.split("\n") if line.split("\r")[-1].strip()]
+
+
+def snapshot(folder: Path) -> dict:
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture
+def paths(tmp_path, synthetic_capture, finished_run, monkeypatch):
+    capture = shutil.copytree(synthetic_capture, tmp_path / "capture")
+    out = shutil.copytree(finished_run, tmp_path / "out")
+    (tmp_path / "tmp").mkdir()
+    return Paths(capture, synthetic_capture, out, tmp_path / "tmp", monkeypatch)
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_bad_input_stops_in_one_line_and_leaves_the_output(name, paths, capsys):
+    build, code = CASES[name]
+    argv, named = build(paths)
+    before = snapshot(paths.out)
+    try:
+        status = main(argv)
+    except BaseException as error:  # noqa: BLE001 - a Ctrl-C or exit escaping main() is the failure here
+        pytest.fail(f"main() raised {error!r} instead of returning an exit status")
+    captured = capsys.readouterr()
+    assert "Traceback" not in captured.err + captured.out
+    assert status == code, captured.err[-2000:]
+    if code == 1:  # `svflash check`: the report (stdout) lists the errors; nothing on stderr but progress
+        assert not error_lines(captured.err), captured.err
+        reported = [line for line in error_lines(captured.out) if line.startswith("error:")]
+        assert any(all(text in line for text in named) for line in reported), captured.out
+    else:
+        lines = error_lines(captured.err)
+        assert len(lines) == 1, lines
+        assert all(text in lines[0] for text in named), lines[0]
+        assert lines[0].startswith("svflash: interrupted" if code == 130 else "svflash: error: ")
+    assert snapshot(paths.out) == before
+    assert not list(paths.tmp.rglob(".*partial*"))  # no half-written file left behind
+
+
+def test_every_issue_item_has_a_case():
+    items = {name.split()[0] for name in CASES}
+    assert {"1", "2", "3", "5", "6", "7", "8", "works:"} <= items
