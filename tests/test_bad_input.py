@@ -519,3 +519,123 @@ def test_bad_input_stops_in_one_line_and_leaves_the_output(name, paths, capsys):
 def test_every_issue_item_has_a_case():
     items = {name.split()[0] for name in CASES}
     assert {"1", "2", "3", "5", "6", "7", "8", "works:"} <= items
+
+
+# --- what is not a refusal -----------------------------------------------------------------
+
+def run_cli(*arguments, **kwargs):
+    return subprocess.run([sys.executable, "-m", "svflash.cli", *arguments], capture_output=True, text=True,
+                          timeout=600, **kwargs)
+
+
+def test_the_same_command_on_a_finished_run_changes_nothing(tmp_path, synthetic_capture, finished_run):
+    out = shutil.copytree(finished_run, tmp_path / "out")
+    before = snapshot(out)
+    result = run_cli(*run_args(synthetic_capture, out))
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "already holds the finished result" in result.stderr + result.stdout
+    assert snapshot(out) == before
+
+
+def test_resume_false_starts_afresh_without_stale_files(tmp_path, synthetic_capture, finished_run):
+    from svflash.api import run
+
+    out = shutil.copytree(finished_run, tmp_path / "out")
+    (out / "report.html").write_text("<html>a report of the old result</html>")
+    metrics = run(synthetic_capture, out, [*RUN, "pipeline.resume=false", "brdf.num_basis=3", "geometry=none"])
+    assert not (out / "report.html").exists()
+    assert json.loads((out / "basis.json").read_text())["num_basis"] == 3
+    assert yaml.safe_load((out / "config.yaml").read_text())["brdf"]["num_basis"] == 3
+    assert json.loads((out / "fingerprint.json").read_text())["config"]["geometry"]["name"] == "none"
+    assert json.loads((out / "metrics.json").read_text())["iterations"] == json.loads(json.dumps(metrics["iterations"]))
+    assert "geometry" not in metrics["iterations"][0]["seconds"]  # the old run's records are gone
+
+
+def test_ctrl_c_is_one_line_and_the_rerun_resumes_counting_every_second(tmp_path, synthetic_capture):
+    import torch
+
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "svflash.cli", *run_args(synthetic_capture, out),
+               "pipeline.max_iterations=2", "pipeline.stop_when_test_rises=false", "geometry=none"]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    checkpoint = out / "checkpoints" / "latest.pt"
+    deadline = time.monotonic() + 300
+    while not checkpoint.is_file() and process.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=300)
+    assert process.returncode == 130, stderr[-2000:]
+    assert "Traceback" not in stderr
+    assert [line for line in error_lines(stderr) if line.startswith("svflash:")] == \
+        ["svflash: interrupted; rerun the same command to resume"]
+    before = torch.load(checkpoint, weights_only=False)["metrics"]
+    assert before["stopped"] is None and len(before["iterations"]) >= 1
+    result = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert len(metrics["iterations"]) == 2
+    later = sum(sum(record["seconds"].values()) for record in metrics["iterations"][len(before["iterations"]):])
+    assert metrics["seconds_total"] > before["seconds_total"] + later  # both invocations counted
+
+
+def test_a_sweep_runs_every_job_and_reports_the_failed_ones(tmp_path, synthetic_capture):
+    out = tmp_path / "sweep"
+    shutil.copy(synthetic_capture / "mesh.ply", tmp_path / "start.ply")
+    result = run_cli("run", "-m", f"capture={synthetic_capture}", "output=sweep", *RUN, "geometry=none",
+                     "init.path=nope.ply,start.ply", cwd=tmp_path)
+    assert result.returncode == 2
+    assert "Traceback" not in result.stderr
+    lines = [line for line in error_lines(result.stderr) if line.startswith("svflash: error:")]
+    assert len(lines) == 2 and "job 0" in lines[0] and "nope.ply" in lines[0], lines
+    assert lines[1].startswith("svflash: error: 1 sweep jobs failed (the others ran)"), lines
+    finished = [job for job in out.iterdir() if (job / "metrics.json").is_file()]
+    assert len(finished) == 1 and finished[0].name.startswith("1_"), list(out.iterdir())
+
+
+def test_report_shows_the_runs_own_split_for_another_capture():
+    from svflash.report.run_report import run_split
+
+    metrics = {"photos": {"train": ["view_000.exr", "view_001.exr", "view_002.exr"], "test": ["view_003.exr"]}}
+    other = ["view_003.exr", "view_001.exr", "view_009.exr", "view_000.exr"]
+    # training photos by name; view_003 was held out and view_009 never fitted: both are held out
+    assert run_split(other, metrics, {}).tolist() == [False, True, False, True]
+
+
+def test_fingerprint_difference_says_what_changed():
+    from svflash.pipeline import fingerprint_difference
+
+    stored = {"config": {"brdf": {"num_basis": 9}, "seed": 0}, "capture": {"images/a.exr": [10, 1], "flash.yaml": [5, 1]}}
+    assert fingerprint_difference(stored, stored) is None
+    other = {"config": {"brdf": {"num_basis": 3}, "seed": 0}, "capture": stored["capture"]}
+    assert fingerprint_difference(stored, other) == "config brdf.num_basis: 9 -> 3"
+    moved = {"config": stored["config"], "capture": {"images/a.exr": [10, 2], "images/b.exr": [10, 1]}}
+    assert fingerprint_difference(stored, moved) == \
+        "capture files 1 changed (images/a.exr), 1 added (images/b.exr), 1 removed (flash.yaml)"
+
+
+def test_warnings_for_an_empty_mask_a_grey_photo_and_a_folder_named_like_a_photo(tmp_path, synthetic_capture,
+                                                                                  caplog):
+    from svflash.io.capture import list_images, load_capture
+
+    capture = shutil.copytree(synthetic_capture, tmp_path / "capture")
+    write_png(capture / "masks" / "view_002.png", np.zeros((96, 96)), srgb=False)
+    grey = read_image(capture / "images" / "view_005.exr").mean(-1)
+    write_exr(capture / "images" / "view_005.exr", grey)  # a single-channel (Y) EXR among RGB ones
+    (capture / "images" / "view_010.exr").mkdir()
+    (capture / "images" / ".view_000.partial1.exr").write_bytes(b"half a file")
+    assert [p.name for p in list_images(capture / "images")] == [f"view_{k:03d}.exr" for k in range(10)]
+    with caplog.at_level("WARNING", logger="svflash"):
+        loaded = load_capture(capture)
+    assert len(loaded) == 10
+    assert "view_002.exr: the mask is empty" in caplog.text
+    assert "view_005.exr: grey" in caplog.text and "among 9 colour photos" in caplog.text
+
+
+def test_render_warns_about_lights_for_no_camera(tmp_path, synthetic_capture, finished_run, caplog):
+    lights = lights_file(tmp_path, {"view_000.exr": {"position": [0, 0, 1], "intensity": [1, 1, 1]},
+                                    "veiw_001.exr": {"position": [0, 0, 1], "intensity": [1, 1, 1]}})
+    with caplog.at_level("WARNING", logger="svflash"):
+        assert main(["render", f"result={finished_run}", f"cameras={synthetic_capture / 'sparse' / '0'}",
+                     f"lights={lights}", f"out={tmp_path / 'views'}", "png=false"]) == 0
+    assert "veiw_001.exr match no camera's image name" in caplog.text
+    assert len(list((tmp_path / "views").glob("*.exr"))) == 10

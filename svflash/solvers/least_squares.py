@@ -890,6 +890,88 @@ def basis_least_squares(gram: Tensor, rhs: Tensor, cutoff_index: Optional[int], 
         gram = gram.unsqueeze(0).expand(channels, size, size)
     if gram.shape != (channels, size, size):
         raise ValueError(f"gram must be (C, n, n) = {(channels, size, size)} or (n, n), got {tuple(gram.shape)}")
+    components = basis_components(gram, num_bases)
+    if any(len(groups) > 1 for groups in components):  # separable: smaller problems, same minimiser
+        return _basis_least_squares_by_component(gram, rhs, cutoff_index, components, constant, initial, tol,
+                                                 max_iter, check_every, polish, polish_rounds, metric,
+                                                 objective_tol)
+    return _basis_least_squares_joint(gram, rhs, cutoff_index, num_bases, constant, initial, tol, max_iter,
+                                      check_every, polish, polish_rounds, metric, objective_tol)
+
+
+def basis_components(gram: Tensor, num_bases: int) -> list:
+    """Per problem, the groups of bases the QP couples: bases ``b`` and ``b'`` are coupled when
+    their block of ``gram`` ``(P, n, n)`` has a nonzero entry (some observation sees both,
+    e.g. a vertex blending them), and a group is a connected component of that graph (sorted
+    lists of basis indices). One-hot weights (the K-means start) give ``B`` groups of one."""
+    problems, size, _ = gram.shape
+    coefficients = size // num_bases
+    coupled = (gram.reshape(problems, num_bases, coefficients, num_bases, coefficients) != 0).any(4).any(2)
+    components = []
+    for links in coupled.cpu().numpy():
+        unseen, parts = set(range(num_bases)), []
+        while unseen:
+            stack, part = [min(unseen)], set()
+            while stack:
+                basis = stack.pop()
+                if basis in part:
+                    continue
+                part.add(basis)
+                stack.extend(int(b) for b in links[basis].nonzero()[0] if b not in part)
+            unseen -= part
+            parts.append(sorted(part))
+        components.append(parts)
+    return components
+
+
+def _basis_least_squares_by_component(gram: Tensor, rhs: Tensor, cutoff_index: Optional[int], components: list,
+                                      constant: Optional[Tensor], initial: Optional[Tensor], tol: float,
+                                      max_iter: int, check_every: int, polish: bool, polish_rounds: int, metric,
+                                      objective_tol) -> QuadraticProgramResult:
+    """The basis QP solved as independent problems, one per group of coupled bases (the
+    objective separates over them, and so does the constraint set, basis by basis); groups of
+    the same size are solved as one batch. Per problem the result reports the sum of the
+    groups' objectives, the worst residual, the most iterations and whether all converged."""
+    channels, size = rhs.shape
+    coefficients = size // sum(len(part) for part in components[0])
+    pieces = [(channel, part) for channel, parts in enumerate(components) for part in parts]
+    solution = torch.zeros_like(rhs)
+    iterations = torch.zeros(channels, dtype=torch.long, device=rhs.device)
+    converged = torch.ones(channels, dtype=torch.bool, device=rhs.device)
+    stalled = torch.zeros(channels, dtype=torch.bool, device=rhs.device)
+    residual = torch.zeros(channels, dtype=rhs.dtype, device=rhs.device)
+    objective = torch.zeros(channels, dtype=rhs.dtype, device=rhs.device) if constant is None else \
+        constant.to(rhs).reshape(-1).expand(channels).clone()
+    lipschitz = torch.zeros(channels, dtype=rhs.dtype, device=rhs.device)
+    arange = torch.arange(coefficients, device=rhs.device)
+    for count in sorted({len(part) for _, part in pieces}):
+        batch = [(channel, part) for channel, part in pieces if len(part) == count]
+        which = torch.tensor([channel for channel, _ in batch], device=rhs.device)
+        columns = torch.stack([(torch.tensor(part, device=rhs.device).unsqueeze(-1) * coefficients + arange).reshape(-1)
+                               for _, part in batch])
+        sub_gram = gram[which.unsqueeze(-1).unsqueeze(-1), columns.unsqueeze(-1), columns.unsqueeze(1)]
+        def part_of(values):  # the batch's columns of a (P, n) tensor (None and names pass through)
+            return torch.gather(values.expand_as(rhs)[which], 1, columns) if isinstance(values, Tensor) else values
+        result = _basis_least_squares_joint(sub_gram, part_of(rhs), cutoff_index, count, None, part_of(initial), tol,
+                                            max_iter, check_every, polish, polish_rounds, part_of(metric),
+                                            objective_tol)
+        solution[which.unsqueeze(-1), columns] = result.solution
+        iterations.scatter_reduce_(0, which, result.iterations, "amax")
+        converged.scatter_reduce_(0, which, result.converged, "amin")
+        stalled.scatter_reduce_(0, which, result.objective_stalled, "amax")
+        residual.scatter_reduce_(0, which, result.residual, "amax")
+        lipschitz.scatter_reduce_(0, which, result.lipschitz, "amax")
+        objective.index_add_(0, which, result.objective)
+    return QuadraticProgramResult(solution=solution, iterations=iterations, converged=converged, residual=residual,
+                                  objective=objective, objective_stalled=stalled, lipschitz=lipschitz)
+
+
+def _basis_least_squares_joint(gram: Tensor, rhs: Tensor, cutoff_index: Optional[int], num_bases: int,
+                               constant: Optional[Tensor], initial: Optional[Tensor], tol: float, max_iter: int,
+                               check_every: int, polish: bool, polish_rounds: int, metric, objective_tol
+                               ) -> QuadraticProgramResult:
+    """``basis_least_squares`` of ``(P, n, n)`` Grams as one batch of ``P`` problems."""
+    channels, size = rhs.shape
     coefficients = size // num_bases
 
     def project(z: Tensor, metric: Optional[Tensor] = None) -> Tensor:

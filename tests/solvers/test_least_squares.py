@@ -582,6 +582,37 @@ def test_basis_least_squares_matches_proxsuite(cutoff):
     assert float(result.residual.max()) < 1e-6
 
 
+def test_separable_basis_qp_is_solved_by_component_with_the_joint_minimiser():
+    """Bases no observation mixes (K-means' one-hot start) make the basis QP separable: it is
+    solved as one smaller problem per group of coupled bases, to the joint minimiser."""
+    from svflash.solvers.least_squares import _basis_least_squares_joint, basis_components
+
+    num_bases, bins, cutoff = 4, 12, 9
+    columns, values, targets, weights = cook_torrance_rows(12000, num_bases, bins, seed=21, bump=True)
+    groups = [[0], [1, 2], [3]]
+    keep = torch.zeros(len(values), num_bases, 1, dtype=torch.float64)
+    for row, group in enumerate(groups):
+        keep[row::len(groups), group] = 1.0  # each row sees the bases of one group only
+    values = (values.reshape(len(values), num_bases, 3) * keep).reshape(len(values), -1)
+    size = num_bases * (bins + 1)
+    equations = accumulate_normal_equations(columns, values, targets, weights, size)
+    gram = equations.channel_gram().contiguous()
+    assert basis_components(gram, num_bases) == [groups] * 3
+    split = basis_least_squares(gram, equations.rhs, cutoff, num_bases=num_bases, constant=equations.constant,
+                                tol=1e-11)
+    joint = _basis_least_squares_joint(gram, equations.rhs, cutoff, num_bases, equations.constant, None, 1e-11,
+                                       20000, 25, True, 64, "jacobi", None)
+    assert torch.all(split.converged) and float(split.residual.max()) < 1e-9
+    exact = quadratic_objective(gram, equations.rhs, split.solution, equations.constant)
+    torch.testing.assert_close(split.objective, exact, rtol=1e-12, atol=0)  # the groups' objectives add up
+    assert float(relative_gap(exact.numpy(), joint.objective.numpy()).max()) < 1e-10
+    torch.testing.assert_close(split.solution, joint.solution, atol=1e-6 * float(joint.solution.abs().max()), rtol=0)
+    lobe = split.solution.reshape(3, num_bases, bins + 1)[..., 1:]
+    assert torch.all(lobe[..., 1:] <= lobe[..., :-1]) and torch.all(lobe[..., cutoff:] == 0)
+    coupled = accumulate_normal_equations(*cook_torrance_rows(2000, num_bases, bins, seed=22), size)
+    assert basis_components(coupled.channel_gram(), num_bases) == [[[0, 1, 2, 3]]] * 3  # mixed: one problem
+
+
 def test_basis_fista_alone_and_projection_is_feasible():
     num_bases, bins, cutoff = 2, 10, 7
     columns, values, targets, weights = cook_torrance_rows(5000, num_bases, bins, seed=12)
