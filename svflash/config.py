@@ -56,8 +56,9 @@ def _describe_range(low, high) -> str:
 def validate_fields(cfg: Any, prefix: str = "") -> None:
     """Check ranges, choices, types and output paths of a config dataclass instance (recursively).
 
-    Field metadata: ``choices``; ``item_choices`` (the values a list's elements may take); ``range`` ``(low, high)`` inclusive, None = unbounded (a list's
-    every element); ``positive`` (> 0, a list's every element); ``length``, ``min_length`` (of a list);
+    Field metadata: ``choices``; ``item_choices`` (the values a list's elements may take);
+    ``range`` ``(low, high)`` inclusive, None = unbounded (a list's every element); ``positive``
+    (> 0, a list's every element); ``length``, ``min_length`` (of a list);
     ``output`` ``"file"`` or ``"dir"``: a path that must be writable (checked before any work,
     nothing is created; ``""`` means not given)."""
     hints = typing.get_type_hints(type(cfg))

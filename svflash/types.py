@@ -18,7 +18,11 @@ from typing import Optional, Sequence
 import torch
 from torch import Tensor
 
-__all__ = ["ShapeError", "camera_centres", "Cameras", "Flash", "Capture", "Observations", "State"]
+__all__ = ["ShapeError", "camera_centres", "Cameras", "Flash", "Capture", "Observations", "State", "MAX_COORDINATE"]
+
+# Scene coordinates (vertices, camera translations) beyond this, in any unit, come from a
+# damaged file, not from a scene: they would overflow the renderer's depth range.
+MAX_COORDINATE = 1e9
 
 
 class ShapeError(ValueError):

@@ -8,7 +8,8 @@ import pytest
 
 os.environ.setdefault("SVFLASH_GL", "osmesa")
 
-from support import FINISHED_RUN_OVERRIDES, REPO, SHARED_DATA, make_synthetic, register_plugin_distribution  # noqa: F401
+from support import (FINISHED_RUN_OVERRIDES, REPO, SHARED_DATA, make_synthetic,  # noqa: F401
+                     register_plugin_distribution)
 
 
 @pytest.fixture(scope="session")

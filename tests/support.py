@@ -72,3 +72,17 @@ def uniform_mosaic(height: int, width: int, red: int, green: int, blue: int) -> 
     mosaic = np.empty((height, width), np.uint16)
     mosaic[0::2, 0::2], mosaic[0::2, 1::2], mosaic[1::2, 0::2], mosaic[1::2, 1::2] = red, green, green, blue
     return mosaic
+
+
+def as_png16(capture: Path, white=()) -> Path:
+    """Turn a synthetic capture's EXR photos into linear 16-bit PNGs (clipped at 1), in place;
+    the photos whose stem is in ``white`` become all 1 (clipped everywhere)."""
+    from svflash.io.images import read_image, write_png
+
+    for path in sorted((capture / "images").glob("*.exr")):
+        image = np.ones_like(read_image(path)) if path.stem in white else read_image(path)
+        write_png(path.with_suffix(".png"), image, srgb=False, bits=16)
+        path.unlink()
+    images = capture / "sparse" / "0" / "images.txt"
+    images.write_text(images.read_text().replace(".exr", ".png"))
+    return capture

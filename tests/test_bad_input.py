@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 import yaml
 
-from support import FINISHED_RUN_OVERRIDES, uniform_mosaic, write_dng
+from support import FINISHED_RUN_OVERRIDES, as_png16, uniform_mosaic, write_dng
 from svflash.cli import main
 from svflash.io.images import read_image, write_exr, write_png
 
@@ -65,10 +65,6 @@ def rewrite_photo(capture: Path, name: str, change) -> Path:
     return path
 
 
-def edit_text(path: Path, change) -> None:
-    path.write_text(change(path.read_text()))
-
-
 def zero_first_quaternion(model: Path) -> None:
     """Set QW QX QY QZ of the first pose to 0 wherever the text model stores poses."""
     for name, start in (("images.txt", 1), ("frames.txt", 2)):
@@ -81,15 +77,6 @@ def zero_first_quaternion(model: Path) -> None:
         parts[start:start + 4] = ["0", "0", "0", "0"]
         lines[first] = " ".join(parts)
         path.write_text("\n".join(lines) + "\n")
-
-
-def as_png16(capture: Path, white=()) -> None:
-    """Turn the EXR photos into linear 16-bit PNGs (clipped at 1); the photos in ``white`` all 1."""
-    for path in sorted((capture / "images").glob("*.exr")):
-        image = np.ones_like(read_image(path)) if path.stem in white else read_image(path)
-        write_png(path.with_suffix(".png"), image, srgb=False, bits=16)
-        path.unlink()
-    edit_text(capture / "sparse" / "0" / "images.txt", lambda text: text.replace(".exr", ".png"))
 
 
 def lights_file(folder: Path, data) -> Path:
@@ -201,7 +188,7 @@ def _(p):
 
 @case("5 fully saturated photo")
 def _(p):
-    as_png16(p.capture, white=("view_004",))
+    as_png16(p.capture, white=("view_004",))  # the others as they are, view_004 all white
     return run_args(p.capture, p.out, "pipeline.resume=false"), ["view_004.png", "clipped"]
 
 

@@ -120,8 +120,8 @@ def write_flash_yaml(path: Path, position_mm: np.ndarray, intensity: List[float]
             "intensity": [float(v) for v in intensity]}
     if falloff is not None:
         data["falloff"] = {"angles_deg": [float(a) for a in falloff[0]], "values": [float(v) for v in falloff[1]]}
-    write_text_atomic(path, f"# svflash calibrate: the flash in the camera frame (x right, y down, z forward), {units}\n"
-                    + yaml.safe_dump(data, default_flow_style=None, sort_keys=False))
+    header = f"# svflash calibrate: the flash in the camera frame (x right, y down, z forward), {units}\n"
+    write_text_atomic(path, header + yaml.safe_dump(data, default_flow_style=None, sort_keys=False))
 
 
 def command_calibrate(arguments: List[str]) -> int:

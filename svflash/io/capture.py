@@ -76,9 +76,10 @@ class CaptureOptions:
 
 def _read_yaml(path: Path) -> dict:
     try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as error:
-        raise CaptureError(f"{path}: not valid YAML ({error})") from error
+        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    except (yaml.YAMLError, UnicodeDecodeError) as error:
+        reason = " ".join(str(error).split())
+        raise CaptureError(f"{path}: not valid YAML ({reason}); fix or rewrite the file") from None
     if not isinstance(data, dict):
         raise CaptureError(f"{path}: must hold a mapping of keys to values")
     return data
@@ -164,7 +165,8 @@ def read_capture_options(path: Path) -> CaptureOptions:
     except ConfigError as error:
         raise CaptureError(f"{path}: {error}") from None
     bad = {name: value for name, value in options.exposures.items()
-           if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0)}
+           if isinstance(value, bool) or not isinstance(value, (int, float))
+           or not (math.isfinite(value) and value > 0)}
     if bad:
         name, value = next(iter(bad.items()))
         raise CaptureError(f"{path}: exposure of {name} must be a positive number, got {value!r}")
@@ -559,7 +561,8 @@ def mask_notes(names: List[str], masks: List[torch.Tensor], masks_dir: Path) -> 
 
 def grey_notes(names: List[str], photos: List[torch.Tensor]) -> List[str]:
     """A warning when some photos are grey (one channel, or three equal ones) and others colour."""
-    grey = [name for name, photo in zip(names, photos) if torch.equal(photo[0], photo[1]) and torch.equal(photo[1], photo[2])]
+    grey = [name for name, photo in zip(names, photos)
+            if torch.equal(photo[0], photo[1]) and torch.equal(photo[1], photo[2])]
     if not grey or len(grey) == len(names):
         return []
     shown = ", ".join(grey[:5]) + (f" and {len(grey) - 5} more" if len(grey) > 5 else "")

@@ -3,13 +3,14 @@ from __future__ import annotations
 
 from svflash.errors import UserError
 
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, Sequence
 
 import numpy as np
 
-__all__ = ["ColmapError", "CameraPose", "read_model", "write_model", "find_model_dir"]
+__all__ = ["ColmapError", "CameraPose", "read_model", "write_model", "find_model_dir", "check_binary_model"]
 
 PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
 DISTORTED_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
@@ -84,12 +85,109 @@ def _intrinsics(camera, model_dir: Path, image_name: str) -> np.ndarray:
 def _check_pose(model_dir: Path, image_name: str, quaternion: np.ndarray, translation: np.ndarray) -> None:
     """A pose's rotation must be a unit quaternion (a zero one would be read as no rotation)
     and its numbers finite."""
+    from svflash.types import MAX_COORDINATE
+
     norm = float(np.linalg.norm(quaternion))
-    if not (np.isfinite(quaternion).all() and np.isfinite(translation).all()):
-        raise ColmapError(f"{model_dir}: the pose of {image_name} has NaN or infinite values; re-run SfM or fix it")
+    if not (np.isfinite(quaternion).all() and np.isfinite(translation).all()) or \
+            np.abs(translation).max() > MAX_COORDINATE:
+        raise ColmapError(f"{model_dir}: the pose of {image_name} has NaN, infinite or absurd values "
+                          f"(translation {translation.tolist()}); re-run SfM or fix it")
     if abs(norm - 1.0) > 1e-3:
         raise ColmapError(f"{model_dir}: the rotation of {image_name} is not a unit quaternion (norm {norm:.4g}: "
                           "QW QX QY QZ must have length 1); re-run SfM or fix the pose")
+
+
+class _BinaryFile:
+    """A cursor over a binary model file that refuses to read past its end."""
+
+    def __init__(self, path: Path):
+        self.path, self.data, self.at = path, path.read_bytes(), 0
+
+    def fail(self, what: str):
+        raise ColmapError(f"{self.path}: truncated or damaged ({what} at byte {self.at} of {len(self.data)}); "
+                          "export the model again (e.g. `colmap model_converter`)")
+
+    def skip(self, size: int, what: str) -> None:
+        if size < 0 or self.at + size > len(self.data):
+            self.fail(what)
+        self.at += size
+
+    def read(self, layout: str, what: str) -> tuple:
+        size = struct.calcsize("<" + layout)
+        if self.at + size > len(self.data):
+            self.fail(what)
+        values = struct.unpack_from("<" + layout, self.data, self.at)
+        self.at += size
+        return values
+
+    def count(self, layout: str, least_bytes: int, what: str) -> int:
+        """A record count, no larger than the bytes left can hold (``least_bytes`` per record)."""
+        (number,) = self.read(layout, f"the number of {what}")
+        if number * least_bytes > len(self.data) - self.at:
+            self.fail(f"{number} {what} cannot fit")
+        return number
+
+    def name(self) -> None:
+        end = self.data.find(b"\0", self.at)
+        if end < 0:
+            self.fail("an image name without its end")
+        self.at = end + 1
+
+    def finish(self) -> None:
+        if self.at != len(self.data):
+            self.fail(f"{len(self.data) - self.at} bytes after the last record")
+
+
+def _camera_parameter_counts() -> Dict[int, int]:
+    import pycolmap
+
+    counts = {}
+    for member in pycolmap.CameraModelId.__members__.values():
+        if int(member) >= 0:
+            counts[int(member)] = len(pycolmap.Camera.create_from_model_id(1, member, 1.0, 1, 1).params)
+    return counts
+
+
+def check_binary_model(model_dir: Path) -> None:
+    """Walk every ``.bin`` file of a COLMAP model and check that its records fit the file
+    exactly: pycolmap's reader loops forever on some truncated files and silently reads
+    others (a truncated camera gets parameters of 0)."""
+    parameters = None
+    for part in ("rigs", "cameras", "frames", "images", "points3D"):
+        path = model_dir / f"{part}.bin"
+        if not path.is_file():
+            continue
+        stream = _BinaryFile(path)
+        if part == "rigs":
+            for _ in range(stream.count("Q", 8, "rigs")):
+                _, sensors = stream.read("II", "a rig")
+                if sensors > 0:
+                    stream.read("iI", "a rig's reference sensor")
+                for _ in range(max(0, sensors - 1)):
+                    *_, posed = stream.read("iIB", "a rig's sensor")
+                    stream.skip(56 if posed else 0, "a sensor's pose")
+        elif part == "cameras":
+            parameters = parameters or _camera_parameter_counts()
+            for _ in range(stream.count("Q", 24, "cameras")):
+                _, model, _, _ = stream.read("IiQQ", "a camera")
+                if model not in parameters:
+                    stream.fail(f"camera model id {model} is unknown")
+                stream.skip(8 * parameters[model], "a camera's parameters")
+        elif part == "frames":
+            for _ in range(stream.count("Q", 68, "frames")):
+                *_, data_ids = stream.read("II7dI", "a frame")
+                stream.skip(16 * data_ids, "a frame's data ids")
+        elif part == "images":
+            for _ in range(stream.count("Q", 73, "images")):
+                stream.read("I7dI", "an image's pose")
+                stream.name()
+                (points,) = stream.read("Q", "an image's number of points")
+                stream.skip(24 * points, "an image's points")
+        else:
+            for _ in range(stream.count("Q", 51, "points")):
+                *_, track = stream.read("Q3d3BdQ", "a point")
+                stream.skip(8 * track, "a point's track")
+        stream.finish()
 
 
 def read_model(model_dir: str | Path) -> Dict[str, CameraPose]:
@@ -97,6 +195,7 @@ def read_model(model_dir: str | Path) -> Dict[str, CameraPose]:
     import pycolmap
 
     model_dir = Path(model_dir)
+    check_binary_model(model_dir)
     try:
         reconstruction = pycolmap.Reconstruction(str(model_dir))
     except Exception as error:

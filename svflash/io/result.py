@@ -79,7 +79,25 @@ def load_mesh(path: str | Path) -> dict:
         count = sum(1 for n in names if n.startswith("weight_"))
         if count:
             result["weights"] = np.stack([raw[f"weight_{b}"] for b in range(count)], axis=-1).astype(np.float64)
+    problem = _mesh_problem(result)
+    if problem:
+        raise ResultError(f"{path}: {problem}; the file is damaged: write it again (or use another mesh)")
     return result
+
+
+def _mesh_problem(mesh: dict) -> Optional[str]:
+    """Why a read mesh cannot be used (non-finite values, faces pointing past the vertices), or None."""
+    from svflash.types import MAX_COORDINATE
+
+    for key in ("vertices", "normals", "weights"):
+        if key in mesh and not np.isfinite(mesh[key]).all():
+            return f"{int((~np.isfinite(mesh[key])).any(-1).sum())} vertices have NaN or infinite {key}"
+    if np.abs(mesh["vertices"]).max(initial=0.0) > MAX_COORDINATE:
+        return f"vertex coordinates reach {np.abs(mesh['vertices']).max():.3g} (beyond {MAX_COORDINATE:g})"
+    faces, count = mesh["faces"], len(mesh["vertices"])
+    if faces.size and (faces.min() < 0 or faces.max() >= count):
+        return f"faces refer to vertex {int(faces.max())} (or below 0) of {count}"
+    return None
 
 
 def save_basis(path: str | Path, basis: torch.Tensor, fresnel: str = "constant", ior: float = 1.5,
@@ -119,9 +137,9 @@ def load_basis(path: str | Path) -> tuple[np.ndarray, dict]:
     if not path.is_file():
         raise ResultError(f"{path}: basis file not found")
     try:
-        document = json.loads(path.read_text())
-    except json.JSONDecodeError as error:
-        raise ResultError(f"{path}: not valid JSON ({error})") from error
+        document = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise ResultError(f"{path}: not valid JSON ({error}); write it again with `svflash run`") from None
     if not isinstance(document, dict) or document.get("format") != BASIS_FORMAT:
         found = document.get("format") if isinstance(document, dict) else None
         raise ResultError(f"{path}: not an svflash basis file (format {found!r})")
