@@ -38,6 +38,9 @@ RUN_OUTPUTS = ("metrics.json", "mesh.ply", "basis.json", "init_mesh.ply", "itera
 PROGRESS_FILES = ("metrics.json", "mesh.ply", "basis.json", f"{CHECKPOINT_DIR}/latest.pt")
 # Config keys that do not change the result (left out of the fingerprint).
 NEUTRAL_KEYS = ("capture", "output", "progress", "pipeline.resume")
+# Config keys a resume may raise: the run goes on from its checkpoint to the result a fresh run
+# with the new value gives (a run is never cut back: more iterations done than allowed is refused).
+EXTENDABLE_KEYS = ("pipeline.max_iterations",)
 
 
 class RunError(UserError):
@@ -140,9 +143,13 @@ def _flatten(tree, prefix: str = "") -> dict:
     return flat
 
 
-def fingerprint_difference(stored: dict, current: dict) -> Optional[str]:
-    """What differs between two fingerprints, in a few words (None when they are equal)."""
+def fingerprint_difference(stored: dict, current: dict, ignore=()) -> Optional[str]:
+    """What differs between two fingerprints, in a few words (None when they are equal);
+    config keys in ``ignore`` (dotted) are not compared."""
     old, new = _flatten(stored.get("config", {})), _flatten(current.get("config", {}))
+    for key in ignore:
+        old.pop(key, None)
+        new.pop(key, None)
     changed = [f"{key}: {old.get(key, '(unset)')} -> {new.get(key, '(unset)')}" for key in sorted(set(old) | set(new))
                if old.get(key) != new.get(key)]
     if changed:
@@ -177,7 +184,7 @@ def resume_decision(output: Path, fingerprint: dict, resume: bool) -> bool:
     another one is an error telling to use a new output or ``pipeline.resume=false``."""
     if not resume or not any((output / name).exists() for name in PROGRESS_FILES):
         return False
-    difference = fingerprint_difference(_read_fingerprint(output), fingerprint)
+    difference = fingerprint_difference(_read_fingerprint(output), fingerprint, EXTENDABLE_KEYS)
     if difference:
         raise RunError(f"{output}: holds a run of another config or capture ({difference}); use a new output=DIR, "
                        "or pipeline.resume=false to start again in it")
@@ -253,17 +260,30 @@ def check_run(cfg, output: Path, load: bool = True) -> RunStart:
 
     output = Path(output)
     stages = build_stages(cfg)
+    _check_output_outside_capture(output, Path(cfg.capture))
     device, dtype = resolve_device(cfg.device), getattr(torch, cfg.dtype)
     with _HeldWarnings() as held:
         plan = plan_capture(cfg.capture)
         fingerprint = run_fingerprint(cfg, plan)
         resume = resume_decision(output, fingerprint, bool(cfg.pipeline.resume))
-        finished = _finished_metrics(output) if resume else None
+        finished = _finished_metrics(output, cfg.pipeline.max_iterations) if resume else None
         resumed = _load_checkpoint(output, device, dtype) if resume and finished is None else None
+        if resumed is not None and resumed[0].iteration > cfg.pipeline.max_iterations:
+            raise RunError(_too_many_iterations(output, resumed[0].iteration, cfg.pipeline.max_iterations))
         capture = None
         if load and finished is None and find_model_dir(plan.root) is not None:
             capture = load_capture(plan.root, dtype=dtype, device=device, progress=cfg.progress, plan=plan)
     return RunStart(stages, plan, fingerprint, resume, capture, finished, resumed, held.messages)
+
+
+def _check_output_outside_capture(output: Path, capture: Path) -> None:
+    """The outputs (mesh.ply, config.yaml, ...) must not land among the capture's inputs."""
+    from svflash.config import ConfigError
+
+    target, root = output.resolve(), capture.resolve()
+    if target == root or any(target.is_relative_to(root / part) for part in ("images", "masks", "sparse")):
+        raise ConfigError(f"output={output}: is the capture folder {capture} or one of its input folders; a run "
+                          "would write over the capture's files: choose another output= (e.g. beside the capture)")
 
 
 def _clear_run_outputs(output: Path) -> None:
@@ -283,13 +303,27 @@ def finished_message(output: Path) -> str:
             "(pipeline.resume=false starts again)")
 
 
-def _finished_metrics(output: Path) -> Optional[dict]:
-    """The metrics of a finished result in ``output`` (metrics.json is written last), else None."""
+def _too_many_iterations(output: Path, done: int, allowed: int) -> str:
+    return (f"{output}: holds a run of {done} iterations, more than pipeline.max_iterations={allowed}; use a new "
+            "output=DIR, or pipeline.resume=false to start again in it")
+
+
+def _finished_metrics(output: Path, max_iterations: int) -> Optional[dict]:
+    """The metrics of the finished result in ``output`` (metrics.json is written last) when it
+    is what a run with ``max_iterations`` gives, else None: not finished, or stopped at a lower
+    limit than ``max_iterations`` (then it goes on from its checkpoint)."""
     try:
         metrics = json.loads((output / "metrics.json").read_text())
     except (OSError, ValueError):
         return None
-    return metrics if isinstance(metrics, dict) and metrics.get("stopped") else None
+    if not isinstance(metrics, dict) or not isinstance(metrics.get("stopped"), dict):
+        return None
+    done = len(metrics.get("iterations") or [])
+    if done > max_iterations:
+        raise RunError(_too_many_iterations(output, done, max_iterations))
+    if metrics["stopped"].get("reason") == "max_iterations" and done < max_iterations:
+        return None
+    return metrics
 
 
 def mean_normal_angle(state: State) -> float:
@@ -462,6 +496,9 @@ def run_pipeline(cfg, output: Path, start: Optional[RunStart] = None) -> dict:
     save_result(output, final)
     from svflash.plots import plot_iterations
     plot_iterations(metrics, output / "iterations.png")
+    # the config that made this result (a resume may have raised pipeline.max_iterations)
+    write_text_atomic(output / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+    write_text_atomic(output / FINGERPRINT_FILE, json.dumps(start.fingerprint, indent=1))
     write_text_atomic(output / "metrics.json", json.dumps(_json_ready(metrics), indent=1))  # last: marks it finished
     log.info("wrote %s (mesh.ply%s, metrics.json, config.yaml) in %.1f s", output,
              ", basis.json" if final.basis is not None else "", metrics["seconds_total"])

@@ -340,6 +340,11 @@ def _(p):
     return render_args(p), ["interrupted"]
 
 
+@case("6 output= is the capture folder")
+def _(p):
+    return run_args(p.capture, p.capture), ["output=", "capture folder"]
+
+
 # --- 7. misleading messages --------------------------------------------------------------
 
 @case("7 every mask empty")
@@ -626,3 +631,17 @@ def test_render_warns_about_lights_for_no_camera(tmp_path, synthetic_capture, fi
                      f"lights={lights}", f"out={tmp_path / 'views'}", "png=false"]) == 0
     assert "veiw_001.exr match no camera's image name" in caplog.text
     assert len(list((tmp_path / "views").glob("*.exr"))) == 10
+
+
+def test_a_resume_may_raise_max_iterations_but_not_cut_a_run_back(tmp_path):
+    from svflash.errors import UserError
+    from svflash.pipeline import _finished_metrics
+
+    records = [{"iteration": 1}, {"iteration": 2}]
+    (tmp_path / "metrics.json").write_text(json.dumps({"iterations": records, "stopped": {"reason": "max_iterations"}}))
+    assert _finished_metrics(tmp_path, 2)["iterations"] == records  # finished: nothing to do
+    assert _finished_metrics(tmp_path, 3) is None                    # goes on from its checkpoint
+    with pytest.raises(UserError, match="holds a run of 2 iterations, more than pipeline.max_iterations=1"):
+        _finished_metrics(tmp_path, 1)
+    (tmp_path / "metrics.json").write_text(json.dumps({"iterations": records, "stopped": {"reason": "test RMSE rose"}}))
+    assert _finished_metrics(tmp_path, 5)["iterations"] == records  # stopped by the rule: more would not run
