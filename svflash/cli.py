@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import List, Optional
 
 from svflash.config import output_path
+from svflash.errors import some_of
 from svflash.io.outputs import write_text_atomic
 
 __all__ = ["main"]
@@ -114,13 +115,14 @@ def _allowed_keys(cfg, dotted: str) -> str:
     return ", ".join(str(k) for k in node.keys())
 
 
-def _compose(overrides: List[str]):
+def _compose(overrides: List[str], with_hydra: bool = False):
+    """The run config for ``overrides`` (with its ``hydra`` node when ``with_hydra``)."""
     from hydra import compose, initialize_config_module
     from hydra.core.global_hydra import GlobalHydra
 
     GlobalHydra.instance().clear()
     with initialize_config_module(config_module="svflash_configs", version_base=None):
-        return compose(config_name="config", overrides=overrides)
+        return compose(config_name="config", overrides=overrides, return_hydra_config=with_hydra)
 
 
 def _sweep_variants(overrides: List[str]) -> List[List[str]]:
@@ -249,15 +251,8 @@ def hydra_override(argument: str) -> str:
 
 
 def _is_multirun(flags: List[str], overrides: List[str]) -> bool:
-    if "-m" in flags or "--multirun" in flags:
-        return True
-    from hydra import compose, initialize_config_module
-    from hydra.core.global_hydra import GlobalHydra
-
-    GlobalHydra.instance().clear()
-    with initialize_config_module(config_module="svflash_configs", version_base=None):
-        cfg = compose(config_name="config", overrides=overrides, return_hydra_config=True)
-    return str(cfg.hydra.mode) == "MULTIRUN"
+    """Whether `svflash run` sweeps: ``-m``, or a config (an experiment) that sets hydra.mode."""
+    return "-m" in flags or "--multirun" in flags or str(_compose(overrides, with_hydra=True).hydra.mode) == "MULTIRUN"
 
 
 def _run_job(cfg) -> Optional[float]:
@@ -269,9 +264,8 @@ def _run_job(cfg) -> Optional[float]:
     from hydra.types import RunMode
     from omegaconf import OmegaConf
 
-    from svflash.errors import UserError
+    from svflash.errors import INTERRUPTED, UserError
     from svflash.io.outputs import describe_os_error
-    from svflash.errors import INTERRUPTED
     from svflash.pipeline import run_pipeline
 
     hydra_cfg = HydraConfig.get()
@@ -350,8 +344,7 @@ def command_run(arguments: List[str]) -> int:
         messages = [path.read_text() for path in sorted(Path(failures).iterdir(), key=lambda p: int(p.stem))]
         shutil.rmtree(failures, ignore_errors=True)
         if messages:
-            shown = "; ".join(messages[:3]) + (f"; and {len(messages) - 3} more" if len(messages) > 3 else "")
-            return _fail(f"{len(messages)} sweep jobs failed (the others ran): {shown}")
+            return _fail(f"{len(messages)} sweep jobs failed (the others ran): {some_of(messages, 3, '; ')}")
     return 0
 
 
@@ -464,7 +457,7 @@ def command_render(arguments: List[str]) -> int:
     unmatched = _unmatched_lights(per_image, [name for name, *_ in views])
     if unmatched:
         log.warning("lights=%s: %s match no camera's image name; those lights are not used", options.lights,
-                    ", ".join(unmatched[:5]) + (f" and {len(unmatched) - 5} more" if len(unmatched) > 5 else ""))
+                    some_of(unmatched))
     scene_lights = lights_from_json(scene, options.lights, dtype, device, options.up) if scene else []
     if options.envmap:
         scene_lights.append(load_envmap(options.envmap, options.envmap_scale, options.envmap_rotation_deg,

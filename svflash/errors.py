@@ -10,3 +10,10 @@ class UserError(Exception):
 
 
 INTERRUPTED = "interrupted; rerun the same command to resume"  # the line a Ctrl-C prints (exit status 130)
+
+
+def some_of(items, shown: int = 5, separator: str = ", ") -> str:
+    """The first ``shown`` items joined for a message, and how many more: ``"a, b and 3 more"``."""
+    items = [str(item) for item in items]
+    rest = len(items) - shown
+    return separator.join(items[:shown]) + (f" and {rest} more" if rest > 0 else "")

@@ -21,7 +21,7 @@ from typing import Dict, Optional
 
 import torch
 
-from svflash.errors import UserError
+from svflash.errors import UserError, some_of
 from svflash.types import Capture, State
 
 __all__ = ["split_photos", "resolve_device", "run_pipeline", "check_run", "RunStart", "RunError",
@@ -153,7 +153,7 @@ def fingerprint_difference(stored: dict, current: dict, ignore=()) -> Optional[s
     changed = [f"{key}: {old.get(key, '(unset)')} -> {new.get(key, '(unset)')}" for key in sorted(set(old) | set(new))
                if old.get(key) != new.get(key)]
     if changed:
-        return "config " + "; ".join(changed[:3]) + (f" and {len(changed) - 3} more" if len(changed) > 3 else "")
+        return "config " + some_of(changed, 3, "; ")
     old, new = stored.get("capture", {}), current.get("capture", {})
     notes = []
     for label, names in (("changed", [n for n in new if n in old and list(old[n]) != list(new[n])]),

@@ -579,7 +579,7 @@ def test_a_sweep_runs_every_job_and_reports_the_failed_ones(tmp_path, synthetic_
     assert "Traceback" not in result.stderr
     lines = [line for line in error_lines(result.stderr) if line.startswith("svflash: error:")]
     assert len(lines) == 2 and "job 0" in lines[0] and "nope.ply" in lines[0], lines
-    assert lines[1].startswith("svflash: error: 1 sweep jobs failed (the others ran)"), lines
+    assert lines[1].startswith("svflash: error: 1 sweep jobs failed (the others ran): job 0"), lines
     finished = [job for job in out.iterdir() if (job / "metrics.json").is_file()]
     assert len(finished) == 1 and finished[0].name.startswith("1_"), list(out.iterdir())
 
@@ -596,7 +596,8 @@ def test_report_shows_the_runs_own_split_for_another_capture():
 def test_fingerprint_difference_says_what_changed():
     from svflash.pipeline import fingerprint_difference
 
-    stored = {"config": {"brdf": {"num_basis": 9}, "seed": 0}, "capture": {"images/a.exr": [10, 1], "flash.yaml": [5, 1]}}
+    stored = {"config": {"brdf": {"num_basis": 9}, "seed": 0},
+              "capture": {"images/a.exr": [10, 1], "flash.yaml": [5, 1]}}
     assert fingerprint_difference(stored, stored) is None
     other = {"config": {"brdf": {"num_basis": 3}, "seed": 0}, "capture": stored["capture"]}
     assert fingerprint_difference(stored, other) == "config brdf.num_basis: 9 -> 3"

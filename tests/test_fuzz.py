@@ -209,7 +209,8 @@ def binary_model_capture(root: Path, synthetic: Path) -> Path:
 def bases(tmp_path_factory, synthetic_capture, finished_run):
     """The clean inputs each target damages a copy of."""
     root = tmp_path_factory.mktemp("fuzz_bases")
-    plain = shutil.copytree(synthetic_capture, root / "plain", ignore=shutil.ignore_patterns("mesh.ply", "ground_truth"))
+    plain = shutil.copytree(synthetic_capture, root / "plain",
+                            ignore=shutil.ignore_patterns("mesh.ply", "ground_truth"))
     meshed = shutil.copytree(synthetic_capture, root / "meshed", ignore=shutil.ignore_patterns("ground_truth"))
     lights = root / "lights"
     lights.mkdir()

@@ -45,7 +45,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-from svflash.errors import UserError
+from svflash.errors import UserError, some_of
 
 __all__ = ["SfMError", "CAMERA_MODELS", "CAMERA_PARAMETERS", "MAPPERS", "parse_camera_params",
            "check_principal_point", "run_sfm", "undistort_to_pinhole", "ensure_poses",
@@ -578,7 +578,7 @@ def ensure_poses(capture_dir: str | Path, output_dir: str | Path, min_registered
             "seconds": result["seconds"], "camera_model": camera_model, "mapper": mapper,
             "intrinsics": intrinsics_source(options.get("camera_params"), options.get("refine_intrinsics", True))})
     if len(registered) < max(int(min_registered), 1):
-        shown = ", ".join(unregistered[:5]) + (f" and {len(unregistered) - 5} more" if len(unregistered) > 5 else "")
+        shown = some_of(unregistered)
         raise SfMError(
             f"{capture_dir}: SfM registered {len(registered)} of {result['num_images']} photos "
             f"(need at least {min_registered}; not posed: {shown or 'none'}): add more overlapping photos "

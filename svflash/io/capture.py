@@ -13,7 +13,7 @@ their tags (svflash.io.exif) unless ``exposures`` gives relative exposures expli
 """
 from __future__ import annotations
 
-from svflash.errors import UserError
+from svflash.errors import UserError, some_of
 
 import math
 from dataclasses import dataclass, field
@@ -325,9 +325,8 @@ def plan_capture(root: str | Path, problems: Optional[List[str]] = None) -> Capt
     groups = attempt(lambda: bracket_groups(files, options, options_path), lambda: {f.name: [f] for f in files})
     not_fired = [f.name for f in files if tags[f.name].flash_fired is False]
     if not_fired:
-        shown = ", ".join(not_fired[:5]) + (f" and {len(not_fired) - 5} more" if len(not_fired) > 5 else "")
-        notes.append(f"{shown}: the file's tags say the flash did not fire; svflash models every photo as lit "
-                     "by flash.yaml's flash: remove ambient-only photos (or move them to no_flash/ for "
+        notes.append(f"{some_of(not_fired)}: the file's tags say the flash did not fire; svflash models every "
+                     "photo as lit by flash.yaml's flash: remove ambient-only photos (or move them to no_flash/ for "
                      "`svflash check`), or set `tags: {NAME: {flash_fired: true}}` in capture.yaml if the tag is wrong")
     eight_bit = [f.name for f in files if _is_eight_bit(f)]
     if eight_bit and options.colour_space == "srgb":
@@ -555,8 +554,8 @@ def mask_notes(names: List[str], masks: List[torch.Tensor], masks_dir: Path) -> 
                            "nonzero values: fix the masks, or remove masks/ to use whole photos")
     if not empty:
         return []
-    shown = ", ".join(empty[:5]) + (f" and {len(empty) - 5} more" if len(empty) > 5 else "")
-    return [f"{shown}: the mask is empty, so the photo adds nothing; fix its mask in {masks_dir} or remove the photo"]
+    return [f"{some_of(empty)}: the mask is empty, so the photo adds nothing; fix its mask in {masks_dir} or "
+            "remove the photo"]
 
 
 def grey_notes(names: List[str], photos: List[torch.Tensor]) -> List[str]:
@@ -565,9 +564,8 @@ def grey_notes(names: List[str], photos: List[torch.Tensor]) -> List[str]:
             if torch.equal(photo[0], photo[1]) and torch.equal(photo[1], photo[2])]
     if not grey or len(grey) == len(names):
         return []
-    shown = ", ".join(grey[:5]) + (f" and {len(grey) - 5} more" if len(grey) > 5 else "")
-    return [f"{shown}: grey (a single-channel image, or three equal channels) among {len(names) - len(grey)} colour "
-            "photos; it is used as the same value in R, G and B: re-export it in colour"]
+    return [f"{some_of(grey)}: grey (a single-channel image, or three equal channels) among "
+            f"{len(names) - len(grey)} colour photos; it is used as the same value in R, G and B: re-export it in colour"]
 
 
 def _common_size(sizes: Dict[str, tuple]) -> tuple:

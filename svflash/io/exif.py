@@ -27,7 +27,7 @@ from typing import Dict, List, Mapping, Optional, Sequence
 
 import numpy as np
 
-from svflash.errors import UserError
+from svflash.errors import UserError, some_of
 
 __all__ = ["PhotoTags", "TagError", "TAG_KEYS", "EXPOSURE_FACTORS", "read_tags", "read_exposures_csv",
            "parse_overrides", "apply_overrides", "relative_exposures", "missing_factor_message"]
@@ -160,8 +160,7 @@ def apply_overrides(tags: PhotoTags, overrides: Mapping) -> PhotoTags:
 
 
 def missing_factor_message(key: str, names: Sequence[str], options_path: str | Path) -> str:
-    shown = ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
-    return (f"{shown}: no {_TAG_NAMES.get(key, key)} tag; add it per photo in {options_path} as "
+    return (f"{some_of(names)}: no {_TAG_NAMES.get(key, key)} tag; add it per photo in {options_path} as "
             f"`tags: {{{names[0]}: {{{key}: ...}}}}` or as an `{key}` column of exposures.csv")
 
 
