@@ -646,3 +646,19 @@ def test_a_resume_may_raise_max_iterations_but_not_cut_a_run_back(tmp_path):
         _finished_metrics(tmp_path, 1)
     (tmp_path / "metrics.json").write_text(json.dumps({"iterations": records, "stopped": {"reason": "test RMSE rose"}}))
     assert _finished_metrics(tmp_path, 5)["iterations"] == records  # stopped by the rule: more would not run
+
+
+def test_a_checkpoint_on_a_full_disk_is_one_line_and_leaves_nothing(tmp_path, small_scene, monkeypatch):
+    from svflash.io.outputs import describe_os_error
+    from svflash.pipeline import CHECKPOINT_DIR, _checkpoint
+
+    _, state = small_scene
+
+    def full(descriptor):
+        raise OSError(errno.ENOSPC, "No space left on device")
+    monkeypatch.setattr("svflash.io.outputs.os.fsync", full)
+    with pytest.raises(OSError) as raised:
+        _checkpoint(tmp_path, state, {"iterations": []}, None)
+    assert raised.value.errno == errno.ENOSPC
+    assert list((tmp_path / CHECKPOINT_DIR).iterdir()) == []  # no latest.pt, no temporary file
+    assert "the disk is full" in describe_os_error(OSError(errno.ENOSPC, "No space left on device", "latest.pt"))
