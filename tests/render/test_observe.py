@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from svflash.geometry.mesh import safe_normalize, vertex_normals
-from svflash.render.observe import observe, project_points
+from svflash.render.observe import VisibilityOptions, flash_positions, observe, project_points
 from svflash.synth import orbit_cameras, procedural_mesh
 from svflash.types import Capture, Flash
 
@@ -60,7 +60,7 @@ def embree_visibility(capture, vertices, faces):
 @pytest.mark.parametrize("shape", ["torus", "twisted_box"])
 def test_visibility_agrees_with_embree_on_a_self_occluding_mesh(shape):
     capture, vertices, faces = torus_capture(resolution=200, shape=shape)
-    observations = observe(capture, vertices, faces)
+    observations = observe(capture, vertices, faces, VisibilityOptions(flash_shadows=False))
     ours = np.zeros((len(capture), len(vertices)), bool)
     ours[observations.photo.numpy(), observations.vertex.numpy()] = True
     reference, candidates = embree_visibility(capture, vertices, faces)
@@ -116,3 +116,33 @@ def test_falloff_scales_irradiance():
     dimmed = observe(dataclasses.replace(capture, flash=flash), vertices, faces)
     ratio = dimmed.irradiance[:, 0] / plain.irradiance[:, 0]
     assert (ratio < 1).all() and (ratio > 0.7).all()
+
+
+def test_samples_in_the_flash_shadow_are_dropped():
+    """With flash_shadows, exactly the camera-visible samples whose way to the flash is blocked
+    (an independent embree shadow ray from the vertex) are left out."""
+    import trimesh
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+    capture, vertices, faces = torus_capture(resolution=160, shape="torus")
+    far = dataclasses.replace(capture.flash, position=torch.tensor([[0.08, 0.0, 0.0]], dtype=torch.float64)
+                              .expand(len(capture), 3).clone())                   # 8 cm off: clear shadows
+    capture = dataclasses.replace(capture, flash=far)
+    every = observe(capture, vertices, faces, VisibilityOptions(flash_shadows=False))
+    lit = observe(capture, vertices, faces, VisibilityOptions(flash_shadows=True))
+    mesh = trimesh.Trimesh(vertices.numpy(), faces.numpy(), process=False)
+    normals = vertex_normals(vertices, faces)[every.vertex].numpy()
+    points = vertices[every.vertex].numpy()
+    flashes = flash_positions(capture)[every.photo].numpy()
+    direction = flashes - points
+    distance = np.linalg.norm(direction, axis=1)
+    direction /= distance[:, None]
+    offset = 1e-4 * float(np.linalg.norm(mesh.extents))
+    origins = points + offset * np.sign((normals * direction).sum(-1, keepdims=True)) * normals
+    hits, rays, _ = RayMeshIntersector(mesh).intersects_location(origins, direction, multiple_hits=False)
+    blocked = np.zeros(len(points), bool)
+    blocked[rays] = np.linalg.norm(hits - origins[rays], axis=1) < distance[rays] - offset
+    assert blocked.mean() > 0.01, "the test scene must cast flash shadows"
+    kept = set(zip(lit.vertex.tolist(), lit.photo.tolist()))
+    expected = {pair for pair, shadow in zip(zip(every.vertex.tolist(), every.photo.tolist()), blocked) if not shadow}
+    assert kept == expected

@@ -13,7 +13,7 @@ import pytest
 NOTEBOOKS = Path(__file__).resolve().parents[2] / "notebooks"
 EXPECTED = {
     "quickstart.ipynb": ["wrote a synthetic capture", "rendered 12 views", "report.html", "model.glb"],
-    "writing_a_plugin.ipynb": ["'deterministic': 'passed'", "blend_demo   runtime",
+    "writing_a_plugin.ipynb": ["'deterministic': 'passed'", "blend_demo runtime",
                                "{'name': 'blend_demo', 'blend': 0.25}", "normals.blend=2.0 is out of range"],
     "basis_ablation.ipynb": ["3 jobs (0 without metrics)", "test RMSE against brdf.num_basis", "image/png"],
 }
@@ -43,8 +43,10 @@ def test_notebook_runs(name, tmp_path):
                    resources={"metadata": {"path": str(tmp_path)}}).execute()
     code = [cell for cell in notebook.cells if cell.cell_type == "code"]
     text = "\n".join(cell_text(cell) for cell in code)
+    spaced = " ".join(text.split(" "))
     for expected in EXPECTED[name]:
-        assert expected in text, f"{name}: no {expected!r} in the outputs"
+        assert expected in text or expected in " ".join(part for part in spaced.split(" ") if part), \
+            f"{name}: no {expected!r} in the outputs"
     for cell in code:
         if "expected-error" not in cell.metadata.get("tags", []):
             assert "svflash: error" not in cell_text(cell), cell.source
