@@ -1,6 +1,5 @@
-"""The `geometry=nehab` plugin (plugins/svflash_nehab, its own distribution `svflash-nehab`):
-closed-form checks of the solve, a dense reference, the conformance suite, and a run
-selected by config with the package registered from its setup.cfg."""
+"""The `geometry=nehab` stage (plugins/geometry_nehab.py, a built-in stage): closed-form checks
+of the solve, a dense reference, the conformance suite, and a run selected by config."""
 import json
 import subprocess
 import sys
@@ -10,20 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-NEHAB = REPO / "plugins" / "svflash_nehab"
-
-sys.path.insert(0, str(NEHAB))
-try:
-    from svflash_nehab import (
-        NehabGeometry,
-        mesh_edges,
-        nehab_positions,
-        nehab_solve,
-        vertex_normals,
-    )
-finally:
-    sys.path.remove(str(NEHAB))
+from svflash.testing import check_stage
+from svflash_plugins.geometry_nehab import NehabGeometry, mesh_edges, nehab_positions, nehab_solve, vertex_normals
 
 
 def icosphere(subdivisions: int):
@@ -255,32 +242,28 @@ def test_config_ranges_are_checked():
             NehabGeometry(bad)
 
 
-# (e) a separate distribution, chosen by config -------------------------------------------------
+# (e) a built-in stage, chosen by config ---------------------------------------------------------
 
-def register_nehab(root: Path) -> dict:
-    """``svflash-nehab`` as a distribution on PYTHONPATH (see conftest)."""
-    from support import register_plugin_distribution
-
-    return register_plugin_distribution(NEHAB, root)
+def test_nehab_geometry_conforms():
+    assert set(check_stage(NehabGeometry).values()) == {"passed"}
 
 
 def test_plugin_is_listed_and_selected_by_config(tmp_path, synthetic_capture):
     from svflash.io.result import load_mesh
 
-    env = register_nehab(tmp_path / "site")
     listing = subprocess.run([sys.executable, "-m", "svflash.cli", "plugins", f"json={tmp_path / 'p.json'}"],
-                             check=False, capture_output=True, text=True, env=env, timeout=120)
+                             check=False, capture_output=True, text=True, timeout=120)
     assert listing.returncode == 0, listing.stderr
     stages = json.loads((tmp_path / "p.json").read_text())["stages"]
     nehab = [s for s in stages if (s["kind"], s["name"]) == ("geometry", "nehab")]
-    assert nehab and nehab[0]["distribution"] == "svflash-nehab", stages
+    assert nehab and nehab[0]["distribution"] == "svflash", stages
     assert "Nehab" in nehab[0]["summary"]
 
     out = tmp_path / "run"
     run = subprocess.run([sys.executable, "-m", "svflash.cli", "run", f"capture={synthetic_capture}",
                           f"output={out}", "geometry=nehab", "pipeline.max_iterations=1", "brdf.num_basis=2",
                           "progress=false"],
-                         check=False, capture_output=True, text=True, env=env, timeout=300)
+                         check=False, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
     geometry = metrics["iterations"][0]["stages"]["geometry"]

@@ -29,7 +29,7 @@ from torch import Tensor
 
 from svflash.types import Capture, Observations
 
-__all__ = ["patch_offsets", "photometric_costs", "best_offsets"]
+__all__ = ["patch_offsets", "rank_within_groups", "photometric_costs", "best_offsets"]
 
 
 def patch_offsets(normals: Tensor, size: int, spacing: float) -> Tensor:
@@ -40,6 +40,17 @@ def patch_offsets(normals: Tensor, size: int, spacing: float) -> Tensor:
     steps = (torch.arange(size, dtype=normals.dtype, device=normals.device) - (size - 1) / 2) * spacing
     u, v = torch.meshgrid(steps, steps, indexing="ij")
     return u.reshape(1, -1, 1) * first.unsqueeze(1) + v.reshape(1, -1, 1) * second.unsqueeze(1)
+
+
+def rank_within_groups(group: Tensor, key: Tensor, count: int) -> Tensor:
+    """``(N,)`` the rank (0 = smallest ``key``) of each row among the rows of its ``group`` (``0..count-1``)."""
+    order = torch.argsort(key, stable=True)
+    order = order[torch.argsort(group[order], stable=True)]
+    sizes = torch.bincount(group, minlength=count)
+    starts = torch.cumsum(sizes, 0) - sizes
+    rank = torch.empty_like(order)
+    rank[order] = torch.arange(len(order), device=group.device) - starts[group[order]]
+    return rank
 
 
 def _sample_photo(photo: Tensor, pixel: Tensor) -> Tensor:
@@ -54,7 +65,8 @@ def _sample_photo(photo: Tensor, pixel: Tensor) -> Tensor:
 
 def photometric_costs(capture: Capture, observations: Observations, vertices: Tensor, normals: Tensor,
                       shading_normals: Tensor, basis: Tensor, weights: Tensor, row_weight: Tensor,
-                      offsets: Tensor, patch: int = 3, spacing: float = 0.0, brdf_kwargs=None) -> Tensor:
+                      offsets: Tensor, patch: int = 3, spacing: float = 0.0, brdf_kwargs=None,
+                      max_photos: int = 0) -> Tensor:
     """``(P, T)`` cost of moving each vertex by each of ``offsets`` ``(T,)`` along ``normals``.
 
     Args:
@@ -63,6 +75,7 @@ def photometric_costs(capture: Capture, observations: Observations, vertices: Te
         vertices, normals: ``(P, 3)`` positions and the unit directions of motion.
         shading_normals: ``(P, 3)`` the model's normals; basis ``(B, C, M + 1)``; weights ``(P, B)``.
         spacing: patch point spacing (scene units); patch: points per side.
+        max_photos: use at most this many photos per vertex, those of largest row weight (0: all).
     Vertices without rows get cost 0 for every offset.
     """
     from svflash.brdf import shade
@@ -72,6 +85,8 @@ def photometric_costs(capture: Capture, observations: Observations, vertices: Te
     count, steps = vertices.shape[0], offsets.shape[0]
     vertex, photo = observations.vertex, observations.photo
     used = row_weight > 0
+    if max_photos > 0:
+        used &= rank_within_groups(vertex, -row_weight, count) < max_photos
     vertex, photo, row_weight = vertex[used], photo[used], row_weight[used]
     points_per = patch * patch
     shape = patch_offsets(normals, patch, spacing)                                    # (P, Q, 3)
@@ -107,8 +122,8 @@ def photometric_costs(capture: Capture, observations: Observations, vertices: Te
 
 def best_offsets(costs: Tensor, offsets: Tensor, min_gain: float = 0.0) -> Tuple[Tensor, Tensor]:
     """Per vertex the offset of least cost (a parabola through its neighbours refines it) and
-    the relative gain ``(cost(0) - cost(best)) / cost(0)``; vertices whose gain is at most
-    ``min_gain`` keep 0. ``costs`` ``(P, T)``, ``offsets`` ``(T,)`` uniform, containing 0."""
+    the relative gain ``(cost(0) - cost(best)) / cost(0)`` (the parabola's minimum as
+    cost(best)); vertices whose gain is at most ``min_gain`` keep 0. ``costs`` ``(P, T)``, ``offsets`` ``(T,)`` uniform, containing 0."""
     zero = int(torch.argmin(offsets.abs()))
     best_cost, best = costs.min(-1)
     steps = offsets.shape[0]
@@ -118,8 +133,10 @@ def best_offsets(costs: Tensor, offsets: Tensor, min_gain: float = 0.0) -> Tuple
     inner = (best > 0) & (best < steps - 1) & (curvature > 1e-12)
     shift = torch.where(inner, 0.5 * (low - high) / curvature.clamp_min(1e-12), torch.zeros_like(best_cost))
     step = (offsets[-1] - offsets[0]) / max(1, steps - 1)
-    offset = offsets[best] + shift.clamp(-0.5, 0.5) * step
+    shift = shift.clamp(-0.5, 0.5)
+    offset = offsets[best] + shift * step
+    lowest = torch.where(inner, best_cost - 0.5 * curvature * shift.square(), best_cost)   # the parabola's minimum
     reference = costs[:, zero]
-    gain = (reference - best_cost) / reference.clamp_min(1e-30)
+    gain = (reference - lowest) / reference.clamp_min(1e-30)
     keep = gain > min_gain
     return torch.where(keep, offset, torch.zeros_like(offset)), torch.where(keep, gain, torch.zeros_like(gain))

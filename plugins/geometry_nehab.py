@@ -290,7 +290,9 @@ class NehabGeometry(Stage):
         photometric_range: float = value_range(3.0, 0.0, 100.0, help="coarsest search, +- this many mean edge "
                                                "lengths along the normal")
         photometric_levels: int = value_range(3, 1, 8, help="coarse-to-fine levels, each a third of the last")
-        photometric_steps: int = value_range(7, 3, 64, help="candidate positions per level")
+        photometric_steps: int = value_range(5, 3, 64, help="candidate positions per level (odd)")
+        photometric_photos: int = value_range(12, 0, 1000, help="photos compared per vertex, those of largest row "
+                                              "weight (0: all)")
         photometric_min_gain: float = value_range(0.05, 0.0, 1.0, help="a vertex moves only where its photo "
                                                   "inconsistency falls by more than this fraction")
         photometric_patch: int = value_range(3, 1, 9, help="points per side of the patch compared across photos")
@@ -325,7 +327,7 @@ class NehabGeometry(Stage):
             costs = photometric_costs(capture, state.observations, state.vertices + offset.unsqueeze(-1) * normals,
                                       normals, state.shading_normals(), state.basis, state.weights, rows.weight,
                                       candidates, cfg.photometric_patch, spacing,
-                                      BrdfOptions.of(state.brdf_model).as_kwargs())
+                                      BrdfOptions.of(state.brdf_model).as_kwargs(), cfg.photometric_photos)
             step, level_gain = best_offsets(costs, candidates, cfg.photometric_min_gain if level == 0 else 0.0)
             moving = (gain > 0) | (level_gain > 0) if level else level_gain > 0
             offset = torch.where(moving, offset + step, offset)

@@ -1,0 +1,103 @@
+"""Photo-consistency along the normals (svflash.geometry.photometric, geometry.photometric):
+a textured sphere pushed off its true surface is pulled back by the search."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from svflash.geometry import photometric
+
+
+@pytest.fixture(scope="module")
+def textured_sphere():
+    """A speckled Lambertian sphere (5 cm radius) photographed by 24 flash photos, and its state."""
+    import trimesh
+    from svflash.reflectance import unit_diffuse_bases
+    from svflash.render.observe import flash_positions
+    from svflash.render.shade import PointLight, render_view
+    from svflash.synth import orbit_cameras
+    from svflash.types import Capture, Flash, State
+
+    mesh = trimesh.creation.icosphere(subdivisions=5, radius=0.05)
+    vertices, faces = torch.as_tensor(mesh.vertices), torch.as_tensor(mesh.faces)
+    albedo = torch.as_tensor(np.random.default_rng(1).uniform(0.1, 0.9, size=(len(vertices), 3)))
+    truth = State(vertices=vertices, faces=faces, basis=unit_diffuse_bases(3, 90),
+                  weights=albedo, brdf_model={"diffuse_bases": 3})
+    count, resolution = 24, 128
+    cameras = orbit_cameras(count, 0.35, resolution, 30.0, seed=4)
+    flash = Flash(torch.tensor([[0.02, 0.0, 0.0]] * count, dtype=torch.float64),
+                  torch.full((count, 3), 0.15, dtype=torch.float64))
+    blank = Capture(names=tuple(f"v{k}" for k in range(count)),
+                    photos=torch.zeros(count, 3, resolution, resolution, dtype=torch.float64),
+                    masks=torch.zeros(count, resolution, resolution, dtype=torch.bool), cameras=cameras, flash=flash,
+                    train=torch.ones(count, dtype=torch.bool))
+    lights = flash_positions(blank)
+    photos, masks = zip(*[render_view(truth, cameras.intrinsics[k], cameras.world_to_camera[k], resolution,
+                                      resolution, PointLight(lights[k], flash.intensity[k])) for k in range(count)])
+    capture = Capture(names=blank.names, photos=torch.stack(photos), masks=torch.stack(masks), cameras=cameras,
+                      flash=flash, train=blank.train, units="m")
+    return capture, truth
+
+
+def test_rank_within_groups_matches_a_loop():
+    generator = torch.Generator().manual_seed(0)
+    group = torch.randint(0, 7, (60,), generator=generator)
+    key = torch.rand(60, generator=generator)
+    rank = photometric.rank_within_groups(group, key, 8)
+    for g in range(8):
+        rows = (group == g).nonzero().squeeze(-1).tolist()
+        expected = sorted(rows, key=lambda r: float(key[r]))
+        assert [int(rank[r]) for r in expected] == list(range(len(rows)))
+
+
+def test_best_offset_is_the_parabola_minimum():
+    offsets = torch.linspace(-2, 2, 5, dtype=torch.float64)
+    costs = ((offsets - 0.3) ** 2 + 1.0).unsqueeze(0)                       # an exact parabola
+    best, gain = photometric.best_offsets(costs, offsets)
+    assert math.isclose(float(best[0]), 0.3, abs_tol=1e-12)
+    assert math.isclose(float(gain[0]), (1.09 - 1.0) / 1.09, rel_tol=1e-9)
+    flat = torch.ones(1, 5, dtype=torch.float64)                             # no information: stay
+    best, gain = photometric.best_offsets(flat, offsets, min_gain=0.01)
+    assert float(best[0]) == 0.0 and float(gain[0]) == 0.0
+
+
+def test_search_pulls_a_displaced_surface_back(textured_sphere):
+    """Vertices pushed 1.5 mm outward (about one mean edge) are found 1.5 mm inside, and the
+    true surface costs less than the displaced one."""
+    from svflash.reflectance import ModelOptions, reflectance_rows
+    from svflash.registry import get_stage
+
+    capture, truth = textured_sphere
+    normals = truth.geometric_normals()
+    shift = 0.0015
+    moved = truth.replace(vertices=truth.vertices + shift * normals)
+    moved = get_stage("observe", "pyrender")({"flash_shadows": False})(capture, moved)
+    rows = reflectance_rows(moved.observations, normals, ModelOptions(diffuse_bases=3))
+    offsets = torch.linspace(-0.003, 0.003, 13, dtype=torch.float64)
+    spacing = 0.3 / float(capture.cameras.intrinsics[0, 0, 0])
+    costs = photometric.photometric_costs(capture, moved.observations, moved.vertices, normals, normals,
+                                          truth.basis, truth.weights, rows.weight, offsets, 3, spacing)
+    best, gain = photometric.best_offsets(costs, offsets, min_gain=0.05)
+    seen = (moved.observations.counts_per_vertex() >= 6) & (gain > 0)
+    assert int(seen.sum()) > 0.5 * truth.num_vertices
+    assert abs(float(best[seen].median()) + shift) < 0.25 * shift, float(best[seen].median())
+    back = int(torch.argmin((offsets + shift).abs()))
+    assert float(costs[seen, back].mean()) < 0.5 * float(costs[seen, int(torch.argmin(offsets.abs()))].mean())
+
+
+def test_nehab_with_photometric_positions_gets_closer_to_the_truth(textured_sphere):
+    from svflash.registry import get_stage
+
+    capture, truth = textured_sphere
+    normals = truth.geometric_normals()
+    moved = truth.replace(vertices=truth.vertices + 0.0015 * normals, normals=normals)
+    moved = get_stage("observe", "pyrender")()(capture, moved)
+    plain = get_stage("geometry", "nehab")()(capture, moved)
+    photo = get_stage("geometry", "nehab")({"photometric": True})(capture, moved)
+
+    def error(state):
+        return float((state.vertices.norm(dim=-1) - 0.05).abs().mean())
+
+    assert photo.info["photometric_moved"] > 0.5 * truth.num_vertices
+    assert error(photo) < 0.4 * error(plain), (error(photo), error(plain))
