@@ -610,6 +610,10 @@ def main(argv: Optional[List[str]] = None) -> int:
 
         print(f"svflash: {INTERRUPTED if command == 'run' else 'interrupted'}", file=sys.stderr)
         return 130
+    except SystemExit as stop:  # a run's job has said its one line already (exit 2 or 130)
+        if isinstance(stop.code, int) and not isinstance(stop.code, bool):
+            return stop.code
+        raise
 
 
 if __name__ == "__main__":

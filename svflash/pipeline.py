@@ -32,6 +32,8 @@ CHECKPOINT_DIR = "checkpoints"
 FINGERPRINT_FILE = "fingerprint.json"
 # What `svflash run` writes into its output (removed when a run starts afresh there); svflash.log
 # (appended by every invocation) and Hydra's .hydra/ are not results.
+# A fresh start's earlier outputs wait here until the new run has its first mesh.
+PREVIOUS_DIR = ".previous_run"
 RUN_OUTPUTS = ("metrics.json", "mesh.ply", "basis.json", "init_mesh.ply", "iterations.png", "report.html",
                "config.yaml", FINGERPRINT_FILE, CHECKPOINT_DIR, "sfm")
 # Outputs that hold work: an output folder with one of them resumes only a run of the same fingerprint.
@@ -288,14 +290,43 @@ def _check_output_outside_capture(output: Path, capture: Path) -> None:
 
 def _clear_run_outputs(output: Path) -> None:
     """Remove an earlier run's outputs (``RUN_OUTPUTS``) so a fresh start leaves none stale."""
+    for name in RUN_OUTPUTS:
+        _remove(output / name)
+
+
+def _remove(path: Path) -> None:
     import shutil
 
-    for name in RUN_OUTPUTS:
-        path = output / name
-        if path.is_dir() and not path.is_symlink():
-            shutil.rmtree(path)
-        elif path.exists() or path.is_symlink():
-            path.unlink()
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
+
+
+def _set_aside_outputs(output: Path) -> Optional[Path]:
+    """Move an earlier run's outputs (``RUN_OUTPUTS``) into ``output/PREVIOUS_DIR`` for a fresh
+    start (``pipeline.resume=false``): they come back if the new run fails before its first mesh
+    (SfM, the capture's photos, the init stage), and are deleted once it has one. None when
+    there were none."""
+    present = [name for name in RUN_OUTPUTS if (output / name).exists() or (output / name).is_symlink()]
+    aside = output / PREVIOUS_DIR
+    _remove(aside)
+    if not present:
+        return None
+    aside.mkdir(parents=True)
+    for name in present:
+        (output / name).rename(aside / name)
+    return aside
+
+
+def _restore_outputs(output: Path, aside: Optional[Path]) -> None:
+    """Undo ``_set_aside_outputs``: the new run's outputs go, the earlier ones come back."""
+    if aside is None or not aside.is_dir():
+        return
+    _clear_run_outputs(output)
+    for path in aside.iterdir():
+        path.rename(output / path.name)
+    aside.rmdir()
 
 
 def finished_message(output: Path) -> str:
@@ -408,17 +439,22 @@ def run_pipeline(cfg, output: Path, start: Optional[RunStart] = None) -> dict:
     if start.finished is not None:
         log.info("%s", finished_message(output))
         return start.finished
+    aside = None
     if not start.resume:
-        _clear_run_outputs(output)
+        aside = _set_aside_outputs(output)
         write_text_atomic(output / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
         write_text_atomic(output / FINGERPRINT_FILE, json.dumps(start.fingerprint, indent=1))
-
-    capture_dir = type(stages["init"]).prepare(cfg.capture, output, stages["init"].cfg, cfg.progress)
-    if start.capture is not None and Path(capture_dir) == Path(start.plan.root):
-        capture = start.capture
-    else:
-        capture = load_capture(capture_dir, dtype=dtype, device=device, progress=cfg.progress)
-    capture = capture.with_split(split_photos(len(capture), cfg.pipeline.test_fraction, cfg.pipeline.split_seed))
+    try:
+        capture_dir = type(stages["init"]).prepare(cfg.capture, output, stages["init"].cfg, cfg.progress)
+        if start.capture is not None and Path(capture_dir) == Path(start.plan.root):
+            capture = start.capture
+        else:
+            capture = load_capture(capture_dir, dtype=dtype, device=device, progress=cfg.progress)
+        capture = capture.with_split(split_photos(len(capture), cfg.pipeline.test_fraction,
+                                                  cfg.pipeline.split_seed))
+    except BaseException:
+        _restore_outputs(output, aside)
+        raise
     train_capture = capture.subset(capture.train)
     log.info("capture %s: %d photos (%d train, %d test), %dx%d, on %s/%s", cfg.capture, len(capture),
              int(capture.train.sum()), int(capture.test.sum()), capture.cameras.width, capture.cameras.height,
@@ -434,11 +470,17 @@ def run_pipeline(cfg, output: Path, start: Optional[RunStart] = None) -> dict:
                    "init": {}, "iterations": [], "stopped": None}
         best = None
         tick = time.perf_counter()
-        state = stages["init"](train_capture, None)
+        try:
+            state = stages["init"](train_capture, None)
+        except BaseException:
+            _restore_outputs(output, aside)
+            raise
         metrics["init"] = {"seconds": time.perf_counter() - tick, **_summarise_info(state.info)}
         save_mesh(output / "init_mesh.ply", state.vertices, state.faces)
         log.info("init=%s: %d vertices, %d faces (%.1f s)", stages["init"].name, state.num_vertices,
                  len(state.faces), metrics["init"]["seconds"])
+    if aside is not None:
+        _remove(aside)  # the new run has its first mesh: the earlier outputs go (pipeline.resume=false)
     earlier_seconds = float(metrics.get("seconds_total") or 0.0)  # the invocations before this one
 
     best_test = min((it["test_rmse"] for it in metrics["iterations"] if it.get("test_rmse") is not None),

@@ -45,12 +45,17 @@ class Paths:
 
 
 CASES = {}
+# Cases that fail inside the run's Hydra job, which records itself (.hydra/, svflash.log) first.
+IN_JOB = set()
+HYDRA_RECORDS = (".hydra/", "svflash.log")
 
 
-def case(name: str, code: int = 2):
+def case(name: str, code: int = 2, in_job: bool = False):
     """Register ``build(paths) -> (argv, [texts the error line must contain])``."""
     def register(build):
         CASES[name] = (build, code)
+        if in_job:
+            IN_JOB.add(name)
         return build
     return register
 
@@ -368,6 +373,24 @@ def _(p):
     return run_args(capture, out, "brdf.num_basis=3"), [str(out), "brdf.num_basis: 2 -> 3"]
 
 
+@case("2 resume=false, the init stage fails: the finished result comes back", in_job=True)
+def _(p):
+    from svflash.errors import UserError
+
+    def failing_init(*args, **kwargs):
+        raise UserError("masks: the visual hull is empty (a test's init failure)")
+    p.monkeypatch.setattr("svflash_plugins.init_visual_hull.VisualHullInit.__call__", failing_init)
+    return run_args(p.clean, p.out, "pipeline.resume=false", "init=visual_hull"), ["visual hull is empty"]
+
+
+@case("2 resume=false, Ctrl-C while the capture is prepared (SfM)", code=130, in_job=True)
+def _(p):
+    def interrupt(*args, **kwargs):
+        raise KeyboardInterrupt
+    p.monkeypatch.setattr("svflash_plugins.init_auto.AutoInit.prepare", classmethod(interrupt))
+    return run_args(p.capture, p.out, "pipeline.resume=false", "brdf.num_basis=3"), ["interrupted"]
+
+
 # --- 8. check stopped at the first missing file ------------------------------------------
 
 @case("8 check: RAW photos without flash.yaml", code=1)
@@ -471,8 +494,10 @@ def error_lines(text: str) -> list:
     return [line.split("\r")[-1].strip() for line in text.split("\n") if line.split("\r")[-1].strip()]
 
 
-def snapshot(folder: Path) -> dict:
-    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+def snapshot(folder: Path, skip: tuple = ()) -> dict:
+    """``{relative path: bytes}`` of every file, but those whose path starts with one of ``skip``."""
+    files = {p.relative_to(folder).as_posix(): p for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {name: path.read_bytes() for name, path in files.items() if not name.startswith(skip)}
 
 
 @pytest.fixture
@@ -487,7 +512,8 @@ def paths(tmp_path, synthetic_capture, finished_run, monkeypatch):
 def test_bad_input_stops_in_one_line_and_leaves_the_output(name, paths, capsys):
     build, code = CASES[name]
     argv, named = build(paths)
-    before = snapshot(paths.out)
+    skip = HYDRA_RECORDS if name in IN_JOB else ()
+    before = snapshot(paths.out, skip)
     try:
         status = main(argv)
     except BaseException as error:  # noqa: BLE001 - a Ctrl-C or exit escaping main() is the failure here
@@ -504,7 +530,8 @@ def test_bad_input_stops_in_one_line_and_leaves_the_output(name, paths, capsys):
         assert len(lines) == 1, lines
         assert all(text in lines[0] for text in named), lines[0]
         assert lines[0].startswith("svflash: interrupted" if code == 130 else "svflash: error: ")
-    assert snapshot(paths.out) == before
+    assert snapshot(paths.out, skip) == before
+    assert not (paths.out / ".previous_run").exists()
     assert not list(paths.tmp.rglob(".*partial*"))  # no half-written file left behind
 
 
