@@ -84,6 +84,7 @@ def fit_seconds_per_iteration(metrics: dict) -> float:
 def run_variant(capture: Path, output: Path, brdf: str, start: str, overrides: List[str], reuse: bool = False) -> dict:
     """One ``svflash run``, scored on the scene's held-out and unseen-light views (``reuse``: score the
     finished run already in ``output`` instead of running again)."""
+    from materials import main as materials_report  # prints the per-material table of the run
     from scoring import score_views
 
     from svflash.api import run
@@ -108,6 +109,7 @@ def run_variant(capture: Path, output: Path, brdf: str, start: str, overrides: L
     for label, views in (("test", capture / "test_views"), ("light", capture / "light_views")):
         scores = score_views(state, views, output / f"renders_{label}")
         row.update({f"{label}_{key}": value for key, value in scores.items() if key not in ("views", "pixels")})
+    row["materials"] = materials_report(["--capture", str(capture), "--result", str(output)])[0]["materials"]
     return row
 
 

@@ -296,6 +296,8 @@ class NehabGeometry(Stage):
         photometric_min_gain: float = value_range(0.05, 0.0, 1.0, help="a vertex moves only where its photo "
                                                   "inconsistency falls by more than this fraction")
         photometric_patch: int = value_range(3, 1, 9, help="points per side of the patch compared across photos")
+        photometric_within_hull: bool = True  # no candidate outside the masks' visual hull (the object lies inside
+        #                                        every silhouette cone; off where the masks are not trusted)
 
     # the connectivity is fixed, so faces, normals and weights carry over unchanged; the
     # observations belong to the old positions and are dropped (the next observe remakes them)
@@ -306,6 +308,7 @@ class NehabGeometry(Stage):
         model (coarse to fine), and facts for the log; the state's own vertices where that fails."""
         from svflash.geometry.mesh import mean_edge_length
         from svflash.geometry.photometric import best_offsets, photometric_costs
+        from svflash.geometry.silhouette import informative_masks
         from svflash.reflectance import ModelOptions, reflectance_rows
         from svflash.render.shade import BrdfOptions
 
@@ -321,13 +324,15 @@ class NehabGeometry(Stage):
         edge = mean_edge_length(state.vertices, state.faces)
         offset = torch.zeros(state.num_vertices, dtype=state.dtype, device=state.device)
         gain = torch.zeros_like(offset)
+        within_hull = cfg.photometric_within_hull and informative_masks(capture.masks)
         for level in range(cfg.photometric_levels):
             reach = cfg.photometric_range * edge / 3 ** level
             candidates = torch.linspace(-reach, reach, cfg.photometric_steps | 1, dtype=state.dtype, device=state.device)
             costs = photometric_costs(capture, state.observations, state.vertices + offset.unsqueeze(-1) * normals,
                                       normals, state.shading_normals(), state.basis, state.weights, rows.weight,
                                       candidates, cfg.photometric_patch, spacing,
-                                      BrdfOptions.of(state.brdf_model).as_kwargs(), cfg.photometric_photos)
+                                      BrdfOptions.of(state.brdf_model).as_kwargs(), cfg.photometric_photos,
+                                      within_hull)
             step, level_gain = best_offsets(costs, candidates, cfg.photometric_min_gain if level == 0 else 0.0)
             moving = (gain > 0) | (level_gain > 0) if level else level_gain > 0
             offset = torch.where(moving, offset + step, offset)

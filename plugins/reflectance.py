@@ -100,7 +100,8 @@ class FreeDiffuseBrdf(Stage):
 
     @dataclass
     class Config(BasisBrdf.Config):
-        retro: bool = True  # fit the diffuse term's angular shape (Disney-like backscatter; False: Lambertian)
+        retro: bool = False  # fit the diffuse term's angular shape (Disney-like backscatter; False: Lambertian;
+        #                      on the torus_coat dev scene from the true mesh it cost 0.2 dB held out, 0.4 dB lit)
 
     outputs = BasisBrdf.outputs
 
@@ -168,9 +169,10 @@ class QpWeights(Stage):
                                    "leaves); fista: accelerated projected gradient with active-set polishing")
         tol: float = value_range(1e-10, 1e-14, 1e-2, help="FISTA's tolerance (relative fixed-point residual)")
         max_iter: int = value_range(3000, 10, 100000, help="FISTA iterations at most")
-        prior_strength: float = value_range(1.0, 0.0, 1000.0, help="brdf=free_diffuse only: pull of a vertex's "
+        prior_strength: float = value_range(0.0, 0.0, 1000.0, help="brdf=free_diffuse only: pull of a vertex's "
                                             "lobe weights toward those of vertices of similar albedo, relative to "
-                                            "the median vertex's data (0: none)")
+                                            "the median vertex's data (0, the default: none; 1 and 4 lost 0.6-1 dB "
+                                            "on the sphere_metals dev scene and gained nothing on torus_coat)")
         prior_groups: int = value_range(16, 1, 1024, help="brdf=free_diffuse only: albedo clusters (K-means in "
                                         "CIELAB) that share a prior")
         prior_rounds: int = value_range(2, 1, 50, help="solves, each with the last one's group means")

@@ -21,6 +21,7 @@ photos do not vary with t (no texture, too few photos) gains nothing and keeps t
 """
 from __future__ import annotations
 
+import math
 from typing import Tuple
 
 import torch
@@ -29,7 +30,7 @@ from torch import Tensor
 
 from svflash.types import Capture, Observations
 
-__all__ = ["patch_offsets", "rank_within_groups", "photometric_costs", "best_offsets"]
+__all__ = ["patch_offsets", "rank_within_groups", "outside_masks", "photometric_costs", "best_offsets"]
 
 
 def patch_offsets(normals: Tensor, size: int, spacing: float) -> Tensor:
@@ -63,10 +64,29 @@ def _sample_photo(photo: Tensor, pixel: Tensor) -> Tensor:
     return torch.where(inside.unsqueeze(-1), values, torch.full_like(values, float("nan")))
 
 
+def outside_masks(capture: Capture, points: Tensor, margin: int = 1) -> Tensor:
+    """``(N,)`` bool: points that some photo frames more than ``margin`` pixels outside the
+    object's mask (the mask grown by ``margin`` pixels, bilinear value below 1/2), that is,
+    points outside the visual hull of the masks. The margin keeps the true surface at a
+    silhouette, which projects onto the mask's edge, inside."""
+    from svflash.render.observe import project_points
+
+    outside = torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
+    for k in range(len(capture.photos)):
+        pixel, depth = project_points(points, capture.cameras.intrinsics[k].to(points),
+                                      capture.cameras.world_to_camera[k].to(points))
+        mask = capture.masks[k].to(points.dtype)[None, None]
+        if margin > 0:
+            mask = F.max_pool2d(mask, 2 * margin + 1, stride=1, padding=margin)
+        value = _sample_photo(mask[0], pixel)[:, 0]                                    # NaN outside the frame
+        outside |= (depth > 0) & (value < 0.5)
+    return outside
+
+
 def photometric_costs(capture: Capture, observations: Observations, vertices: Tensor, normals: Tensor,
                       shading_normals: Tensor, basis: Tensor, weights: Tensor, row_weight: Tensor,
                       offsets: Tensor, patch: int = 3, spacing: float = 0.0, brdf_kwargs=None,
-                      max_photos: int = 0) -> Tensor:
+                      max_photos: int = 0, within_hull: bool = False) -> Tensor:
     """``(P, T)`` cost of moving each vertex by each of ``offsets`` ``(T,)`` along ``normals``.
 
     Args:
@@ -76,6 +96,8 @@ def photometric_costs(capture: Capture, observations: Observations, vertices: Te
         shading_normals: ``(P, 3)`` the model's normals; basis ``(B, C, M + 1)``; weights ``(P, B)``.
         spacing: patch point spacing (scene units); patch: points per side.
         max_photos: use at most this many photos per vertex, those of largest row weight (0: all).
+        within_hull: candidates other than offset 0 that leave the masks' visual hull
+            (:func:`outside_masks`) cost +inf: the object lies inside every silhouette cone.
     Vertices without rows get cost 0 for every offset.
     """
     from svflash.brdf import shade
@@ -101,8 +123,11 @@ def photometric_costs(capture: Capture, observations: Observations, vertices: Te
     rows_weight = row_weight.repeat_interleave(points_per).unsqueeze(-1)
     slot_index = rows_vertex * points_per + rows_point
     by_photo = {k: (rows_photo == k).nonzero().squeeze(-1) for k in torch.unique(rows_photo).tolist()}
+    excluded = torch.zeros(count, steps, dtype=torch.bool, device=vertices.device)
     for step in range(steps):
         moved = vertices + offsets[step] * normals                                    # (P, 3)
+        if within_hull and float(offsets[step]) != 0.0:
+            excluded[:, step] = outside_masks(capture, moved)
         points = (moved[vertex].unsqueeze(1) + shape[vertex]).reshape(-1, 3)          # (N Q, 3)
         measured = torch.empty(points.shape[0], channels, dtype=vertices.dtype, device=vertices.device)
         for k, mine in by_photo.items():
@@ -117,7 +142,8 @@ def photometric_costs(capture: Capture, observations: Observations, vertices: Te
             totals[slot, :, step] = flat.view(count, points_per, channels)
     energy, cross, model = totals
     residual = (energy - cross.square() / model.clamp_min(1e-30)).sum((-2, -1))     # (P, T)
-    return residual / energy.sum((-2, -1)).clamp_min(1e-30)
+    cost = residual / energy.sum((-2, -1)).clamp_min(1e-30)
+    return cost.masked_fill(excluded, math.inf)
 
 
 def best_offsets(costs: Tensor, offsets: Tensor, min_gain: float = 0.0) -> Tuple[Tensor, Tensor]:
@@ -130,12 +156,12 @@ def best_offsets(costs: Tensor, offsets: Tensor, min_gain: float = 0.0) -> Tuple
     low = costs.gather(1, (best - 1).clamp_min(0).unsqueeze(-1))[:, 0]
     high = costs.gather(1, (best + 1).clamp_max(steps - 1).unsqueeze(-1))[:, 0]
     curvature = low + high - 2 * best_cost
-    inner = (best > 0) & (best < steps - 1) & (curvature > 1e-12)
+    inner = (best > 0) & (best < steps - 1) & torch.isfinite(low) & torch.isfinite(high) & (curvature > 1e-12)
     shift = torch.where(inner, 0.5 * (low - high) / curvature.clamp_min(1e-12), torch.zeros_like(best_cost))
     step = (offsets[-1] - offsets[0]) / max(1, steps - 1)
     shift = shift.clamp(-0.5, 0.5)
     offset = offsets[best] + shift * step
-    lowest = torch.where(inner, best_cost - 0.5 * curvature * shift.square(), best_cost)   # the parabola's minimum
+    lowest = torch.where(inner, best_cost - 0.5 * curvature * shift.square(), best_cost).clamp_min(0.0)   # the parabola's minimum
     reference = costs[:, zero]
     gain = (reference - lowest) / reference.clamp_min(1e-30)
     keep = gain > min_gain

@@ -62,22 +62,29 @@ def test_best_offset_is_the_parabola_minimum():
     assert float(best[0]) == 0.0 and float(gain[0]) == 0.0
 
 
-def test_search_pulls_a_displaced_surface_back(textured_sphere):
-    """Vertices pushed 1.5 mm outward (about one mean edge) are found 1.5 mm inside, and the
-    true surface costs less than the displaced one."""
+def displaced(textured_sphere, shift: float = 0.0015):
+    """The sphere's vertices pushed ``shift`` outward, observed: (capture, truth, normals, moved
+    state, row weights, 13 candidate offsets over +-3 mm, patch spacing)."""
     from svflash.reflectance import ModelOptions, reflectance_rows
     from svflash.registry import get_stage
 
     capture, truth = textured_sphere
     normals = truth.geometric_normals()
-    shift = 0.0015
     moved = truth.replace(vertices=truth.vertices + shift * normals)
     moved = get_stage("observe", "pyrender")({"flash_shadows": False})(capture, moved)
     rows = reflectance_rows(moved.observations, normals, ModelOptions(diffuse_bases=3))
     offsets = torch.linspace(-0.003, 0.003, 13, dtype=torch.float64)
     spacing = 0.3 / float(capture.cameras.intrinsics[0, 0, 0])
+    return capture, truth, normals, moved, rows.weight, offsets, spacing
+
+
+def test_search_pulls_a_displaced_surface_back(textured_sphere):
+    """Vertices pushed 1.5 mm outward (about one mean edge) are found 1.5 mm inside, and the
+    true surface costs less than the displaced one."""
+    shift = 0.0015
+    capture, truth, normals, moved, row_weight, offsets, spacing = displaced(textured_sphere, shift)
     costs = photometric.photometric_costs(capture, moved.observations, moved.vertices, normals, normals,
-                                          truth.basis, truth.weights, rows.weight, offsets, 3, spacing)
+                                          truth.basis, truth.weights, row_weight, offsets, 3, spacing)
     best, gain = photometric.best_offsets(costs, offsets, min_gain=0.05)
     seen = (moved.observations.counts_per_vertex() >= 6) & (gain > 0)
     assert int(seen.sum()) > 0.5 * truth.num_vertices
@@ -101,3 +108,55 @@ def test_nehab_with_photometric_positions_gets_closer_to_the_truth(textured_sphe
 
     assert photo.info["photometric_moved"] > 0.5 * truth.num_vertices
     assert error(photo) < 0.4 * error(plain), (error(photo), error(plain))
+
+
+def test_outside_masks_agrees_with_a_loop_over_cameras_and_pixels(textured_sphere):
+    """Points 1 mm inside the sphere are inside every silhouette; points 3 mm outside it near
+    the equator (where the orbit's silhouettes pass) are outside some mask; both as a plain
+    loop over cameras with the nearest pixel says (without the margin, which only matters
+    within a pixel of a mask's edge)."""
+    capture, truth = textured_sphere
+    directions = truth.vertices / truth.vertices.norm(dim=-1, keepdim=True)
+    pick = torch.arange(0, truth.num_vertices, 37)
+    inner, outer = directions[pick] * 0.049, directions[pick] * 0.053
+    flags_in, flags_out = (photometric.outside_masks(capture, inner, margin=0),
+                           photometric.outside_masks(capture, outer, margin=0))
+
+    def loop(points):
+        flags = []
+        for point in points.tolist():
+            outside = False
+            for k in range(len(capture.photos)):
+                pose, intrinsics = capture.cameras.world_to_camera[k], capture.cameras.intrinsics[k]
+                camera = pose[:3, :3] @ torch.tensor(point, dtype=pose.dtype) + pose[:3, 3]
+                x, y = (intrinsics @ camera)[:2] / camera[2]
+                column, row = int(math.floor(x)), int(math.floor(y))
+                if camera[2] > 0 and 0 <= column < capture.masks.shape[2] and 0 <= row < capture.masks.shape[1]:
+                    outside |= not bool(capture.masks[k, row, column])
+            flags.append(outside)
+        return torch.tensor(flags)
+
+    assert not flags_in.any()
+    assert torch.equal(flags_in, loop(inner))
+    assert torch.equal(flags_out, loop(outer))
+    equator = directions[pick, 2].abs() < 0.2
+    assert float(flags_out[equator].float().mean()) > 0.9
+    on_surface = photometric.outside_masks(capture, directions[pick] * 0.05)
+    assert float(on_surface.float().mean()) < 0.02                           # the margin keeps the silhouettes in
+
+
+def test_candidates_outside_the_hull_cost_infinity_and_the_search_still_finds_the_surface(textured_sphere):
+    shift = 0.0015
+    capture, truth, normals, moved, row_weight, offsets, spacing = displaced(textured_sphere, shift)
+    costs = photometric.photometric_costs(capture, moved.observations, moved.vertices, normals, normals,
+                                          truth.basis, truth.weights, row_weight, offsets, 3, spacing,
+                                          within_hull=True)
+    zero = int(torch.argmin(offsets.abs()))
+    assert torch.isfinite(costs[:, zero]).all()                               # staying is always allowed
+    outward = photometric.outside_masks(capture, moved.vertices + offsets[-1] * normals)
+    assert torch.isinf(costs[outward, -1]).all() and torch.isfinite(costs[~outward, -1]).all()
+    best, gain = photometric.best_offsets(costs, offsets, min_gain=0.05)
+    seen = (moved.observations.counts_per_vertex() >= 6) & (gain > 0)
+    assert int(seen.sum()) > 0.5 * truth.num_vertices
+    assert torch.isfinite(best).all() and float(gain.max()) <= 1.0
+    assert abs(float(best[seen].median()) + shift) < 0.25 * shift, float(best[seen].median())
