@@ -296,12 +296,29 @@ class NehabGeometry(Stage):
         photometric_min_gain: float = value_range(0.05, 0.0, 1.0, help="a vertex moves only where its photo "
                                                   "inconsistency falls by more than this fraction")
         photometric_patch: int = value_range(3, 1, 9, help="points per side of the patch compared across photos")
+        photometric_min_offset: float = value_range(1.5, 0.0, 100.0, help="moves shorter than this many pixel "
+                                                    "footprints are not made (the search is biased at the scale of a "
+                                                    "pixel; the normals refine below it)")
+        photometric_max_specular: float = value_range(0.5, 0.0, 1.0, help="photos whose predicted radiance at "
+                                                      "the vertex is more than this share specular are not compared "
+                                                      "(a highlight moves with the normal, not the point)")
+        photometric_compare: str = choices("patch", "model", help="patch: each photo's patch over its own mean "
+                                           "(shading errors cancel; texture must line up); model: over the model's "
+                                           "prediction (svflash.geometry.photometric)")
         photometric_within_hull: bool = True  # no candidate outside the masks' visual hull (the object lies inside
         #                                        every silhouette cone; off where the masks are not trusted)
 
     # the connectivity is fixed, so faces, normals and weights carry over unchanged; the
     # observations belong to the old positions and are dropped (the next observe remakes them)
     outputs = ("vertices", "observations", "info")
+
+    def patch_scale(self, level: int) -> float:
+        """Patch spacing at a search level in pixel footprints: with ``compare=patch`` a coarser
+        level compares a wider patch (3x per level, like the candidates' steps), so that its
+        candidates, a few pixels apart, fall within the textures' reach; 1 with ``model``."""
+        if self.cfg.photometric_compare != "patch":
+            return 1.0
+        return float(3 ** (self.cfg.photometric_levels - 1 - level))
 
     def photometric_anchor(self, capture: Capture, state: State) -> tuple[torch.Tensor, dict]:
         """``(P, 3)`` positions moved along the geometric normals to where the photos agree with the
@@ -330,15 +347,16 @@ class NehabGeometry(Stage):
             candidates = torch.linspace(-reach, reach, cfg.photometric_steps | 1, dtype=state.dtype, device=state.device)
             costs = photometric_costs(capture, state.observations, state.vertices + offset.unsqueeze(-1) * normals,
                                       normals, state.shading_normals(), state.basis, state.weights, rows.weight,
-                                      candidates, cfg.photometric_patch, spacing,
+                                      candidates, cfg.photometric_patch, spacing * self.patch_scale(level),
                                       BrdfOptions.of(state.brdf_model).as_kwargs(), cfg.photometric_photos,
-                                      within_hull)
+                                      within_hull, cfg.photometric_max_specular, cfg.photometric_compare)
             step, level_gain = best_offsets(costs, candidates, cfg.photometric_min_gain if level == 0 else 0.0)
             moving = (gain > 0) | (level_gain > 0) if level else level_gain > 0
             offset = torch.where(moving, offset + step, offset)
             gain = torch.where(moving, torch.maximum(gain, level_gain), gain)
-        moved = gain > 0
-        facts = {"photometric_moved": int(moved.sum()),
+        offset = torch.where(offset.abs() < cfg.photometric_min_offset * spacing, torch.zeros_like(offset), offset)
+        moved = (gain > 0) & (offset != 0)
+        facts = {"photometric_moved": int(moved.sum()), "photometric_pixel": spacing,
                  "photometric_mean_offset": float(offset[moved].abs().mean()) if moved.any() else 0.0,
                  "photometric_mean_gain": float(gain[moved].mean()) if moved.any() else 0.0}
         return state.vertices + offset.unsqueeze(-1) * normals, facts

@@ -91,11 +91,12 @@ class FreeDiffuseBrdf(Stage):
     paper's coupled solution (``brdf=basis``: K-means in CIELAB, one QP per channel) and keeps
     its lobes, its weights, and each vertex's blend of its diffuse colours as the albedo;
     later calls fit the lobes given the weights (the albedo's part of each observation
-    subtracted). Each call then fits the diffuse term's angular shape (``retro``: the
+    subtracted). With ``retro=true`` each call then fits the diffuse term's angular shape (the
     backscatter of rough dielectrics, brighter toward grazing angles with a co-located
-    flash, which a Lambertian term cannot follow; ``svflash.reflectance.fit_diffuse_shape``).
-    ``weights=qp`` fits the weights (``weights.prior_strength``: lobe weights the observations
-    leave open follow those of vertices of similar albedo).
+    flash, which a Lambertian term cannot follow; ``svflash.reflectance.fit_diffuse_shape``;
+    off by default: it lost on the dev scenes). ``weights=qp`` fits the weights
+    (``weights.prior_strength`` > 0: lobe weights the observations leave open follow those of
+    vertices of similar albedo; 0 by default).
     """
 
     @dataclass

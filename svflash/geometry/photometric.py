@@ -86,7 +86,8 @@ def outside_masks(capture: Capture, points: Tensor, margin: int = 1) -> Tensor:
 def photometric_costs(capture: Capture, observations: Observations, vertices: Tensor, normals: Tensor,
                       shading_normals: Tensor, basis: Tensor, weights: Tensor, row_weight: Tensor,
                       offsets: Tensor, patch: int = 3, spacing: float = 0.0, brdf_kwargs=None,
-                      max_photos: int = 0, within_hull: bool = False) -> Tensor:
+                      max_photos: int = 0, within_hull: bool = False, max_specular: float = 1.0,
+                      compare: str = "model") -> Tensor:
     """``(P, T)`` cost of moving each vertex by each of ``offsets`` ``(T,)`` along ``normals``.
 
     Args:
@@ -96,6 +97,15 @@ def photometric_costs(capture: Capture, observations: Observations, vertices: Te
         shading_normals: ``(P, 3)`` the model's normals; basis ``(B, C, M + 1)``; weights ``(P, B)``.
         spacing: patch point spacing (scene units); patch: points per side.
         max_photos: use at most this many photos per vertex, those of largest row weight (0: all).
+        compare: ``model``: each photo's samples over the model's prediction for it, the cost
+            their spread across photos over their energy (above); ``patch``: each photo's
+            samples over their own patch mean (any error of the model's shading for a photo,
+            smooth across the patch, cancels), the cost their spread across photos over the
+            patches' own contrast: about 1 where the patch has no texture at any offset, well
+            below 1 where the photos' textures line up.
+        max_specular: photos whose predicted radiance is more than this share specular (the
+            lobes' part) are left out: a highlight moves with the normal and the flash, not
+            with the surface point, so it pulls the search off the surface (1: keep all).
         within_hull: candidates other than offset 0 that leave the masks' visual hull
             (:func:`outside_masks`) cost +inf: the object lies inside every silhouette cone.
     Vertices without rows get cost 0 for every offset.
@@ -107,6 +117,14 @@ def photometric_costs(capture: Capture, observations: Observations, vertices: Te
     count, steps = vertices.shape[0], offsets.shape[0]
     vertex, photo = observations.vertex, observations.photo
     used = row_weight > 0
+    if max_specular < 1.0:
+        diffuse_basis = basis.clone()
+        diffuse_basis[..., 1:] = 0.0
+        total = shade(basis, weights[vertex], observations.light, observations.view, shading_normals[vertex],
+                      observations.irradiance, **brdf_kwargs).sum(-1)
+        diffuse = shade(diffuse_basis, weights[vertex], observations.light, observations.view,
+                        shading_normals[vertex], observations.irradiance, **brdf_kwargs).sum(-1)
+        used &= (total - diffuse) <= max_specular * total.clamp_min(1e-30)
     if max_photos > 0:
         used &= rank_within_groups(vertex, -row_weight, count) < max_photos
     vertex, photo, row_weight = vertex[used], photo[used], row_weight[used]
@@ -136,14 +154,30 @@ def photometric_costs(capture: Capture, observations: Observations, vertices: Te
             measured[mine] = _sample_photo(capture.photos[k].to(points), pixel)
         w = rows_weight * torch.isfinite(measured).all(-1, keepdim=True)
         measured = torch.nan_to_num(measured)
-        for slot, value in enumerate((measured * measured, measured * rows_predicted, rows_predicted * rows_predicted)):
+        reference = rows_predicted
+        if compare == "patch":
+            measured, w = _over_patch_mean(measured, w, points_per)
+            reference = torch.ones_like(measured)
+        for slot, value in enumerate((measured * measured, measured * reference, reference * reference)):
             flat = torch.zeros(count * points_per, channels, dtype=vertices.dtype, device=vertices.device)
             flat.index_add_(0, slot_index, w * value)
             totals[slot, :, step] = flat.view(count, points_per, channels)
     energy, cross, model = totals
     residual = (energy - cross.square() / model.clamp_min(1e-30)).sum((-2, -1))     # (P, T)
-    cost = residual / energy.sum((-2, -1)).clamp_min(1e-30)
+    scale = (energy - 2 * cross + model) if compare == "patch" else energy          # contrast or energy
+    cost = residual / scale.sum((-2, -1)).clamp_min(1e-30)
     return cost.masked_fill(excluded, math.inf)
+
+
+def _over_patch_mean(measured: Tensor, weight: Tensor, points_per: int) -> Tuple[Tensor, Tensor]:
+    """Samples ``(N Q, C)`` (rows of Q patch points) over their row's weighted patch mean per
+    channel, and the weights ``(N Q, 1)`` (0 for rows whose patch mean is not positive)."""
+    channels = measured.shape[-1]
+    values, weights = measured.view(-1, points_per, channels), weight.view(-1, points_per, 1)
+    mean = (weights * values).sum(1, keepdim=True) / weights.sum(1, keepdim=True).clamp_min(1e-30)
+    positive = (mean > 0).all(-1, keepdim=True)
+    normalised = values / mean.clamp_min(1e-30)
+    return normalised.reshape(-1, channels), (weights * positive).reshape(-1, 1)
 
 
 def best_offsets(costs: Tensor, offsets: Tensor, min_gain: float = 0.0) -> Tuple[Tensor, Tensor]:

@@ -78,13 +78,15 @@ def displaced(textured_sphere, shift: float = 0.0015):
     return capture, truth, normals, moved, rows.weight, offsets, spacing
 
 
-def test_search_pulls_a_displaced_surface_back(textured_sphere):
+@pytest.mark.parametrize("compare", ["model", "patch"])
+def test_search_pulls_a_displaced_surface_back(textured_sphere, compare):
     """Vertices pushed 1.5 mm outward (about one mean edge) are found 1.5 mm inside, and the
     true surface costs less than the displaced one."""
     shift = 0.0015
     capture, truth, normals, moved, row_weight, offsets, spacing = displaced(textured_sphere, shift)
     costs = photometric.photometric_costs(capture, moved.observations, moved.vertices, normals, normals,
-                                          truth.basis, truth.weights, row_weight, offsets, 3, spacing)
+                                          truth.basis, truth.weights, row_weight, offsets, 3, spacing,
+                                          compare=compare)
     best, gain = photometric.best_offsets(costs, offsets, min_gain=0.05)
     seen = (moved.observations.counts_per_vertex() >= 6) & (gain > 0)
     assert int(seen.sum()) > 0.5 * truth.num_vertices
