@@ -5,10 +5,10 @@ defaults:
   - _self_
   - init: auto
   - observe: pyrender
-  - brdf: basis
+  - brdf: free_diffuse
   - weights: qp
   - normals: lsq
-  - geometry: poisson
+  - geometry: nehab
 
 capture: ???
 output: ???

@@ -302,9 +302,11 @@ class NehabGeometry(Stage):
         photometric_max_specular: float = value_range(0.5, 0.0, 1.0, help="photos whose predicted radiance at "
                                                       "the vertex is more than this share specular are not compared "
                                                       "(a highlight moves with the normal, not the point)")
-        photometric_compare: str = choices("patch", "model", help="patch: each photo's patch over its own mean "
-                                           "(shading errors cancel; texture must line up); model: over the model's "
-                                           "prediction (svflash.geometry.photometric)")
+        photometric_compare: str = choices("model", "patch", help="model: each photo's samples over the model's "
+                                           "prediction (svflash.geometry.photometric); patch: over the patch's own "
+                                           "mean (shading errors cancel; texture must line up; it lost on both geometry "
+                                           "benchmarks: distance ratio 1.65 against 0.33 on the bunny, 34.9 against "
+                                           "1.86 on the relief sphere)")
         photometric_within_hull: bool = True  # no candidate outside the masks' visual hull (the object lies inside
         #                                        every silhouette cone; off where the masks are not trusted)
 

@@ -306,9 +306,10 @@ def _(p):
 @case("6 render, basis count differs from the mesh")
 def _(p):
     document = json.loads((p.out / "basis.json").read_text())
+    weights = document["num_basis"]
     document["basis"], document["num_basis"] = document["basis"][:1], 1
     (p.out / "basis.json").write_text(json.dumps(document))
-    return render_args(p), ["basis.json has 1 bases", "2 weights"]
+    return render_args(p), ["basis.json has 1 bases", f"{weights} weights"]
 
 
 @case("6 string intensity in a lights file")
@@ -563,7 +564,8 @@ def test_resume_false_starts_afresh_without_stale_files(tmp_path, synthetic_capt
     (out / "report.html").write_text("<html>a report of the old result</html>")
     metrics = run(synthetic_capture, out, [*RUN, "pipeline.resume=false", "brdf.num_basis=3", "geometry=none"])
     assert not (out / "report.html").exists()
-    assert json.loads((out / "basis.json").read_text())["num_basis"] == 3
+    basis = json.loads((out / "basis.json").read_text())
+    assert basis["num_basis"] == 3 + basis.get("diffuse_bases", 0)
     assert yaml.safe_load((out / "config.yaml").read_text())["brdf"]["num_basis"] == 3
     assert json.loads((out / "fingerprint.json").read_text())["config"]["geometry"]["name"] == "none"
     assert json.loads((out / "metrics.json").read_text())["iterations"] == json.loads(json.dumps(metrics["iterations"]))

@@ -84,4 +84,5 @@ def test_multirun_sweep(tmp_path, synthetic_capture, launcher):
     assert counts == [1, 2]
     for job in jobs:
         basis = json.loads((job / "basis.json").read_text())
-        assert basis["num_basis"] == yaml.safe_load((job / "config.yaml").read_text())["brdf"]["num_basis"]
+        lobes = yaml.safe_load((job / "config.yaml").read_text())["brdf"]["num_basis"]
+        assert basis["num_basis"] == lobes + basis.get("diffuse_bases", 0)   # free_diffuse: + 3 albedo bases

@@ -74,4 +74,6 @@ def test_run_with_poisson_logs_geometry_metrics_and_plot(tmp_path, synthetic_cap
     assert (out / "iterations.png").stat().st_size > 10_000
     from svflash.io.result import load_mesh
     mesh = load_mesh(out / "mesh.ply")
-    assert mesh["weights"].shape[1] == 2 and np.allclose(mesh["weights"].sum(1), 1, atol=1e-5)
+    lobes = mesh["weights"][:, :2]                 # the default brdf=free_diffuse: 2 lobes, then the RGB albedo
+    assert mesh["weights"].shape[1] == 2 + 3 and np.allclose(lobes.sum(1), 1, atol=1e-5)
+    assert (mesh["weights"][:, 2:] >= 0).all()
