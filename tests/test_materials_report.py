@@ -180,6 +180,6 @@ def test_cli_writes_json(capture, coupled_result, tmp_path, capsys):
 
 
 def test_mitsuba_albedo_of_a_smooth_conductor_is_its_f0():
-    pytest.importorskip("mitsuba")
+    import mitsuba  # noqa: F401  (a dev dependency, setup.cfg)
     values = mr.mitsuba_truth({"type": "roughconductor", "distribution": "ggx", "alpha": 0.01, "material": "Cu"})
     assert np.allclose(values["specular"], CU_F0, atol=2e-3) and np.allclose(values["diffuse"], 0.0)
