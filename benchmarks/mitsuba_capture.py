@@ -132,13 +132,18 @@ def sensor_dict(intrinsics: np.ndarray, world_to_camera: np.ndarray, width: int,
             "sampler": sampler}
 
 
-def mitsuba_mesh(name: str, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, bsdf: dict):
-    """An in-memory Mitsuba mesh with vertex ``(V, 3)``, faces ``(F, 3)``, vertex normals ``(V, 3)``."""
+def mitsuba_mesh(name: str, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray, bsdf: dict,
+                 attributes: Optional[Dict[str, np.ndarray]] = None):
+    """An in-memory Mitsuba mesh with vertex ``(V, 3)``, faces ``(F, 3)``, vertex normals ``(V, 3)``
+    and per-vertex ``attributes`` ({name: (V,) or (V, K)}, for ``mesh_attribute`` textures)."""
     import mitsuba as mi
 
     props = mi.Properties()
     props["bsdf"] = mi.load_dict(bsdf)
     mesh = mi.Mesh(name, len(vertices), len(faces), has_vertex_normals=True, props=props)
+    for attribute, values in (attributes or {}).items():
+        values = np.asarray(values, np.float32)
+        mesh.add_attribute(attribute, 1 if values.ndim == 1 else values.shape[1], values.ravel())
     params = mi.traverse(mesh)
     params["vertex_positions"] = np.ascontiguousarray(vertices, dtype=np.float32).ravel()
     params["faces"] = np.ascontiguousarray(faces, dtype=np.uint32).ravel()

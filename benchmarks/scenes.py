@@ -326,24 +326,6 @@ def offset_light_positions(world_to_camera: np.ndarray, seed: int, offset: float
     return np.stack([mc.flash_world_position(pose, point) for pose, point in zip(world_to_camera, local)])
 
 
-def _scene_mesh(vertices, faces, normals, bsdf, attributes: Dict[str, np.ndarray]):
-    """A Mitsuba mesh with per-vertex ``attributes`` ({name: (P,) or (P, 3)})."""
-    import mitsuba as mi
-
-    props = mi.Properties()
-    props["bsdf"] = mi.load_dict(bsdf)
-    mesh = mi.Mesh("object", len(vertices), len(faces), has_vertex_normals=True, props=props)
-    for name, values in attributes.items():
-        values = np.asarray(values, np.float32)
-        mesh.add_attribute(name, 1 if values.ndim == 1 else values.shape[1], values.ravel())
-    params = mi.traverse(mesh)
-    params["vertex_positions"] = np.ascontiguousarray(vertices, dtype=np.float32).ravel()
-    params["faces"] = np.ascontiguousarray(faces, dtype=np.uint32).ravel()
-    params["vertex_normals"] = np.ascontiguousarray(normals, dtype=np.float32).ravel()
-    params.update()
-    return mesh
-
-
 def build_mitsuba_scene(spec: dict, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray):
     """The loaded Mitsuba scene (one point light ``flash``) and the ground-truth fields of ``spec``."""
     import mitsuba as mi
@@ -368,8 +350,8 @@ def build_mitsuba_scene(spec: dict, vertices: np.ndarray, faces: np.ndarray, nor
     scene = mi.load_dict({"type": "scene", "integrator": {"type": "path", "max_depth": 2},
                           "flash": {"type": "point", "position": [0.0, 0.0, 1.0],
                                     "intensity": {"type": "rgb", "value": [1.0, 1.0, 1.0]}},
-                          "object": _scene_mesh(vertices, faces, normals, blended_bsdf(bsdfs, factor_names),
-                                                attributes)})
+                          "object": mc.mitsuba_mesh("object", vertices, faces, normals,
+                                                    blended_bsdf(bsdfs, factor_names), attributes)})
     return scene, {"weights": weights, "colours": colours, "bsdfs": bsdfs}
 
 

@@ -82,12 +82,10 @@ def _unit(vectors: np.ndarray) -> np.ndarray:
 
 
 def mesh_edges(faces) -> np.ndarray:
-    """``(E, 2)`` the undirected edges of triangles ``faces`` ``(F, 3)``, each once, ``i < j``."""
-    faces = _numpy(faces, np.int64).reshape(-1, 3)
-    pairs = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    pairs = np.sort(pairs, axis=1)
-    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
-    return np.unique(pairs, axis=0) if len(pairs) else pairs.reshape(0, 2)
+    """``(E, 2)`` the undirected edges, each once (``svflash.geometry.mesh.unique_edges``)."""
+    from svflash.geometry.mesh import unique_edges
+
+    return unique_edges(torch.as_tensor(_numpy(faces, np.int64).reshape(-1, 3))).numpy()
 
 
 def edge_normals(edges: np.ndarray, target_normals: np.ndarray) -> np.ndarray:
@@ -97,14 +95,12 @@ def edge_normals(edges: np.ndarray, target_normals: np.ndarray) -> np.ndarray:
 
 
 def vertex_normals(vertices, faces) -> np.ndarray:
-    """``(P, 3)`` area-weighted unit vertex normals (zero for vertices in no face)."""
-    vertices, faces = _numpy(vertices), _numpy(faces, np.int64).reshape(-1, 3)
-    corners = vertices[faces]
-    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-    summed = np.zeros_like(vertices)
-    for corner in range(3):
-        np.add.at(summed, faces[:, corner], cross)
-    return _unit(summed)
+    """``(P, 3)`` area-weighted unit vertex normals, zero for vertices in no face
+    (``svflash.geometry.mesh.vertex_normals``)."""
+    from svflash.geometry.mesh import vertex_normals as mesh_vertex_normals
+
+    return mesh_vertex_normals(torch.as_tensor(_numpy(vertices)),
+                               torch.as_tensor(_numpy(faces, np.int64).reshape(-1, 3))).numpy()
 
 
 def motion_basis(directions: np.ndarray):
@@ -329,7 +325,6 @@ class NehabGeometry(Stage):
         from svflash.geometry.photometric import best_offsets, photometric_costs
         from svflash.geometry.silhouette import informative_masks
         from svflash.reflectance import ModelOptions, reflectance_rows
-        from svflash.render.shade import BrdfOptions
 
         cfg = self.cfg
         if state.observations is None or state.basis is None or state.weights is None or cfg.photometric_range <= 0:
@@ -350,7 +345,7 @@ class NehabGeometry(Stage):
             costs = photometric_costs(capture, state.observations, state.vertices + offset.unsqueeze(-1) * normals,
                                       normals, state.shading_normals(), state.basis, state.weights, rows.weight,
                                       candidates, cfg.photometric_patch, spacing * self.patch_scale(level),
-                                      BrdfOptions.of(state.brdf_model).as_kwargs(), cfg.photometric_photos,
+                                      options.brdf_kwargs(), cfg.photometric_photos,
                                       within_hull, cfg.photometric_max_specular, cfg.photometric_compare)
             step, level_gain = best_offsets(costs, candidates, cfg.photometric_min_gain if level == 0 else 0.0)
             moving = (gain > 0) | (level_gain > 0) if level else level_gain > 0

@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 from svflash.brdf import (DesignRows, apply_design, cutoff_index, design_rows, diffuse_factor, half_vector_angles,
-                          interpolation_indices)
+                          interpolation_indices, retro_terms)
 from svflash.brdf.cook_torrance import HalfVectorAngles, schlick_fresnel, specular_geometry_factor
 from svflash.geometry.mesh import safe_normalize
 from svflash.types import Observations
@@ -289,12 +289,8 @@ def fit_weights(rows: ReflectanceRows, vertex: Tensor, basis: Tensor, num_vertic
     """
     from svflash.solvers import partial_simplex_quadratic_program, ragged_normal_equations, ragged_simplex_least_squares
 
-    values = apply_design(rows.design, basis)  # (N, B, C)
-    count, num_basis, channels = values.shape
-    design = values.permute(0, 2, 1).reshape(count * channels, num_basis).to(torch.float64)
-    target = rows.target.reshape(count * channels).to(torch.float64)
-    weight = rows.weight.repeat_interleave(channels).to(torch.float64)
-    group = vertex.repeat_interleave(channels)
+    design, target, weight, group = _weights_problem(rows, vertex, basis)
+    num_basis = design.shape[1]
     start = None if initial is None else initial.to(torch.float64)
     if diffuse_bases == 0:
         result = ragged_simplex_least_squares(design, target, weight, group, num_vertices, initial=start,
@@ -342,10 +338,8 @@ def fit_diffuse_shape(observations: Observations, normals: Tensor, basis: Tensor
     diffuse = (rows.design.diffuse.unsqueeze(-1) * weights[observations.vertex] @ basis[:, :, 0])   # (N, C)
     other = values.sum(1) - diffuse
     cos_view = (normals[observations.vertex] * observations.view).sum(-1)
-    grazing_light = (1 - rows.cos_light.clamp(0, 1)) ** 5
-    grazing_view = (1 - cos_view.clamp(0, 1)) ** 5
-    features = torch.stack([diffuse * (grazing_light + grazing_view).unsqueeze(-1),
-                            diffuse * (grazing_light * grazing_view).unsqueeze(-1)], dim=-1)      # (N, C, 2)
+    first, second = retro_terms(rows.cos_light, cos_view)
+    features = torch.stack([diffuse * first.unsqueeze(-1), diffuse * second.unsqueeze(-1)], dim=-1)   # (N, C, 2)
     residual = rows.target - other - diffuse
     weight = rows.weight.unsqueeze(-1).unsqueeze(-1)
     gram = (features.unsqueeze(-1) * features.unsqueeze(-2) * weight.unsqueeze(-1)).sum((0, 1)).double()

@@ -86,3 +86,28 @@ def as_png16(capture: Path, white=()) -> Path:
     images = capture / "sparse" / "0" / "images.txt"
     images.write_text(images.read_text().replace(".exr", ".png"))
     return capture
+
+
+def flash_capture(state, count: int = 24, resolution: int = 128, seed: int = 0):
+    """A ``Capture`` of ``state`` rendered by the package's own renderer: ``count`` orbit cameras
+    (0.35 m away, 30 deg field of view) of ``resolution``² pixels, each lit by its flash 2 cm
+    beside the lens (intensity 0.15), masks from coverage, every photo a train photo."""
+    import torch
+
+    from svflash.render.observe import flash_positions
+    from svflash.render.shade import PointLight, render_view
+    from svflash.synth import orbit_cameras
+    from svflash.types import Capture, Flash
+
+    cameras = orbit_cameras(count, 0.35, resolution, 30.0, seed=seed)
+    flash = Flash(torch.tensor([[0.02, 0.0, 0.0]] * count, dtype=torch.float64),
+                  torch.full((count, 3), 0.15, dtype=torch.float64))
+    blank = Capture(names=tuple(f"v{k}" for k in range(count)),
+                    photos=torch.zeros(count, 3, resolution, resolution, dtype=torch.float64),
+                    masks=torch.zeros(count, resolution, resolution, dtype=torch.bool), cameras=cameras, flash=flash,
+                    train=torch.ones(count, dtype=torch.bool))
+    lights = flash_positions(blank)
+    photos, masks = zip(*[render_view(state, cameras.intrinsics[k], cameras.world_to_camera[k], resolution,
+                                      resolution, PointLight(lights[k], flash.intensity[k])) for k in range(count)])
+    return Capture(names=blank.names, photos=torch.stack(photos), masks=torch.stack(masks), cameras=cameras,
+                   flash=flash, train=blank.train, units="m")

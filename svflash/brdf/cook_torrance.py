@@ -186,9 +186,16 @@ def diffuse_factor(cos_light: Tensor, cos_view: Tensor, retro=(0.0, 0.0)) -> Ten
     a, b = float(retro[0]), float(retro[1])
     if a == 0.0 and b == 0.0:
         return torch.ones_like(cos_light)
+    first, second = retro_terms(cos_light, cos_view)
+    return 1.0 + a * first + b * second
+
+
+def retro_terms(cos_light: Tensor, cos_view: Tensor) -> tuple[Tensor, Tensor]:
+    """``(F_L + F_V, F_L F_V)`` with ``F = (1 - cos)^5`` (cosines clamped to [0, 1]): the
+    factors of ``a`` and ``b`` in :func:`diffuse_factor`. ``(...)`` -> two ``(...)``."""
     grazing_light = (1.0 - cos_light.clamp(0.0, 1.0)) ** 5
     grazing_view = (1.0 - cos_view.clamp(0.0, 1.0)) ** 5
-    return 1.0 + a * (grazing_light + grazing_view) + b * grazing_light * grazing_view
+    return grazing_light + grazing_view, grazing_light * grazing_view
 
 
 def design_rows(

@@ -117,22 +117,21 @@ def photometric_costs(capture: Capture, observations: Observations, vertices: Te
     count, steps = vertices.shape[0], offsets.shape[0]
     vertex, photo = observations.vertex, observations.photo
     used = row_weight > 0
+    predicted = shade(basis, weights[vertex], observations.light, observations.view, shading_normals[vertex],
+                      observations.irradiance, **brdf_kwargs)                                   # (N, C)
     if max_specular < 1.0:
         diffuse_basis = basis.clone()
         diffuse_basis[..., 1:] = 0.0
-        total = shade(basis, weights[vertex], observations.light, observations.view, shading_normals[vertex],
-                      observations.irradiance, **brdf_kwargs).sum(-1)
         diffuse = shade(diffuse_basis, weights[vertex], observations.light, observations.view,
                         shading_normals[vertex], observations.irradiance, **brdf_kwargs).sum(-1)
+        total = predicted.sum(-1)
         used &= (total - diffuse) <= max_specular * total.clamp_min(1e-30)
     if max_photos > 0:
         used &= rank_within_groups(vertex, -row_weight, count) < max_photos
-    vertex, photo, row_weight = vertex[used], photo[used], row_weight[used]
+    vertex, photo, row_weight, predicted = vertex[used], photo[used], row_weight[used], predicted[used]
     points_per = patch * patch
     shape = patch_offsets(normals, patch, spacing)                                    # (P, Q, 3)
     channels = capture.photos.shape[1]
-    predicted = shade(basis, weights[vertex], observations.light[used], observations.view[used],
-                      shading_normals[vertex], observations.irradiance[used], **brdf_kwargs)   # (N, C)
     totals = torch.zeros(3, count, steps, points_per, channels, dtype=vertices.dtype, device=vertices.device)
     rows_photo = photo.repeat_interleave(points_per)
     rows_vertex = vertex.repeat_interleave(points_per)

@@ -36,6 +36,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from svflash.geometry.mesh import safe_normalize
+from svflash.render.observe import project_points
 
 __all__ = ["MatchOptions", "choose_neighbours", "matching_image", "chromatic_axis", "log_chromaticity", "window_statistics", "pixel_rays_camera",
            "sweep_depth", "depth_normals", "consistent_depths", "fuse_depth_maps", "DepthMap"]
@@ -155,14 +156,6 @@ def pixel_rays_camera(intrinsics: Tensor, height: int, width: int) -> Tensor:
     return pixels @ torch.linalg.inv(intrinsics).T
 
 
-def _project(points: Tensor, intrinsics: Tensor, world_to_camera: Tensor) -> Tuple[Tensor, Tensor]:
-    """``(..., 3)`` world points -> pixel ``(..., 2)`` and depth ``(...,)`` in one camera."""
-    camera = points @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
-    depth = camera[..., 2]
-    pixel = (camera @ intrinsics.T)[..., :2] / depth.clamp_min(1e-12).unsqueeze(-1)
-    return pixel, depth
-
-
 def _sample(image: Tensor, pixel: Tensor, mode: str = "bilinear") -> Tensor:
     """Samples of ``image`` ``(H, W)`` at ``pixel`` ``(..., 2)`` (x, y; centres at +0.5); 0 outside."""
     height, width = image.shape
@@ -217,7 +210,7 @@ def sweep_depth(reference: int, images: Tensor, usable: Tensor, masks: Tensor, i
         inside = on_hull & inside_hull(world.reshape(-1, 3)).reshape(depth.shape) & reference_valid
         scores = []
         for other in neighbours:
-            pixel, _ = _project(world, intrinsics[other], world_to_camera[other])
+            pixel, _ = project_points(world, intrinsics[other], world_to_camera[other])
             warped = _sample(images[other], pixel)
             seen = inside & (_sample(masks[other].to(dtype), pixel, "nearest") > 0.5) & \
                 (_sample(usable[other].to(dtype), pixel, "nearest") > 0.5)
@@ -290,7 +283,7 @@ def consistent_depths(depths: Tensor, intrinsics: Tensor, world_to_camera: Tenso
             continue
         points = back_project(depths[reference], intrinsics[reference], world_to_camera[reference])
         for other in neighbours[reference]:
-            pixel, projected = _project(points, intrinsics[other], world_to_camera[other])
+            pixel, projected = project_points(points, intrinsics[other], world_to_camera[other])
             seen = _sample(depths[other], pixel, "nearest")
             close = (seen > 0) & ((seen - projected).abs() <= tolerance * projected.abs())
             agree[reference] += (close & valid).long()

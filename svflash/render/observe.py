@@ -42,15 +42,15 @@ def project_points(points: Tensor, intrinsics: Tensor, world_to_camera: Tensor):
     """Project world points into one camera.
 
     Args:
-        points: ``(P, 3)``; intrinsics: ``(3, 3)``; world_to_camera: ``(4, 4)``.
+        points: ``(..., 3)``; intrinsics: ``(3, 3)``; world_to_camera: ``(4, 4)``.
     Returns:
-        pixel ``(P, 2)`` (x, y; pixel centres at +0.5) and depth ``(P,)`` (camera z).
+        pixel ``(..., 2)`` (x, y; pixel centres at +0.5) and depth ``(...,)`` (camera z).
     """
     camera_points = points @ world_to_camera[:3, :3].T + world_to_camera[:3, 3]
-    depth = camera_points[:, 2]
+    depth = camera_points[..., 2]
     safe = torch.where(depth.abs() > 1e-12, depth, torch.full_like(depth, 1e-12))
     homogeneous = camera_points @ intrinsics.T
-    return homogeneous[:, :2] / safe.unsqueeze(-1), depth
+    return homogeneous[..., :2] / safe.unsqueeze(-1), depth
 
 
 def flash_positions(capture: Capture) -> Tensor:

@@ -13,30 +13,16 @@ from svflash.geometry import photometric
 def textured_sphere():
     """A speckled Lambertian sphere (5 cm radius) photographed by 24 flash photos, and its state."""
     import trimesh
+    from support import flash_capture
     from svflash.reflectance import unit_diffuse_bases
-    from svflash.render.observe import flash_positions
-    from svflash.render.shade import PointLight, render_view
-    from svflash.synth import orbit_cameras
-    from svflash.types import Capture, Flash, State
+    from svflash.types import State
 
     mesh = trimesh.creation.icosphere(subdivisions=5, radius=0.05)
     vertices, faces = torch.as_tensor(mesh.vertices), torch.as_tensor(mesh.faces)
     albedo = torch.as_tensor(np.random.default_rng(1).uniform(0.1, 0.9, size=(len(vertices), 3)))
     truth = State(vertices=vertices, faces=faces, basis=unit_diffuse_bases(3, 90),
                   weights=albedo, brdf_model={"diffuse_bases": 3})
-    count, resolution = 24, 128
-    cameras = orbit_cameras(count, 0.35, resolution, 30.0, seed=4)
-    flash = Flash(torch.tensor([[0.02, 0.0, 0.0]] * count, dtype=torch.float64),
-                  torch.full((count, 3), 0.15, dtype=torch.float64))
-    blank = Capture(names=tuple(f"v{k}" for k in range(count)),
-                    photos=torch.zeros(count, 3, resolution, resolution, dtype=torch.float64),
-                    masks=torch.zeros(count, resolution, resolution, dtype=torch.bool), cameras=cameras, flash=flash,
-                    train=torch.ones(count, dtype=torch.bool))
-    lights = flash_positions(blank)
-    photos, masks = zip(*[render_view(truth, cameras.intrinsics[k], cameras.world_to_camera[k], resolution,
-                                      resolution, PointLight(lights[k], flash.intensity[k])) for k in range(count)])
-    capture = Capture(names=blank.names, photos=torch.stack(photos), masks=torch.stack(masks), cameras=cameras,
-                      flash=flash, train=blank.train, units="m")
+    capture = flash_capture(truth, seed=4)
     return capture, truth
 
 

@@ -24,35 +24,16 @@ def dented_sphere(subdivisions: int = 5, radius: float = 0.05, depth: float = 0.
 
 @pytest.fixture(scope="module")
 def capture_and_truth():
+    from support import flash_capture
     from svflash.reflectance import unit_diffuse_bases
-    from svflash.render.shade import PointLight, render_view
-    from svflash.synth import orbit_cameras
-    from svflash.types import Capture, Flash, State
+    from svflash.types import State
 
     vertices, faces, in_dent = dented_sphere()
     generator = np.random.default_rng(0)
     albedo = generator.uniform(0.1, 0.9, size=(len(vertices), 3))   # a speckle of colours
     state = State(vertices=torch.as_tensor(vertices), faces=torch.as_tensor(faces),
                   basis=unit_diffuse_bases(3, 90), weights=torch.as_tensor(albedo))
-    count, resolution = 24, 128
-    cameras = orbit_cameras(count, 0.35, resolution, 30.0, seed=2)
-    # turn the orbit so that the dent (+x) faces cameras: the orbit favours +z
-    photos, masks = [], []
-    flash = Flash(torch.tensor([[0.02, 0.0, 0.0]] * count, dtype=torch.float64),
-                  torch.full((count, 3), 0.15, dtype=torch.float64))
-    from svflash.render.observe import flash_positions
-    blank = Capture(names=tuple(f"v{k}" for k in range(count)),
-                    photos=torch.zeros(count, 3, resolution, resolution, dtype=torch.float64),
-                    masks=torch.zeros(count, resolution, resolution, dtype=torch.bool), cameras=cameras, flash=flash,
-                    train=torch.ones(count, dtype=torch.bool))
-    lights = flash_positions(blank)
-    for k in range(count):
-        image, covered = render_view(state, cameras.intrinsics[k], cameras.world_to_camera[k], resolution, resolution,
-                                     PointLight(lights[k], flash.intensity[k]))
-        photos.append(image)
-        masks.append(covered)
-    capture = Capture(names=blank.names, photos=torch.stack(photos), masks=torch.stack(masks), cameras=cameras,
-                      flash=flash, train=blank.train, units="m")
+    capture = flash_capture(state, seed=2)
     return capture, (vertices, faces, in_dent)
 
 
