@@ -474,6 +474,22 @@ def _(p):
     return run_args(p.clean, p.out, "brdf.num_basis=0"), ["brdf.num_basis=0"]
 
 
+@case("new keys: geometry.photometric_compare not a choice")
+def _(p):
+    return run_args(p.clean, p.out, "geometry=nehab", "geometry.photometric_compare=ncc"), \
+        ["photometric_compare", "model", "patch"]
+
+
+@case("new keys: init=mvs window out of range")
+def _(p):
+    return run_args(p.clean, p.out, "init=mvs", "init.window=99"), ["init.window=99"]
+
+
+@case("new keys: brdf=free_diffuse num_basis out of range")
+def _(p):
+    return run_args(p.clean, p.out, "brdf=free_diffuse", "brdf.num_basis=0"), ["brdf.num_basis=0"]
+
+
 @case("works: no such capture")
 def _(p):
     return run_args(p.tmp / "nowhere", p.out), ["capture=", "no such directory"]
@@ -538,7 +554,7 @@ def test_bad_input_stops_in_one_line_and_leaves_the_output(name, paths, capsys):
 
 def test_every_issue_item_has_a_case():
     items = {name.split()[0] for name in CASES}
-    assert {"1", "2", "3", "5", "6", "7", "8", "works:"} <= items
+    assert {"1", "2", "3", "5", "6", "7", "8", "works:", "new"} <= items
 
 
 # --- what is not a refusal -----------------------------------------------------------------
