@@ -1,7 +1,7 @@
 """Reflectance on scenes nobody tuned for: Mitsuba captures of several shapes and materials,
 scored on held-out views and under an unseen light, against a per-vertex Lambertian baseline.
 
-    python benchmarks/reflectance_scenes.py --group dev|held_out|all [--scenes NAME,...]
+    python benchmarks/reflectance_scenes.py --group dev|seen|held_out|all [--scenes NAME,...]
         [--brdf basis,free_diffuse] [--starts hull,true_mesh] [--resolution 512] [--spp 64]
         [--photos 72] [--keep DIR] [--json FILE] [--override KEY=VALUE ...]
 
@@ -10,7 +10,10 @@ of textured colour under a clear coat with a gold band, a bunny of glossy red pl
 copper and textured off-white plastic with 0.5 mm relief, a bumpy sphere of gold, silver and
 blue plastic) is what settings were chosen on. The **held-out** group (``HELD_OUT_SCENES``:
 ``random:SEED`` scenes drawn from the same shapes and material kinds) is run only once a
-change is final; the notes report both groups apart.
+change is final; the notes report the groups apart. ``SEEN_SCENES`` (``random:1..3``) were the
+first held-out group: run once after the first round of changes, then looked into (their error
+budgets); they are development scenes now, reported as their own group (``--group seen``), and
+``random:4..6`` took their place.
 
 Each scene has 72 train photos (flash 2 cm beside the lens), 8 held-out views with their
 flash and 8 views lit by a point light 15 cm from the camera (``light_views``). For each
@@ -47,7 +50,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 DEV_SCENES = ("torus_coat", "bunny_mix", "sphere_metals")
-HELD_OUT_SCENES = ("random:1", "random:2", "random:3")
+SEEN_SCENES = ("random:1", "random:2", "random:3")
+HELD_OUT_SCENES = ("random:4", "random:5", "random:6")
 FIT_STAGES = ("brdf", "weights", "normals")
 
 
@@ -141,7 +145,7 @@ def print_table(results: Dict[str, List[dict]], groups: Dict[str, str]) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--group", default="dev", choices=("dev", "held_out", "all"))
+    parser.add_argument("--group", default="dev", choices=("dev", "seen", "held_out", "all"))
     parser.add_argument("--scenes", default="", help="comma-separated scene names (instead of --group)")
     parser.add_argument("--brdf", default="basis,free_diffuse")
     parser.add_argument("--starts", default="hull,true_mesh")
@@ -158,9 +162,10 @@ def main() -> None:
     if args.scenes:
         scenes = args.scenes.split(",")
     else:
-        scenes = {"dev": list(DEV_SCENES), "held_out": list(HELD_OUT_SCENES),
-                  "all": [*DEV_SCENES, *HELD_OUT_SCENES]}[args.group]
-    groups = {name: "held_out" if name in HELD_OUT_SCENES else "dev" for name in scenes}
+        scenes = {"dev": list(DEV_SCENES), "seen": list(SEEN_SCENES), "held_out": list(HELD_OUT_SCENES),
+                  "all": [*DEV_SCENES, *SEEN_SCENES, *HELD_OUT_SCENES]}[args.group]
+    groups = {name: "held_out" if name in HELD_OUT_SCENES else "seen" if name in SEEN_SCENES else "dev"
+              for name in scenes}
     root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="svflash_reflectance_"))
     root.mkdir(parents=True, exist_ok=True)
     results: Dict[str, List[dict]] = {}

@@ -4,7 +4,9 @@ Shared by the benchmarks (geometry, reflectance_scenes). A views directory is in
 format (``images/``, ``masks/``, ``sparse/0``, ``flash.yaml``), optionally with
 ``lights.json`` (svflash render's per-image point lights): then each view is lit by its light,
 else by its flash; either way with shadows cast by the reconstructed mesh (svflash render's
-relighting), as the photo has them.
+relighting), as the photo has them, and antialiased as the photos are (``SUPERSAMPLE``² samples
+per pixel, svflash render's default ``supersample=3``; one sample per pixel costs 0.2-2.9 dB on
+the benchmark scenes, all of it at silhouettes and occlusion edges).
 
 Per view set:
 
@@ -27,9 +29,10 @@ from typing import Dict, Optional
 import numpy as np
 import torch
 
-__all__ = ["display_values", "luminance", "score_views", "lambertian_state", "psnr_db"]
+__all__ = ["display_values", "luminance", "render_views", "linear_peak", "score_views", "lambertian_state", "psnr_db"]
 
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
+SUPERSAMPLE = 3  # svflash render's default: renders antialiased as the photos are
 
 
 def display_values(linear: np.ndarray) -> np.ndarray:
@@ -49,7 +52,7 @@ def psnr_db(squared_error: float, count: int, peak: float) -> float:
     return float("inf") if mse <= 0 else 20.0 * math.log10(peak / math.sqrt(mse))
 
 
-def _render(state, capture, index: int, light_position: Optional[list], caster, rasterizer):
+def _render(state, capture, index: int, light_position: Optional[list], caster, rasterizer, supersample: int):
     """``(H, W, 3)`` numpy render of view ``index`` with shadows: lit by its flash, or by a point light."""
     from svflash.render.relight import render_relit
     from svflash.render.shade import PointLight, flash_light
@@ -64,15 +67,16 @@ def _render(state, capture, index: int, light_position: Optional[list], caster, 
         light = PointLight(torch.as_tensor(light_position, dtype=state.dtype),
                            capture.flash.intensity[index].to(state.dtype))
     image, _ = render_relit(state, intrinsics, world_to_camera, width, height, [light], shadows=caster,
-                            rasterizer=rasterizer)
+                            rasterizer=rasterizer, supersample=supersample)
     return image.permute(1, 2, 0).cpu().numpy()
 
 
-def score_views(state, views: Path, renders_out: Optional[Path] = None) -> Dict[str, float]:
-    """Scores (module docstring) of ``state`` on the views directory ``views``.
+def render_views(state, views: Path, supersample: int = SUPERSAMPLE):
+    """Renders of ``state`` for every view of the views directory ``views`` (module docstring).
 
-    ``renders_out``: also write each render there as ``NAME.png`` (display values, beside
-    the photo) for looking at.
+    Returns:
+        ``capture`` (the views loaded), and three lists with one entry per view: ``renders``
+        ``(H, W, 3)`` float64, ``photos`` ``(H, W, 3)`` float64 and ``masks`` ``(H, W)`` bool.
     """
     from svflash.io.capture import load_capture
     from svflash.render.rasterize import Rasterizer
@@ -82,20 +86,33 @@ def score_views(state, views: Path, renders_out: Optional[Path] = None) -> Dict[
     capture = load_capture(views, dtype=state.dtype)
     lights = json.loads((views / "lights.json").read_text()) if (views / "lights.json").is_file() else None
     caster = ShadowCaster(state.vertices, state.faces)
-    totals = {"linear": 0.0, "display": 0.0, "count": 0, "spurious": 0, "visible": 0}
-    renders, photos, masks, peaks = [], [], [], []
-    with Rasterizer(state.vertices, state.faces, capture.cameras.width, capture.cameras.height) as raster:
+    renders, photos, masks = [], [], []
+    width, height = capture.cameras.width * supersample, capture.cameras.height * supersample
+    with Rasterizer(state.vertices, state.faces, width, height) as raster:
         for index, name in enumerate(capture.names):
             light = None if lights is None else lights[name]["position"]
-            render = _render(state, capture, index, light, caster, raster)
-            photo = capture.photos[index].permute(1, 2, 0).cpu().numpy().astype(np.float64)
-            mask = capture.masks[index].cpu().numpy()
-            renders.append(render)
-            photos.append(photo)
-            masks.append(mask)
-            if mask.any():
-                peaks.append(float(np.percentile(photo[mask], 99)))
-    peak = max(peaks) if peaks else 1.0
+            renders.append(_render(state, capture, index, light, caster, raster, supersample))
+            photos.append(capture.photos[index].permute(1, 2, 0).cpu().numpy().astype(np.float64))
+            masks.append(capture.masks[index].cpu().numpy())
+    return capture, renders, photos, masks
+
+
+def linear_peak(photos, masks) -> float:
+    """The linear PSNR's peak: the largest 99th percentile of the photos' masked radiance (1 if none)."""
+    peaks = [float(np.percentile(photo[mask], 99)) for photo, mask in zip(photos, masks) if mask.any()]
+    return max(peaks) if peaks else 1.0
+
+
+def score_views(state, views: Path, renders_out: Optional[Path] = None,
+                supersample: int = SUPERSAMPLE) -> Dict[str, float]:
+    """Scores (module docstring) of ``state`` on the views directory ``views``.
+
+    ``renders_out``: also write each render there as ``NAME.png`` (display values, beside
+    the photo) for looking at. ``supersample``: samples per pixel per axis of the renders.
+    """
+    capture, renders, photos, masks = render_views(state, views, supersample)
+    totals = {"linear": 0.0, "display": 0.0, "count": 0, "spurious": 0, "visible": 0}
+    peak = linear_peak(photos, masks)
     for index, (render, photo, mask) in enumerate(zip(renders, photos, masks)):
         totals["linear"] += float(((render - photo)[mask] ** 2).sum())
         totals["display"] += float(((display_values(render) - display_values(photo))[mask] ** 2).sum())

@@ -305,6 +305,8 @@ class NehabGeometry(Stage):
                                            "1.86 on the relief sphere)")
         photometric_within_hull: bool = True  # no candidate outside the masks' visual hull (the object lies inside
         #                                        every silhouette cone; off where the masks are not trusted)
+        photometric_hull_margin: int = value_range(1, 0, 8, help="pixels the masks are grown by for "
+                                                   "photometric_within_hull (0: the masks' own edge)")
 
     # the connectivity is fixed, so faces, normals and weights carry over unchanged; the
     # observations belong to the old positions and are dropped (the next observe remakes them)
@@ -346,7 +348,8 @@ class NehabGeometry(Stage):
                                       normals, state.shading_normals(), state.basis, state.weights, rows.weight,
                                       candidates, cfg.photometric_patch, spacing * self.patch_scale(level),
                                       options.brdf_kwargs(), cfg.photometric_photos,
-                                      within_hull, cfg.photometric_max_specular, cfg.photometric_compare)
+                                      within_hull, cfg.photometric_max_specular, cfg.photometric_compare,
+                                      cfg.photometric_hull_margin)
             step, level_gain = best_offsets(costs, candidates, cfg.photometric_min_gain if level == 0 else 0.0)
             moving = (gain > 0) | (level_gain > 0) if level else level_gain > 0
             offset = torch.where(moving, offset + step, offset)

@@ -22,12 +22,15 @@ class PyrenderObserve(Stage):
         supersample: int = value_range(2, 1, 4, help="depth map resolution / photo resolution")
         min_cos_view: float = value_range(0.0, -1.0, 1.0, help="minimum cosine between normal and view")
         flash_shadows: bool = True  # drop samples in the shadow of the photo's own flash (a shadow ray each)
+        edge_margin: float = value_range(0.0, 0.0, 8.0, help="drop samples within this many photo pixels of a "
+                                         "silhouette or an occluding edge (0 = keep them)")
 
     outputs = ("observations", "info")
 
     def __call__(self, capture: Capture, state: State) -> State:
         options = VisibilityOptions(self.cfg.edge_factor, self.cfg.pixel_factor, self.cfg.min_cos_view,
-                                    self.cfg.platform, self.cfg.supersample, self.cfg.flash_shadows)
+                                    self.cfg.platform, self.cfg.supersample, self.cfg.flash_shadows,
+                                    self.cfg.edge_margin)
         observations = observe(capture, state.vertices, state.faces, options, progress=True)
         counts = observations.counts_per_vertex()
         info = dict(observations=len(observations),

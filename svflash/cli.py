@@ -363,6 +363,7 @@ class RenderOptions:
     up: List[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 1.0],
                                         metadata={"length": 3, "range": (None, None)})
     samples: int = dataclasses.field(default=64, metadata={"range": (1, 1 << 16)})
+    supersample: int = dataclasses.field(default=3, metadata={"range": (1, 8)})
     sampling: str = dataclasses.field(default="envmap", metadata={"choices": ("envmap", "mis")})
     shadows: bool = True
     background: bool = False
@@ -479,7 +480,7 @@ def command_render(arguments: List[str]) -> int:
     rasterizers = {}
     try:
         for index, (name, intrinsics, world_to_camera, width, height) in enumerate(progress_bar(views, "rendering")):
-            size = (width, height)
+            size = (width * options.supersample, height * options.supersample)
             if size not in rasterizers:
                 rasterizers[size] = Rasterizer(state.vertices, state.faces, *size)
             if relit:
@@ -487,7 +488,7 @@ def command_render(arguments: List[str]) -> int:
                 image, _ = render_relit(state, intrinsics, world_to_camera, width, height, lights, options.samples,
                                         caster, options.seed + index, rasterizers[size], options.background,
                                         samplers=samplers, sampling=options.sampling,
-                                        progress=len(views) == 1)
+                                        progress=len(views) == 1, supersample=options.supersample)
             else:
                 light = _light_for(per_image, name)
                 if light is None:
@@ -496,7 +497,7 @@ def command_render(arguments: List[str]) -> int:
                     position = rotation.T @ (local - translation)
                     light = PointLight(position, torch.as_tensor(flash["intensity"], dtype=dtype, device=device))
                 image, _ = render_view(state, intrinsics, world_to_camera, width, height, light,
-                                       rasterizer=rasterizers[size])
+                                       rasterizer=rasterizers[size], supersample=options.supersample)
             array = image.permute(1, 2, 0).cpu().numpy()
             stem = Path(name).stem
             write_exr(out / f"{stem}.exr", array)

@@ -87,7 +87,7 @@ def photometric_costs(capture: Capture, observations: Observations, vertices: Te
                       shading_normals: Tensor, basis: Tensor, weights: Tensor, row_weight: Tensor,
                       offsets: Tensor, patch: int = 3, spacing: float = 0.0, brdf_kwargs=None,
                       max_photos: int = 0, within_hull: bool = False, max_specular: float = 1.0,
-                      compare: str = "model") -> Tensor:
+                      compare: str = "model", hull_margin: int = 1) -> Tensor:
     """``(P, T)`` cost of moving each vertex by each of ``offsets`` ``(T,)`` along ``normals``.
 
     Args:
@@ -107,7 +107,8 @@ def photometric_costs(capture: Capture, observations: Observations, vertices: Te
             lobes' part) are left out: a highlight moves with the normal and the flash, not
             with the surface point, so it pulls the search off the surface (1: keep all).
         within_hull: candidates other than offset 0 that leave the masks' visual hull
-            (:func:`outside_masks`) cost +inf: the object lies inside every silhouette cone.
+            (:func:`outside_masks`, masks grown by ``hull_margin`` pixels) cost +inf: the object
+            lies inside every silhouette cone.
     Vertices without rows get cost 0 for every offset.
     """
     from svflash.brdf import shade
@@ -144,7 +145,7 @@ def photometric_costs(capture: Capture, observations: Observations, vertices: Te
     for step in range(steps):
         moved = vertices + offsets[step] * normals                                    # (P, 3)
         if within_hull and float(offsets[step]) != 0.0:
-            excluded[:, step] = outside_masks(capture, moved)
+            excluded[:, step] = outside_masks(capture, moved, hull_margin)
         points = (moved[vertex].unsqueeze(1) + shape[vertex]).reshape(-1, 3)          # (N Q, 3)
         measured = torch.empty(points.shape[0], channels, dtype=vertices.dtype, device=vertices.device)
         for k, mine in by_photo.items():

@@ -36,6 +36,7 @@ class VisibilityOptions:
     platform: str = "auto"
     supersample: int = 2
     flash_shadows: bool = True
+    edge_margin: float = 0.0
 
 
 def project_points(points: Tensor, intrinsics: Tensor, world_to_camera: Tensor):
@@ -160,14 +161,57 @@ def visible_in_photo(vertices: Tensor, normals: Tensor, depth_map: Tensor, mask:
                                    sample_intrinsics)
     rendered = depth_map[positions[..., 1], positions[..., 0]]
     footprint = depth / intrinsics[0, 0]
-    tolerance = torch.maximum(torch.full_like(depth, options.edge_factor * edge_length),
-                              options.pixel_factor * footprint).unsqueeze(-1)
+    tolerance = expected_tolerance(depth, footprint, edge_length, options).unsqueeze(-1)
     low = torch.minimum(expected, depth.unsqueeze(-1)) - tolerance
     high = torch.maximum(expected, depth.unsqueeze(-1)) + tolerance
     on_surface = (rendered > 0) & (rendered >= low) & (rendered <= high)
     near_surface = on_surface[:, :4].any(-1)
     occluder_in_front = (rendered[:, 4] > 0) & (rendered[:, 4] < low[:, 4])
-    return inside & facing & in_mask & near_surface & ~occluder_in_front, pixel
+    visible = inside & facing & in_mask & near_surface & ~occluder_in_front
+    if options.edge_margin > 0:
+        visible &= clear_of_edges(pixel, depth, expected_tolerance(depth, footprint, edge_length, options),
+                                  vertices @ rotation.T + translation, normals @ rotation.T, depth_map, mask,
+                                  sample_intrinsics, scale, options.edge_margin)
+    return visible, pixel
+
+
+def expected_tolerance(depth: Tensor, footprint: Tensor, edge_length: float, options: VisibilityOptions) -> Tensor:
+    """``(N,)`` depth tolerance of the visibility test: the larger of ``edge_factor`` mean edge
+    lengths and ``pixel_factor`` pixel footprints."""
+    return torch.maximum(torch.full_like(depth, options.edge_factor * edge_length), options.pixel_factor * footprint)
+
+
+EDGE_STENCIL = ((-1, -1), (0, -1), (1, -1), (-1, 0), (1, 0), (-1, 1), (0, 1), (1, 1))
+
+
+def clear_of_edges(pixel: Tensor, depth: Tensor, tolerance: Tensor, camera_point: Tensor, camera_normal: Tensor,
+                   depth_map: Tensor, mask: Tensor, sample_intrinsics: Tensor, scale: float,
+                   margin: float) -> Tensor:
+    """``(N,)`` bool: the points ``margin`` photo pixels around each projection (8 around it) all
+    lie in the mask and on the vertex's own surface, so the photo's pixels that the bilinear sample
+    reads are not mixed with a silhouette's background or an occluding edge (each such pixel
+    integrates both sides of the edge).
+
+    Args:
+        pixel: ``(N, 2)`` photo pixels; depth, tolerance: ``(N,)``; camera_point, camera_normal:
+        ``(N, 3)`` in camera coordinates; depth_map: ``(sH, sW)``; mask: ``(H, W)`` bool;
+        sample_intrinsics: ``(3, 3)`` of the depth map; scale: its size / the photo's.
+    """
+    height, width = mask.shape
+    offsets = torch.tensor(EDGE_STENCIL, dtype=pixel.dtype, device=pixel.device) * margin
+    around = pixel.unsqueeze(1) + offsets  # (N, 8, 2) photo pixels
+    x = around[..., 0].floor().long().clamp(0, width - 1)
+    y = around[..., 1].floor().long().clamp(0, height - 1)
+    in_mask = mask[y, x].all(-1)
+    fine = (around * scale).floor().long()
+    fine[..., 0] = fine[..., 0].clamp(0, depth_map.shape[1] - 1)
+    fine[..., 1] = fine[..., 1].clamp(0, depth_map.shape[0] - 1)
+    expected = tangent_plane_depth(camera_point, camera_normal, fine, sample_intrinsics)
+    rendered = depth_map[fine[..., 1], fine[..., 0]]
+    low = torch.minimum(expected, depth.unsqueeze(-1)) - tolerance.unsqueeze(-1)
+    high = torch.maximum(expected, depth.unsqueeze(-1)) + tolerance.unsqueeze(-1)
+    on_surface = (rendered > 0) & (rendered >= low) & (rendered <= high)
+    return in_mask & on_surface.all(-1)
 
 
 def observe(capture: Capture, vertices: Tensor, faces: Tensor, options: VisibilityOptions = VisibilityOptions(),

@@ -29,7 +29,8 @@ from torch import Tensor
 from svflash.errors import UserError
 from svflash.geometry.mesh import face_normals, safe_normalize
 from svflash.reflectance import tangent_frames
-from svflash.render.shade import BrdfOptions, PointLight, SurfacePoints, pixel_rays, visible_surface
+from svflash.render.shade import (BrdfOptions, PointLight, SurfacePoints, box_downsample, check_supersample, pixel_rays,
+                                  supersampled_camera, visible_surface)
 from svflash.types import State, camera_centres
 
 __all__ = ["DirectionalLight", "EnvironmentMap", "EnvmapSampler", "LightsError", "Light", "envmap_frame",
@@ -417,27 +418,33 @@ def render_relit(state: State, intrinsics: Tensor, world_to_camera: Tensor, widt
                  lights: Sequence[Light], samples: int = 64, shadows: Union[bool, ShadowCaster] = True,
                  seed: int = 0, rasterizer=None, background: bool = False, brdf: Optional[BrdfOptions] = None,
                  rows_per_chunk: int = 1 << 18, samplers: Optional[dict] = None,
-                 sampling: str = "envmap", progress: bool = False) -> tuple[Tensor, Tensor]:
+                 sampling: str = "envmap", progress: bool = False, supersample: int = 1) -> tuple[Tensor, Tensor]:
     """Render one view of ``state`` under ``lights`` (point, directional, environment maps).
 
     Args:
-        samples: Monte Carlo samples per pixel for each environment map.
+        samples: Monte Carlo samples per pixel for each environment map (with ``supersample``
+            s, each of the s² sub-pixels takes ``ceil(samples / s²)``, so the cost stays).
         sampling: ``mis`` (env map + cosine, balance heuristic) or ``envmap`` (env map only).
         shadows: True (build a :class:`ShadowCaster`), False, or a caster to reuse.
         background: show the first environment map behind the object.
         rows_per_chunk: pixels × samples shaded at once (memory bound).
         progress: a progress bar over the chunks of pixels.
+        supersample: s² samples per pixel on a regular grid, averaged (antialiased edges); a
+            ``rasterizer``, if given, must be of the supersampled size.
     Returns:
         radiance ``(C, H, W)`` and coverage ``(H, W)`` bool.
     """
     if state.basis is None or state.weights is None:
         raise ValueError("cannot render a state without basis BRDFs and weights; run the brdf and weights stages")
+    check_supersample(supersample, width, height, rasterizer)
     brdf = BrdfOptions.of(state.brdf_model) if brdf is None else brdf
     caster = ShadowCaster(state.vertices, state.faces) if shadows is True else (shadows or None)
-    surface, covered = visible_surface(state, intrinsics, world_to_camera, width, height, rasterizer)
+    fine, fine_width, fine_height = supersampled_camera(intrinsics, width, height, supersample)
+    samples = max(1, math.ceil(samples / supersample ** 2))
+    surface, covered = visible_surface(state, fine, world_to_camera, fine_width, fine_height, rasterizer)
     generator = torch.Generator().manual_seed(seed)
     samplers = {} if samplers is None else samplers
-    image = torch.zeros(state.basis.shape[1], height, width, dtype=state.dtype, device=state.device)
+    image = torch.zeros(state.basis.shape[1], fine_height, fine_width, dtype=state.dtype, device=state.device)
     has_envmap = any(isinstance(light, EnvironmentMap) for light in lights)
     chunk = max(1, rows_per_chunk // max(1, samples)) if has_envmap else rows_per_chunk
     from svflash.progress import progress_bar
@@ -449,8 +456,8 @@ def render_relit(state: State, intrinsics: Tensor, world_to_camera: Tensor, widt
     if background:
         envmaps = [light for light in lights if isinstance(light, EnvironmentMap)]
         if envmaps:
-            _paint_background(image, covered, envmaps[0], intrinsics, world_to_camera)
-    return image, covered
+            _paint_background(image, covered, envmaps[0], fine, world_to_camera)
+    return box_downsample(image, covered, supersample)
 
 
 def _paint_background(image: Tensor, covered: Tensor, env: EnvironmentMap, intrinsics: Tensor,

@@ -10,13 +10,14 @@ from dataclasses import dataclass
 from typing import Dict, Iterable, Optional
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 from svflash.geometry.mesh import safe_normalize
 from svflash.types import Capture, State
 
 __all__ = ["PointLight", "BrdfOptions", "SurfacePoints", "pixel_rays", "ray_triangle_barycentrics",
-           "visible_surface", "render_view", "render_capture_views", "photometric_error"]
+           "visible_surface", "supersampled_camera", "box_downsample", "check_supersample", "render_view", "render_capture_views", "photometric_error"]
 
 
 @dataclass(frozen=True)
@@ -172,28 +173,63 @@ def _shade_points(state: State, surface: "SurfacePoints", light: PointLight, brd
                  irradiance, **brdf.as_kwargs())
 
 
+def supersampled_camera(intrinsics: Tensor, width: int, height: int, factor: int) -> tuple[Tensor, int, int]:
+    """The camera of an image ``factor`` times larger in each direction, seeing the same view:
+    intrinsics ``(3, 3)`` with the first two rows scaled (pixel centres at +0.5, so the scaling is
+    exact), and the width and height times ``factor``."""
+    scaled = intrinsics.clone()
+    scaled[:2] *= factor
+    return scaled, int(width) * factor, int(height) * factor
+
+
+def box_downsample(image: Tensor, covered: Tensor, factor: int) -> tuple[Tensor, Tensor]:
+    """Average ``factor`` x ``factor`` blocks: ``image`` ``(C, H*f, W*f)`` -> ``(C, H, W)`` (off the
+    mesh counts as 0, so a silhouette pixel is the covered fraction of its radiance, as a camera
+    integrates it) and ``covered`` ``(H*f, W*f)`` -> ``(H, W)``, True where any sub-pixel is covered."""
+    if factor == 1:
+        return image, covered
+    pooled = F.avg_pool2d(image.unsqueeze(0), factor).squeeze(0)
+    any_covered = F.max_pool2d(covered[None, None].to(image.dtype), factor)[0, 0] > 0
+    return pooled, any_covered
+
+
+def check_supersample(supersample: int, width: int, height: int, rasterizer) -> None:
+    """Refuse a ``supersample`` below 1, or a ``rasterizer`` not of the supersampled size."""
+    if int(supersample) != supersample or supersample < 1:
+        raise ValueError(f"supersample={supersample}: must be a whole number >= 1 (1 = one sample per pixel)")
+    if rasterizer is not None and (rasterizer.width, rasterizer.height) != (width * supersample, height * supersample):
+        raise ValueError(f"the rasterizer is {rasterizer.width}x{rasterizer.height}, the supersampled image "
+                         f"{width * supersample}x{height * supersample}; make it of that size")
+
+
 def render_view(state: State, intrinsics: Tensor, world_to_camera: Tensor, width: int, height: int,
                 light: PointLight, brdf: Optional[BrdfOptions] = None, rasterizer=None,
-                chunk: int = 1 << 18) -> tuple[Tensor, Tensor]:
+                chunk: int = 1 << 18, supersample: int = 1) -> tuple[Tensor, Tensor]:
     """Render one view of ``state`` lit by ``light`` (BRDF options: ``state.brdf_model``
     unless ``brdf`` is given).
+
+    ``supersample``: render ``supersample``² samples per pixel on a regular grid and average them
+    (antialiased silhouettes and occlusion edges, as a camera's pixels integrate light); the
+    ``rasterizer``, if given, must be of the supersampled size.
 
     Returns:
         radiance ``(C, H, W)`` (0 off the mesh) and coverage ``(H, W)`` bool.
     """
     if state.basis is None or state.weights is None:
         raise ValueError("cannot render a state without basis BRDFs and weights; run the brdf and weights stages")
+    check_supersample(supersample, width, height, rasterizer)
     brdf = BrdfOptions.of(state.brdf_model) if brdf is None else brdf
-    surface, covered = visible_surface(state, intrinsics, world_to_camera, width, height, rasterizer, chunk)
+    fine, fine_width, fine_height = supersampled_camera(intrinsics, width, height, supersample)
+    surface, covered = visible_surface(state, fine, world_to_camera, fine_width, fine_height, rasterizer, chunk)
     channels = state.basis.shape[1]
-    image = torch.zeros(channels, height, width, dtype=state.dtype, device=state.device)
+    image = torch.zeros(channels, fine_height, fine_width, dtype=state.dtype, device=state.device)
     values = []
     for start in range(0, len(surface), chunk):
         part = surface.select(slice(start, start + chunk))
         values.append(_shade_points(state, part, light, brdf))
     if values:
         image[:, surface.ys, surface.xs] = torch.cat(values).T
-    return image, covered
+    return box_downsample(image, covered, supersample)
 
 
 def flash_light(capture: Capture, index: int) -> PointLight:
@@ -203,18 +239,19 @@ def flash_light(capture: Capture, index: int) -> PointLight:
 
 
 def render_capture_views(state: State, capture: Capture, indices: Optional[Iterable[int]] = None,
-                         brdf: Optional[BrdfOptions] = None, progress: bool = False):
-    """Yield ``(index, radiance (C, H, W), coverage (H, W))`` for photos of ``capture`` lit by their flash."""
+                         brdf: Optional[BrdfOptions] = None, progress: bool = False, supersample: int = 1):
+    """Yield ``(index, radiance (C, H, W), coverage (H, W))`` for photos of ``capture`` lit by their
+    flash (``supersample``: as :func:`render_view`)."""
     from svflash.progress import progress_bar
 
     from svflash.render.rasterize import Rasterizer
 
     indices = list(range(len(capture))) if indices is None else list(indices)
     width, height = capture.cameras.width, capture.cameras.height
-    with Rasterizer(state.vertices, state.faces, width, height) as raster:
+    with Rasterizer(state.vertices, state.faces, width * supersample, height * supersample) as raster:
         for k in progress_bar(indices, "rendering", progress):
             image, covered = render_view(state, capture.cameras.intrinsics[k], capture.cameras.world_to_camera[k],
-                                         width, height, flash_light(capture, k), brdf, raster)
+                                         width, height, flash_light(capture, k), brdf, raster, supersample=supersample)
             yield k, image, covered
 
 

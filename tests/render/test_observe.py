@@ -146,3 +146,50 @@ def test_samples_in_the_flash_shadow_are_dropped():
     kept = set(zip(lit.vertex.tolist(), lit.photo.tolist()))
     expected = {pair for pair, shadow in zip(zip(every.vertex.tolist(), every.photo.tolist()), blocked) if not shadow}
     assert kept == expected
+
+
+def test_edge_margin_drops_the_samples_next_to_silhouettes_and_occluding_edges():
+    import trimesh
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+    from svflash.geometry.mesh import mean_edge_length
+    from svflash.render.observe import EDGE_STENCIL
+    from svflash.render.shade import pixel_rays
+
+    capture, vertices, faces = torus_capture(count=6, resolution=160, shape="twisted_box")
+    options = VisibilityOptions(flash_shadows=False)
+    plain = observe(capture, vertices, faces, options)
+    margin = 1.0
+    clean = observe(capture, vertices, faces, dataclasses.replace(options, edge_margin=margin))
+    kept = set(zip(clean.photo.tolist(), clean.vertex.tolist()))
+    before = list(zip(plain.photo.tolist(), plain.vertex.tolist()))
+    assert kept <= set(before)
+    mesh = trimesh.Trimesh(vertices.numpy(), faces.numpy(), process=False)
+    caster = RayMeshIntersector(mesh)
+    normals = vertex_normals(vertices, faces)
+    edge = float(mean_edge_length(vertices, faces))
+    offsets = torch.tensor(EDGE_STENCIL, dtype=torch.float64) * margin
+    reference = []
+    for k, p in before:
+        intrinsics, world_to_camera = capture.cameras.intrinsics[k], capture.cameras.world_to_camera[k]
+        pixel, depth = project_points(vertices[p:p + 1], intrinsics, world_to_camera)
+        around = pixel + offsets
+        origin, directions = pixel_rays(around, intrinsics, world_to_camera)
+        normal = normals[p]
+        # where each ray meets the tangent plane, and the first hit, as camera z
+        along = ((vertices[p] - origin) @ normal) / (directions @ normal)
+        plane_z = (origin + along[:, None] * directions) @ world_to_camera[2, :3] + world_to_camera[2, 3]
+        locations, rays, _ = caster.intersects_location(np.repeat(origin.numpy()[None], 8, 0), directions.numpy(),
+                                                        multiple_hits=False)
+        hit_z = np.full(8, np.inf)
+        hit_z[rays] = locations @ world_to_camera[2, :3].numpy() + float(world_to_camera[2, 3])
+        tolerance = max(0.5 * edge, float(depth) / float(intrinsics[0, 0]))
+        low = np.minimum(plane_z.numpy(), float(depth)) - tolerance
+        high = np.maximum(plane_z.numpy(), float(depth)) + tolerance
+        inside = ((around >= 0) & (around < capture.cameras.width)).all()
+        reference.append(bool(inside) and bool(((hit_z >= low) & (hit_z <= high)).all()))
+    ours = np.array([pair in kept for pair in before])
+    reference = np.array(reference)
+    assert (~reference).mean() > 0.02, "the test mesh must have edges next to some samples"
+    agreement = (ours == reference).mean()
+    assert agreement >= 0.97, f"agreement {agreement:.4f} on {len(before)} visible pairs"

@@ -58,9 +58,11 @@ def test_render_matches_ray_cast_reference(small_scene):
 
 
 def test_render_reproduces_synthetic_photos_through_the_cli(tmp_path, synthetic_capture):
+    # svflash synth renders one sample per pixel, so the render that reproduces it does too
     out = tmp_path / "render"
     result = subprocess.run([sys.executable, "-m", "svflash.cli", "render", f"result={synthetic_capture / 'ground_truth'}",
-                             f"cameras={synthetic_capture / 'sparse' / '0'}", f"out={out}", f"json={tmp_path / 's.json'}"],
+                             f"cameras={synthetic_capture / 'sparse' / '0'}", f"out={out}", f"json={tmp_path / 's.json'}",
+                             "supersample=1"],
                             capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
     summary = json.loads((tmp_path / "s.json").read_text())
@@ -86,3 +88,51 @@ def test_render_with_lights_json_uses_the_given_light(tmp_path, synthetic_captur
     dim = read_image(out / "view_000.exr")
     lit = read_image(out / "view_001.exr")
     assert dim.max() < 1e-6 and lit.max() > 0.05
+
+
+def test_supersampled_render_is_the_mean_of_shifted_single_sample_renders(small_scene):
+    """Reference: s² one-sample renders, each with the principal point moved so that its pixel
+    centres fall on one sub-pixel of the grid, averaged (a per-sub-pixel loop)."""
+    from svflash.render.shade import render_view
+
+    capture, truth = small_scene
+    light = PointLight(torch.tensor([0.3, -0.2, 0.25], dtype=torch.float64), torch.tensor([0.05, 0.04, 0.03]).double())
+    factor, size = 3, 48
+    intrinsics, world_to_camera = capture.cameras.intrinsics[0], capture.cameras.world_to_camera[0]
+    ours, covered = render_view(truth, intrinsics, world_to_camera, size, size, light, supersample=factor)
+    total = torch.zeros_like(ours)
+    any_covered = torch.zeros_like(covered)
+    for a in range(factor):
+        for b in range(factor):
+            shifted = intrinsics.clone()
+            shifted[0, 2] -= (a + 0.5) / factor - 0.5
+            shifted[1, 2] -= (b + 0.5) / factor - 0.5
+            image, hit = render_view(truth, shifted, world_to_camera, size, size, light)
+            total += image
+            any_covered |= hit
+    reference = total / factor ** 2
+    assert torch.equal(covered, any_covered)
+    error = (ours - reference).abs().amax(0)[covered] / reference.max()
+    # exact up to rounding, except where pyrender's float32 raster picks the neighbouring triangle of
+    # a sub-pixel on an edge (its value then differs by ~1e-5: the same surface, other barycentrics)
+    assert (error < 1e-9).float().mean() > 0.95
+    assert (error < 1e-4).float().mean() > 0.995
+    assert error.max() < 1e-3
+    # the silhouette is antialiased: some pixels are partly covered (between 0 and full radiance)
+    single, _ = render_view(truth, intrinsics, world_to_camera, size, size, light)
+    assert (ours - single).abs().amax(0)[covered].max() > 1e-3 * reference.max()
+
+
+def test_supersample_is_checked_before_rendering(small_scene):
+    import pytest
+
+    from svflash.render.rasterize import Rasterizer
+    from svflash.render.shade import render_view
+
+    capture, truth = small_scene
+    light = PointLight(torch.tensor([0.3, -0.2, 0.25], dtype=torch.float64), torch.tensor([0.05, 0.04, 0.03]).double())
+    view = (capture.cameras.intrinsics[0], capture.cameras.world_to_camera[0], 32, 32, light)
+    with pytest.raises(ValueError, match="supersample=0"):
+        render_view(truth, *view, supersample=0)
+    with Rasterizer(truth.vertices, truth.faces, 32, 32) as raster, pytest.raises(ValueError, match="64x64"):
+        render_view(truth, *view, rasterizer=raster, supersample=2)
