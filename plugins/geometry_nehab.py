@@ -307,6 +307,9 @@ class NehabGeometry(Stage):
         #                                        every silhouette cone; off where the masks are not trusted)
         photometric_hull_margin: int = value_range(1, 0, 8, help="pixels the masks are grown by for "
                                                    "photometric_within_hull (0: the masks' own edge)")
+        photometric_inward_only: bool = False  # only moves into the current mesh (the hull is an outer bound)
+        photometric_smooth: int = value_range(3, 0, 20, help="rounds of a gain-weighted 1-ring mean of the "
+                                              "offsets after each search level (0: each vertex on its own)")
 
     # the connectivity is fixed, so faces, normals and weights carry over unchanged; the
     # observations belong to the old positions and are dropped (the next observe remakes them)
@@ -323,8 +326,8 @@ class NehabGeometry(Stage):
     def photometric_anchor(self, capture: Capture, state: State) -> tuple[torch.Tensor, dict]:
         """``(P, 3)`` positions moved along the geometric normals to where the photos agree with the
         model (coarse to fine), and facts for the log; the state's own vertices where that fails."""
-        from svflash.geometry.mesh import mean_edge_length
-        from svflash.geometry.photometric import best_offsets, photometric_costs
+        from svflash.geometry.mesh import mean_edge_length, unique_edges
+        from svflash.geometry.photometric import best_offsets, photometric_costs, smooth_offsets
         from svflash.geometry.silhouette import informative_masks
         from svflash.reflectance import ModelOptions, reflectance_rows
 
@@ -350,10 +353,16 @@ class NehabGeometry(Stage):
                                       options.brdf_kwargs(), cfg.photometric_photos,
                                       within_hull, cfg.photometric_max_specular, cfg.photometric_compare,
                                       cfg.photometric_hull_margin)
+            if cfg.photometric_inward_only:
+                outward = (offset.unsqueeze(-1) + candidates.unsqueeze(0)) > 1e-12 * edge
+                costs = costs.masked_fill(outward, float("inf"))
             step, level_gain = best_offsets(costs, candidates, cfg.photometric_min_gain if level == 0 else 0.0)
             moving = (gain > 0) | (level_gain > 0) if level else level_gain > 0
             offset = torch.where(moving, offset + step, offset)
             gain = torch.where(moving, torch.maximum(gain, level_gain), gain)
+            if cfg.photometric_smooth:
+                support = torch.where(gain > 0, gain, torch.full_like(gain, max(cfg.photometric_min_gain, 1e-3)))
+                offset = smooth_offsets(offset, support, unique_edges(state.faces), cfg.photometric_smooth)
         offset = torch.where(offset.abs() < cfg.photometric_min_offset * spacing, torch.zeros_like(offset), offset)
         moved = (gain > 0) & (offset != 0)
         facts = {"photometric_moved": int(moved.sum()), "photometric_pixel": spacing,

@@ -22,7 +22,7 @@ class PyrenderObserve(Stage):
         supersample: int = value_range(2, 1, 4, help="depth map resolution / photo resolution")
         min_cos_view: float = value_range(0.0, -1.0, 1.0, help="minimum cosine between normal and view")
         flash_shadows: bool = True  # drop samples in the shadow of the photo's own flash (a shadow ray each)
-        edge_margin: float = value_range(0.0, 0.0, 8.0, help="drop samples within this many photo pixels of a "
+        edge_margin: float = value_range(0.5, 0.0, 8.0, help="drop samples within this many photo pixels of a "
                                          "silhouette or an occluding edge (0 = keep them)")
 
     outputs = ("observations", "info")

@@ -26,6 +26,7 @@ from typing import List, Optional
 from svflash.config import output_path
 from svflash.errors import some_of
 from svflash.io.outputs import write_text_atomic
+from svflash.render import DEFAULT_SUPERSAMPLE
 
 __all__ = ["main"]
 
@@ -363,7 +364,7 @@ class RenderOptions:
     up: List[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0, 1.0],
                                         metadata={"length": 3, "range": (None, None)})
     samples: int = dataclasses.field(default=64, metadata={"range": (1, 1 << 16)})
-    supersample: int = dataclasses.field(default=3, metadata={"range": (1, 8)})
+    supersample: int = dataclasses.field(default=DEFAULT_SUPERSAMPLE, metadata={"range": (1, 8)})
     sampling: str = dataclasses.field(default="envmap", metadata={"choices": ("envmap", "mis")})
     shadows: bool = True
     background: bool = False

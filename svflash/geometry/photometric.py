@@ -30,7 +30,7 @@ from torch import Tensor
 
 from svflash.types import Capture, Observations
 
-__all__ = ["patch_offsets", "rank_within_groups", "outside_masks", "photometric_costs", "best_offsets"]
+__all__ = ["patch_offsets", "rank_within_groups", "smooth_offsets", "outside_masks", "photometric_costs", "best_offsets"]
 
 
 def patch_offsets(normals: Tensor, size: int, spacing: float) -> Tensor:
@@ -62,6 +62,22 @@ def _sample_photo(photo: Tensor, pixel: Tensor) -> Tensor:
                            padding_mode="zeros", align_corners=False)[0, :, 0].T
     inside = (pixel[:, 0] >= 0) & (pixel[:, 0] < width) & (pixel[:, 1] >= 0) & (pixel[:, 1] < height)
     return torch.where(inside.unsqueeze(-1), values, torch.full_like(values, float("nan")))
+
+
+def smooth_offsets(offset: Tensor, weight: Tensor, edges: Tensor, rounds: int) -> Tensor:
+    """``(P,)`` offsets after ``rounds`` of a weighted mean over each vertex and its 1-ring.
+
+    Each vertex's offset along its normal is chosen on its own, so neighbours can disagree
+    by a search step and crumple the surface (folds that shade and shadow wrongly); the mean,
+    weighted by ``weight`` ``(P,)`` (how much a vertex's photos agree, > 0), keeps the well-
+    supported offsets and pulls the weak ones to their neighbours'. ``edges`` ``(E, 2)``.
+    """
+    from svflash.geometry.mesh import neighbour_mean
+
+    for _ in range(int(rounds)):
+        mean, mass = neighbour_mean(offset.unsqueeze(-1), edges, weight)
+        offset = (weight * offset + mass * mean[:, 0]) / (weight + mass).clamp_min(1e-300)
+    return offset
 
 
 def outside_masks(capture: Capture, points: Tensor, margin: int = 1) -> Tensor:

@@ -14,10 +14,11 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from svflash.geometry.mesh import safe_normalize
+from svflash.render import DEFAULT_SUPERSAMPLE
 from svflash.types import Capture, State
 
 __all__ = ["PointLight", "BrdfOptions", "SurfacePoints", "pixel_rays", "ray_triangle_barycentrics",
-           "visible_surface", "supersampled_camera", "box_downsample", "check_supersample", "render_view", "render_capture_views", "photometric_error"]
+           "visible_surface", "DEFAULT_SUPERSAMPLE", "supersampled_camera", "box_downsample", "check_supersample", "render_view", "render_capture_views", "photometric_error"]
 
 
 @dataclass(frozen=True)

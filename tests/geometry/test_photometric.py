@@ -148,3 +148,53 @@ def test_candidates_outside_the_hull_cost_infinity_and_the_search_still_finds_th
     assert int(seen.sum()) > 0.5 * truth.num_vertices
     assert torch.isfinite(best).all() and float(gain.max()) <= 1.0
     assert abs(float(best[seen].median()) + shift) < 0.25 * shift, float(best[seen].median())
+
+
+def test_smooth_offsets_matches_a_loop_over_each_vertex_and_its_ring():
+    from svflash.geometry.mesh import unique_edges
+    from svflash.synth import procedural_mesh
+
+    vertices, faces = procedural_mesh("sphere", subdivisions=2)
+    faces = torch.as_tensor(faces)
+    generator = torch.Generator().manual_seed(4)
+    count = len(vertices)
+    offset = torch.randn(count, generator=generator, dtype=torch.float64)
+    weight = torch.rand(count, generator=generator, dtype=torch.float64) + 0.01
+    edges = unique_edges(faces)
+    ours = photometric.smooth_offsets(offset, weight, edges, rounds=2)
+    ring = [set() for _ in range(count)]
+    for i, j in edges.tolist():
+        ring[i].add(j)
+        ring[j].add(i)
+    reference = offset.clone()
+    for _ in range(2):
+        previous = reference.clone()
+        for v in range(count):
+            members = [v, *ring[v]]
+            reference[v] = sum(weight[m] * previous[m] for m in members) / sum(weight[m] for m in members)
+    assert torch.allclose(ours, reference, atol=1e-12)
+    # a well-supported offset stays, a weak outlier is pulled to its neighbours
+    flat = torch.zeros(count, dtype=torch.float64)
+    strong, weak = flat.clone(), flat.clone()
+    strong[0], weak[0] = 1.0, 1.0
+    support = torch.full((count,), 0.05, dtype=torch.float64)
+    support[0] = 5.0
+    assert photometric.smooth_offsets(strong, support, edges, 1)[0] > 0.9
+    assert photometric.smooth_offsets(weak, torch.full((count,), 0.05, dtype=torch.float64), edges, 1)[0] < 0.3
+
+
+def test_inward_only_never_moves_a_vertex_out_of_the_mesh(textured_sphere):
+    """A sphere shrunk 1.5 mm inside the truth: the search moves it outward; with
+    photometric_inward_only it may not, and every move goes into the mesh."""
+    from svflash.registry import get_stage
+
+    capture, truth = textured_sphere
+    normals = truth.geometric_normals()
+    shrunk = truth.replace(vertices=truth.vertices - 0.0015 * normals, normals=normals)
+    shrunk = get_stage("observe", "pyrender")()(capture, shrunk)
+    free_anchor, free = get_stage("geometry", "nehab")({"photometric": True}).photometric_anchor(capture, shrunk)
+    inward_anchor, inward = get_stage("geometry", "nehab")(
+        {"photometric": True, "photometric_inward_only": True}).photometric_anchor(capture, shrunk)
+    radial = lambda anchor: ((anchor - shrunk.vertices) * normals).sum(-1)  # noqa: E731
+    assert free["photometric_moved"] > 0.5 * truth.num_vertices and float(radial(free_anchor).mean()) > 5e-4
+    assert float(radial(inward_anchor).max()) <= 1e-9
