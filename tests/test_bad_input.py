@@ -228,6 +228,11 @@ def _(p):
     return render_args(p, f"json={p.tmp}"), ["json=", "is a folder"]
 
 
+@case("6 render supersample=0")
+def _(p):
+    return render_args(p, "supersample=0"), ["supersample=0", "between 1 and 8"]
+
+
 @case("6 synth out= is a file")
 def _(p):
     return ["synth", f"out={p.out / 'mesh.ply'}"], ["out=", "is a file"]
