@@ -155,18 +155,15 @@ def budget(capture_dir: Path, result: Path, views: str = "test_views", against: 
     for run in results:
         state, _ = load_result(run, dtype=torch.float64)
         capture, renders, photos, masks = render_views(state, Path(capture_dir) / views)
-        if codes is None:
+        if codes is None:  # the first run's classes serve both, so they partition the same pixels
             width, height = capture.cameras.width, capture.cameras.height
             with Rasterizer(truth["vertices"], true_faces, width, height) as raster:
                 faces_and_depths = [raster.face_ids(capture.cameras.intrinsics[i], capture.cameras.world_to_camera[i])
                                     for i in range(len(capture))]
-            materials = [true_material_image(ids, face_labels) for ids, _ in faces_and_depths]
-            steps = [depth_steps(depth) for _, depth in faces_and_depths]
-        covered = _covered(state, capture)
-        run_codes = [pixel_classes(photo, mask, cover, material, step, edge, highlight)
-                     for photo, mask, cover, material, step in zip(photos, masks, covered, materials, steps)]
-        codes = run_codes if codes is None else codes
-        # both runs are scored on the first run's classes, so the classes partition the same pixels
+            codes = [pixel_classes(photo, mask, cover, true_material_image(ids, face_labels), depth_steps(depth),
+                                   edge, highlight)
+                     for photo, mask, cover, (ids, depth) in zip(photos, masks, _covered(state, capture),
+                                                                faces_and_depths)]
         errors.append(class_errors(renders, photos, codes, len(names)))
     first = errors[0]
     total_squared, total_count = first["squared"].sum(), first["count"].sum()

@@ -32,7 +32,7 @@ import torch
 __all__ = ["display_values", "luminance", "render_views", "linear_peak", "score_views", "lambertian_state", "psnr_db"]
 
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
-from svflash.render.shade import DEFAULT_SUPERSAMPLE as SUPERSAMPLE  # noqa: E402  (svflash render's default)
+from svflash.render import DEFAULT_SUPERSAMPLE as SUPERSAMPLE  # noqa: E402  (svflash render's default)
 
 
 def display_values(linear: np.ndarray) -> np.ndarray:

@@ -344,6 +344,7 @@ class NehabGeometry(Stage):
         offset = torch.zeros(state.num_vertices, dtype=state.dtype, device=state.device)
         gain = torch.zeros_like(offset)
         within_hull = cfg.photometric_within_hull and informative_masks(capture.masks)
+        edges = unique_edges(state.faces) if cfg.photometric_smooth else None
         for level in range(cfg.photometric_levels):
             reach = cfg.photometric_range * edge / 3 ** level
             candidates = torch.linspace(-reach, reach, cfg.photometric_steps | 1, dtype=state.dtype, device=state.device)
@@ -362,7 +363,7 @@ class NehabGeometry(Stage):
             gain = torch.where(moving, torch.maximum(gain, level_gain), gain)
             if cfg.photometric_smooth:
                 support = torch.where(gain > 0, gain, torch.full_like(gain, max(cfg.photometric_min_gain, 1e-3)))
-                offset = smooth_offsets(offset, support, unique_edges(state.faces), cfg.photometric_smooth)
+                offset = smooth_offsets(offset, support, edges, cfg.photometric_smooth)
         offset = torch.where(offset.abs() < cfg.photometric_min_offset * spacing, torch.zeros_like(offset), offset)
         moved = (gain > 0) & (offset != 0)
         facts = {"photometric_moved": int(moved.sum()), "photometric_pixel": spacing,

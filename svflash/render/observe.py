@@ -157,28 +157,29 @@ def visible_in_photo(vertices: Tensor, normals: Tensor, depth_map: Tensor, mask:
     sample_intrinsics[:2] *= scale
     positions = _sample_positions(pixel * scale, *depth_map.shape)
     rotation, translation = world_to_camera[:3, :3], world_to_camera[:3, 3]
-    expected = tangent_plane_depth(vertices @ rotation.T + translation, normals @ rotation.T, positions,
-                                   sample_intrinsics)
+    camera_point, camera_normal = vertices @ rotation.T + translation, normals @ rotation.T
+    expected = tangent_plane_depth(camera_point, camera_normal, positions, sample_intrinsics)
     rendered = depth_map[positions[..., 1], positions[..., 0]]
     footprint = depth / intrinsics[0, 0]
-    tolerance = expected_tolerance(depth, footprint, edge_length, options).unsqueeze(-1)
-    low = torch.minimum(expected, depth.unsqueeze(-1)) - tolerance
-    high = torch.maximum(expected, depth.unsqueeze(-1)) + tolerance
-    on_surface = (rendered > 0) & (rendered >= low) & (rendered <= high)
+    tolerance = torch.maximum(torch.full_like(depth, options.edge_factor * edge_length),
+                              options.pixel_factor * footprint)
+    on_surface, low = depth_agrees(rendered, expected, depth, tolerance)
     near_surface = on_surface[:, :4].any(-1)
     occluder_in_front = (rendered[:, 4] > 0) & (rendered[:, 4] < low[:, 4])
     visible = inside & facing & in_mask & near_surface & ~occluder_in_front
     if options.edge_margin > 0:
-        visible &= clear_of_edges(pixel, depth, expected_tolerance(depth, footprint, edge_length, options),
-                                  vertices @ rotation.T + translation, normals @ rotation.T, depth_map, mask,
+        visible &= clear_of_edges(pixel, depth, tolerance, camera_point, camera_normal, depth_map, mask,
                                   sample_intrinsics, scale, options.edge_margin)
     return visible, pixel
 
 
-def expected_tolerance(depth: Tensor, footprint: Tensor, edge_length: float, options: VisibilityOptions) -> Tensor:
-    """``(N,)`` depth tolerance of the visibility test: the larger of ``edge_factor`` mean edge
-    lengths and ``pixel_factor`` pixel footprints."""
-    return torch.maximum(torch.full_like(depth, options.edge_factor * edge_length), options.pixel_factor * footprint)
+def depth_agrees(rendered: Tensor, expected: Tensor, depth: Tensor, tolerance: Tensor) -> tuple[Tensor, Tensor]:
+    """Whether rendered depths ``(N, S)`` lie on a vertex's surface: within ``tolerance`` ``(N,)`` of
+    the span between its tangent-plane depths ``expected`` ``(N, S)`` and its own ``depth`` ``(N,)``
+    (0 = no surface never agrees). Returns the bool ``(N, S)`` and the span's lower bound ``(N, S)``."""
+    low = torch.minimum(expected, depth.unsqueeze(-1)) - tolerance.unsqueeze(-1)
+    high = torch.maximum(expected, depth.unsqueeze(-1)) + tolerance.unsqueeze(-1)
+    return (rendered > 0) & (rendered >= low) & (rendered <= high), low
 
 
 EDGE_STENCIL = ((-1, -1), (0, -1), (1, -1), (-1, 0), (1, 0), (-1, 1), (0, 1), (1, 1))
@@ -207,10 +208,7 @@ def clear_of_edges(pixel: Tensor, depth: Tensor, tolerance: Tensor, camera_point
     fine[..., 0] = fine[..., 0].clamp(0, depth_map.shape[1] - 1)
     fine[..., 1] = fine[..., 1].clamp(0, depth_map.shape[0] - 1)
     expected = tangent_plane_depth(camera_point, camera_normal, fine, sample_intrinsics)
-    rendered = depth_map[fine[..., 1], fine[..., 0]]
-    low = torch.minimum(expected, depth.unsqueeze(-1)) - tolerance.unsqueeze(-1)
-    high = torch.maximum(expected, depth.unsqueeze(-1)) + tolerance.unsqueeze(-1)
-    on_surface = (rendered > 0) & (rendered >= low) & (rendered <= high)
+    on_surface, _ = depth_agrees(depth_map[fine[..., 1], fine[..., 0]], expected, depth, tolerance)
     return in_mask & on_surface.all(-1)
 
 

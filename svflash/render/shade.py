@@ -14,11 +14,11 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from svflash.geometry.mesh import safe_normalize
-from svflash.render import DEFAULT_SUPERSAMPLE
 from svflash.types import Capture, State
 
 __all__ = ["PointLight", "BrdfOptions", "SurfacePoints", "pixel_rays", "ray_triangle_barycentrics",
-           "visible_surface", "DEFAULT_SUPERSAMPLE", "supersampled_camera", "box_downsample", "check_supersample", "render_view", "render_capture_views", "photometric_error"]
+           "visible_surface", "supersampled_camera", "box_downsample", "check_supersample", "render_view",
+           "render_capture_views", "photometric_error"]
 
 
 @dataclass(frozen=True)
@@ -240,19 +240,19 @@ def flash_light(capture: Capture, index: int) -> PointLight:
 
 
 def render_capture_views(state: State, capture: Capture, indices: Optional[Iterable[int]] = None,
-                         brdf: Optional[BrdfOptions] = None, progress: bool = False, supersample: int = 1):
+                         brdf: Optional[BrdfOptions] = None, progress: bool = False):
     """Yield ``(index, radiance (C, H, W), coverage (H, W))`` for photos of ``capture`` lit by their
-    flash (``supersample``: as :func:`render_view`)."""
+    flash, one sample per pixel (as ``svflash synth`` renders its photos; the pipeline's RMSE)."""
     from svflash.progress import progress_bar
 
     from svflash.render.rasterize import Rasterizer
 
     indices = list(range(len(capture))) if indices is None else list(indices)
     width, height = capture.cameras.width, capture.cameras.height
-    with Rasterizer(state.vertices, state.faces, width * supersample, height * supersample) as raster:
+    with Rasterizer(state.vertices, state.faces, width, height) as raster:
         for k in progress_bar(indices, "rendering", progress):
             image, covered = render_view(state, capture.cameras.intrinsics[k], capture.cameras.world_to_camera[k],
-                                         width, height, flash_light(capture, k), brdf, raster, supersample=supersample)
+                                         width, height, flash_light(capture, k), brdf, raster)
             yield k, image, covered
 
 
