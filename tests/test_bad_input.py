@@ -495,6 +495,23 @@ def _(p):
     return run_args(p.clean, p.out, "brdf=free_diffuse", "brdf.num_basis=0"), ["brdf.num_basis=0"]
 
 
+@case("new keys: observe.edge_margin negative")
+def _(p):
+    return run_args(p.clean, p.out, "observe.edge_margin=-1"), ["observe.edge_margin=-1"]
+
+
+@case("new keys: geometry.photometric_smooth out of range")
+def _(p):
+    return run_args(p.clean, p.out, "geometry=nehab", "geometry.photometric=true", "geometry.photometric_smooth=100"), \
+        ["geometry.photometric_smooth=100"]
+
+
+@case("new keys: geometry.photometric_inward_only not a boolean")
+def _(p):
+    return run_args(p.clean, p.out, "geometry=nehab", "geometry.photometric_inward_only=maybe"), \
+        ["photometric_inward_only"]
+
+
 @case("works: no such capture")
 def _(p):
     return run_args(p.tmp / "nowhere", p.out), ["capture=", "no such directory"]
