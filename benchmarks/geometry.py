@@ -16,7 +16,7 @@ convex benchmark (benchmarks/mitsuba_capture.py: a 10 cm sphere, three rough pla
 
 For each ``--inits`` start (``visual_hull``, or ``mvs``: stereo guided by the hull) and each
 geometry plugin (``--plugins``; ``nehab+photometric`` is ``geometry=nehab
-geometry.photometric=true``), ``svflash run`` alternates observe -> brdf -> weights -> normals -> geometry
+geometry.photometric=true``, ``nehab+no_photometric`` sets it false), ``svflash run`` alternates observe -> brdf -> weights -> normals -> geometry
 until the test RMSE rises or ``--iterations``. ``--true-mesh true`` adds the same stages from
 the true mesh with the geometry fixed (``init=mesh geometry=none``), the reflectance's own
 limit. Reported per run (JSON key ``<init>_<plugin>``):
@@ -162,9 +162,10 @@ def run_plugin(plugin: str, capture: Path, output: Path, iterations: int, init: 
         arguments = [f"init={init}"]
     tick = time.perf_counter()
     stop = [] if stop_rule else ["pipeline.stop_when_test_rises=false", "pipeline.keep=last"]
-    name, *switches = plugin.split("+")          # "nehab+photometric": geometry=nehab geometry.photometric=true
+    name, *switches = plugin.split("+")  # "nehab+photometric": geometry.photometric=true; "+no_photometric": false
     geometry = [f"geometry={name}"] + ([f"geometry.silhouettes={silhouettes}"] if name != "none" else []) + \
-        [f"geometry.{switch}=true" for switch in switches]
+        [f"geometry.{switch[3:]}=false" if switch.startswith("no_") else f"geometry.{switch}=true"
+         for switch in switches]
     metrics = run(capture, output, [*arguments, *geometry, f"pipeline.max_iterations={iterations}",
                                     "progress=false", *stop, *(overrides or [])])
     seconds = time.perf_counter() - tick
@@ -257,8 +258,9 @@ def main() -> None:
     parser.add_argument("--relief", type=float, default=0.0005)
     parser.add_argument("--iterations", type=int, default=6)
     parser.add_argument("--inits", default="visual_hull,mvs", help="comma-separated starts: visual_hull, mvs")
-    parser.add_argument("--plugins", default="poisson,nehab,nehab+photometric",
-                        help="geometry stages; PLUGIN+KEY sets geometry.KEY=true (nehab+photometric)")
+    parser.add_argument("--plugins", default="poisson,nehab+no_photometric,nehab",
+                        help="geometry stages; PLUGIN+KEY sets geometry.KEY=true (nehab+photometric), "
+                             "PLUGIN+no_KEY sets it false")
     parser.add_argument("--true-mesh", default="true", choices=("true", "false"),
                         help="also run from the true mesh with the geometry fixed (true_mesh_psnr_db)")
     parser.add_argument("--spp", type=int, default=64)

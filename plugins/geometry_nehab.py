@@ -281,8 +281,8 @@ class NehabGeometry(Stage):
         silhouettes: bool = False  # then a uniform offset along the normals matching the masks' areas; with
         #                            the sub-pixel hull it no longer helps with exact poses, and hurts with SfM
         #                            poses (benchmarks/geometry.py --silhouettes true)
-        photometric: bool = False  # first move the positions along the normals to where the photos agree
-        #                            (svflash.geometry.photometric), then combine them with the normals
+        photometric: bool = True  # first move the positions along the normals to where the photos agree
+        #                           (svflash.geometry.photometric), then combine them with the normals
         photometric_range: float = value_range(3.0, 0.0, 100.0, help="coarsest search, +- this many mean edge "
                                                "lengths along the normal")
         photometric_levels: int = value_range(3, 1, 8, help="coarse-to-fine levels, each a third of the last")
@@ -305,9 +305,11 @@ class NehabGeometry(Stage):
                                            "1.86 on the relief sphere)")
         photometric_within_hull: bool = True  # no candidate outside the masks' visual hull (the object lies inside
         #                                        every silhouette cone; off where the masks are not trusted)
-        photometric_hull_margin: int = value_range(1, 0, 8, help="pixels the masks are grown by for "
+        photometric_hull_margin: int = value_range(0, 0, 8, help="pixels the masks are grown by for "
                                                    "photometric_within_hull (0: the masks' own edge)")
         photometric_inward_only: bool = False  # only moves into the current mesh (the hull is an outer bound)
+        photometric_aggregate: int = value_range(6, 0, 20, help="rounds of a 1-ring mean of the cost curves "
+                                                 "before each vertex's best offset is chosen (0 = each vertex alone)")
         photometric_smooth: int = value_range(3, 0, 20, help="rounds of a gain-weighted 1-ring mean of the "
                                               "offsets after each search level (0: each vertex on its own)")
 
@@ -327,7 +329,7 @@ class NehabGeometry(Stage):
         """``(P, 3)`` positions moved along the geometric normals to where the photos agree with the
         model (coarse to fine), and facts for the log; the state's own vertices where that fails."""
         from svflash.geometry.mesh import mean_edge_length, unique_edges
-        from svflash.geometry.photometric import best_offsets, photometric_costs, smooth_offsets
+        from svflash.geometry.photometric import aggregate_costs, best_offsets, photometric_costs, smooth_offsets
         from svflash.geometry.silhouette import informative_masks
         from svflash.reflectance import ModelOptions, reflectance_rows
 
@@ -344,7 +346,7 @@ class NehabGeometry(Stage):
         offset = torch.zeros(state.num_vertices, dtype=state.dtype, device=state.device)
         gain = torch.zeros_like(offset)
         within_hull = cfg.photometric_within_hull and informative_masks(capture.masks)
-        edges = unique_edges(state.faces) if cfg.photometric_smooth else None
+        edges = unique_edges(state.faces) if cfg.photometric_smooth or cfg.photometric_aggregate else None
         for level in range(cfg.photometric_levels):
             reach = cfg.photometric_range * edge / 3 ** level
             candidates = torch.linspace(-reach, reach, cfg.photometric_steps | 1, dtype=state.dtype, device=state.device)
@@ -357,6 +359,8 @@ class NehabGeometry(Stage):
             if cfg.photometric_inward_only:
                 outward = (offset.unsqueeze(-1) + candidates.unsqueeze(0)) > 1e-12 * edge
                 costs = costs.masked_fill(outward, float("inf"))
+            if cfg.photometric_aggregate:
+                costs = aggregate_costs(costs, edges, cfg.photometric_aggregate)
             step, level_gain = best_offsets(costs, candidates, cfg.photometric_min_gain if level == 0 else 0.0)
             moving = (gain > 0) | (level_gain > 0) if level else level_gain > 0
             offset = torch.where(moving, offset + step, offset)

@@ -30,7 +30,8 @@ from torch import Tensor
 
 from svflash.types import Capture, Observations
 
-__all__ = ["patch_offsets", "rank_within_groups", "smooth_offsets", "outside_masks", "photometric_costs", "best_offsets"]
+__all__ = ["patch_offsets", "rank_within_groups", "smooth_offsets", "aggregate_costs", "outside_masks",
+           "photometric_costs", "best_offsets"]
 
 
 def patch_offsets(normals: Tensor, size: int, spacing: float) -> Tensor:
@@ -78,6 +79,31 @@ def smooth_offsets(offset: Tensor, weight: Tensor, edges: Tensor, rounds: int) -
         mean, mass = neighbour_mean(offset.unsqueeze(-1), edges, weight)
         offset = (weight * offset + mass * mean[:, 0]) / (weight + mass).clamp_min(1e-300)
     return offset
+
+
+def aggregate_costs(costs: Tensor, edges: Tensor, rounds: int) -> Tensor:
+    """``(P, T)`` cost curves after ``rounds`` of a mean over each vertex and its 1-ring.
+
+    One vertex's patch is a few pixels wide, so its cost curve ``costs`` ``(P, T)`` (the same
+    candidate offsets for every vertex) is noisy: at the true surface its own minimum lies
+    a pixel or two off. Neighbours lie on nearly the same surface, so summing their curves
+    (cost aggregation, as in stereo matching) keeps the common minimum and averages the
+    noise. A candidate that is +inf for a vertex (outside the hull) stays +inf for it and
+    adds nothing to its neighbours'. ``edges`` ``(E, 2)``.
+    """
+    from svflash.geometry.mesh import neighbour_mean
+
+    allowed = torch.isfinite(costs)
+    total = torch.where(allowed, costs, torch.zeros_like(costs))
+    support = allowed.to(costs.dtype)
+    ones = torch.ones(costs.shape[0], dtype=costs.dtype, device=costs.device)
+    for _ in range(int(rounds)):
+        mean_total, mass = neighbour_mean(total, edges, ones)
+        mean_support, _ = neighbour_mean(support, edges, ones)
+        total = (total + mass.unsqueeze(-1) * mean_total) / (1 + mass.unsqueeze(-1))
+        support = (support + mass.unsqueeze(-1) * mean_support) / (1 + mass.unsqueeze(-1))
+    mean = total / support.clamp_min(1e-30)
+    return torch.where(allowed, mean, torch.full_like(mean, math.inf))
 
 
 def outside_masks(capture: Capture, points: Tensor, margin: int = 1) -> Tensor:
@@ -158,10 +184,12 @@ def photometric_costs(capture: Capture, observations: Observations, vertices: Te
     slot_index = rows_vertex * points_per + rows_point
     by_photo = {k: (rows_photo == k).nonzero().squeeze(-1) for k in torch.unique(rows_photo).tolist()}
     excluded = torch.zeros(count, steps, dtype=torch.bool, device=vertices.device)
+    if within_hull:                                   # every candidate at once: one projection per photo
+        candidates = vertices.unsqueeze(0) + offsets.view(-1, 1, 1) * normals.unsqueeze(0)       # (T, P, 3)
+        excluded = outside_masks(capture, candidates.reshape(-1, 3), hull_margin).view(steps, count).T
+        excluded &= (offsets != 0).unsqueeze(0)
     for step in range(steps):
         moved = vertices + offsets[step] * normals                                    # (P, 3)
-        if within_hull and float(offsets[step]) != 0.0:
-            excluded[:, step] = outside_masks(capture, moved, hull_margin)
         points = (moved[vertex].unsqueeze(1) + shape[vertex]).reshape(-1, 3)          # (N Q, 3)
         measured = torch.empty(points.shape[0], channels, dtype=vertices.dtype, device=vertices.device)
         for k, mine in by_photo.items():

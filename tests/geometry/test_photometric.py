@@ -88,7 +88,7 @@ def test_nehab_with_photometric_positions_gets_closer_to_the_truth(textured_sphe
     normals = truth.geometric_normals()
     moved = truth.replace(vertices=truth.vertices + 0.0015 * normals, normals=normals)
     moved = get_stage("observe", "pyrender")()(capture, moved)
-    plain = get_stage("geometry", "nehab")()(capture, moved)
+    plain = get_stage("geometry", "nehab")({"photometric": False})(capture, moved)
     photo = get_stage("geometry", "nehab")({"photometric": True})(capture, moved)
 
     def error(state):
@@ -181,6 +181,46 @@ def test_smooth_offsets_matches_a_loop_over_each_vertex_and_its_ring():
     support[0] = 5.0
     assert photometric.smooth_offsets(strong, support, edges, 1)[0] > 0.9
     assert photometric.smooth_offsets(weak, torch.full((count,), 0.05, dtype=torch.float64), edges, 1)[0] < 0.3
+
+
+def test_aggregate_costs_matches_a_loop_and_keeps_forbidden_candidates_forbidden():
+    from svflash.geometry.mesh import unique_edges
+    from svflash.synth import procedural_mesh
+
+    vertices, faces = procedural_mesh("sphere", subdivisions=2)
+    edges = unique_edges(torch.as_tensor(faces))
+    count, steps = len(vertices), 7
+    generator = torch.Generator().manual_seed(5)
+    costs = torch.rand(count, steps, generator=generator, dtype=torch.float64)
+    forbidden = torch.rand(count, steps, generator=generator) < 0.2
+    costs[forbidden] = math.inf
+    ours = photometric.aggregate_costs(costs, edges, rounds=2)
+    ring = [set() for _ in range(count)]
+    for i, j in edges.tolist():
+        ring[i].add(j)
+        ring[j].add(i)
+    # reference: each round, every vertex's total and support become the plain mean over itself
+    # and its 1-ring; the aggregated cost is total / support
+    total = torch.where(forbidden, torch.zeros_like(costs), costs)
+    support = (~forbidden).double()
+    for _ in range(2):
+        new_total, new_support = total.clone(), support.clone()
+        for v in range(count):
+            members = sorted(ring[v])
+            degree = len(members)
+            new_total[v] = (total[v] + sum(total[m] for m in members)) / (1 + degree)
+            new_support[v] = (support[v] + sum(support[m] for m in members)) / (1 + degree)
+        total, support = new_total, new_support
+    reference = torch.where(forbidden, torch.full_like(costs, math.inf), total / support.clamp_min(1e-30))
+    assert torch.equal(torch.isinf(ours), forbidden)
+    assert torch.allclose(ours[~forbidden], reference[~forbidden], atol=1e-12)
+    # a noisy minimum is outvoted by the neighbours' common one
+    common = torch.linspace(-1, 1, steps, dtype=torch.float64).square().repeat(count, 1)
+    noisy = common.clone()
+    noisy[0] = 1.0
+    noisy[0, 0] = 0.0
+    assert int(photometric.aggregate_costs(noisy, edges, 1)[0].argmin()) == steps // 2
+    assert photometric.aggregate_costs(noisy, edges, 0).equal(noisy)
 
 
 def test_inward_only_never_moves_a_vertex_out_of_the_mesh(textured_sphere):
