@@ -506,6 +506,12 @@ def _(p):
         ["geometry.photometric_smooth=100"]
 
 
+@case("new keys: geometry.photometric_aggregate out of range")
+def _(p):
+    return run_args(p.clean, p.out, "geometry=nehab", "geometry.photometric=true", "geometry.photometric_aggregate=-2"), \
+        ["geometry.photometric_aggregate=-2"]
+
+
 @case("new keys: geometry.photometric_inward_only not a boolean")
 def _(p):
     return run_args(p.clean, p.out, "geometry=nehab", "geometry.photometric_inward_only=maybe"), \
@@ -615,12 +621,14 @@ def test_ctrl_c_is_one_line_and_the_rerun_resumes_counting_every_second(tmp_path
 
     out = tmp_path / "out"
     command = [sys.executable, "-m", "svflash.cli", *run_args(synthetic_capture, out),
-               "pipeline.max_iterations=2", "pipeline.stop_when_test_rises=false", "geometry=none"]
+               "pipeline.max_iterations=4", "pipeline.stop_when_test_rises=false", "geometry=none"]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     checkpoint = out / "checkpoints" / "latest.pt"
     deadline = time.monotonic() + 300
     while not checkpoint.is_file() and process.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
+    # three iterations are left after the first checkpoint, so the signal lands inside the run
+    assert process.poll() is None, f"the run ended (exit {process.returncode}) before its first checkpoint was seen"
     process.send_signal(signal.SIGINT)
     _, stderr = process.communicate(timeout=300)
     assert process.returncode == 130, stderr[-2000:]
@@ -632,7 +640,7 @@ def test_ctrl_c_is_one_line_and_the_rerun_resumes_counting_every_second(tmp_path
     result = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-2000:]
     metrics = json.loads((out / "metrics.json").read_text())
-    assert len(metrics["iterations"]) == 2
+    assert len(metrics["iterations"]) == 4
     later = sum(sum(record["seconds"].values()) for record in metrics["iterations"][len(before["iterations"]):])
     assert metrics["seconds_total"] > before["seconds_total"] + later  # both invocations counted
 
