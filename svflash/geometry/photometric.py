@@ -97,11 +97,11 @@ def aggregate_costs(costs: Tensor, edges: Tensor, rounds: int) -> Tensor:
     total = torch.where(allowed, costs, torch.zeros_like(costs))
     support = allowed.to(costs.dtype)
     ones = torch.ones(costs.shape[0], dtype=costs.dtype, device=costs.device)
+    both = torch.cat([total, support], dim=-1)                       # (P, 2T): one ring sum per round
     for _ in range(int(rounds)):
-        mean_total, mass = neighbour_mean(total, edges, ones)
-        mean_support, _ = neighbour_mean(support, edges, ones)
-        total = (total + mass.unsqueeze(-1) * mean_total) / (1 + mass.unsqueeze(-1))
-        support = (support + mass.unsqueeze(-1) * mean_support) / (1 + mass.unsqueeze(-1))
+        ring, mass = neighbour_mean(both, edges, ones)
+        both = (both + mass.unsqueeze(-1) * ring) / (1 + mass.unsqueeze(-1))
+    total, support = both.split(costs.shape[1], dim=-1)
     mean = total / support.clamp_min(1e-30)
     return torch.where(allowed, mean, torch.full_like(mean, math.inf))
 
@@ -184,12 +184,12 @@ def photometric_costs(capture: Capture, observations: Observations, vertices: Te
     slot_index = rows_vertex * points_per + rows_point
     by_photo = {k: (rows_photo == k).nonzero().squeeze(-1) for k in torch.unique(rows_photo).tolist()}
     excluded = torch.zeros(count, steps, dtype=torch.bool, device=vertices.device)
+    candidates = vertices.unsqueeze(0) + offsets.view(-1, 1, 1) * normals.unsqueeze(0)           # (T, P, 3)
     if within_hull:                                   # every candidate at once: one projection per photo
-        candidates = vertices.unsqueeze(0) + offsets.view(-1, 1, 1) * normals.unsqueeze(0)       # (T, P, 3)
         excluded = outside_masks(capture, candidates.reshape(-1, 3), hull_margin).view(steps, count).T
         excluded &= (offsets != 0).unsqueeze(0)
     for step in range(steps):
-        moved = vertices + offsets[step] * normals                                    # (P, 3)
+        moved = candidates[step]                                                      # (P, 3)
         points = (moved[vertex].unsqueeze(1) + shape[vertex]).reshape(-1, 3)          # (N Q, 3)
         measured = torch.empty(points.shape[0], channels, dtype=vertices.dtype, device=vertices.device)
         for k, mine in by_photo.items():
