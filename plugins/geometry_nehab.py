@@ -307,6 +307,9 @@ class NehabGeometry(Stage):
         #                                        every silhouette cone; off where the masks are not trusted)
         photometric_hull_margin: int = value_range(0, 0, 8, help="pixels the masks are grown by for "
                                                    "photometric_within_hull (0: the masks' own edge)")
+        photometric_keep_silhouettes: bool = True  # vertices whose move uncovered mask pixels go back (a move
+        #                                             into a concavity keeps the silhouettes; one that pulls in a
+        #                                             contour does not: svflash.geometry.silhouette.restore_lost_coverage)
         photometric_inward_only: bool = False  # only moves into the current mesh (the hull is an outer bound)
         photometric_aggregate: int = value_range(6, 0, 20, help="rounds of a 1-ring mean of the cost curves "
                                                  "before each vertex's best offset is chosen (0 = each vertex alone)")
@@ -329,8 +332,8 @@ class NehabGeometry(Stage):
         """``(P, 3)`` positions moved along the geometric normals to where the photos agree with the
         model (coarse to fine), and facts for the log; the state's own vertices where that fails."""
         from svflash.geometry.mesh import mean_edge_length, unique_edges
-        from svflash.geometry.photometric import aggregate_costs, best_offsets, photometric_costs, smooth_offsets
-        from svflash.geometry.silhouette import informative_masks
+        from svflash.geometry.photometric import aggregate_costs, best_offsets, candidate_costs, compared_rows, smooth_offsets
+        from svflash.geometry.silhouette import informative_masks, restore_lost_coverage
         from svflash.reflectance import ModelOptions, reflectance_rows
 
         cfg = self.cfg
@@ -347,15 +350,15 @@ class NehabGeometry(Stage):
         gain = torch.zeros_like(offset)
         within_hull = cfg.photometric_within_hull and informative_masks(capture.masks)
         edges = unique_edges(state.faces) if cfg.photometric_smooth or cfg.photometric_aggregate else None
+        compared = compared_rows(state.observations, state.num_vertices, state.shading_normals(), state.basis,
+                                 state.weights, rows.weight, options.brdf_kwargs(), cfg.photometric_photos,
+                                 cfg.photometric_max_specular)                     # the same for every level
         for level in range(cfg.photometric_levels):
             reach = cfg.photometric_range * edge / 3 ** level
             candidates = torch.linspace(-reach, reach, cfg.photometric_steps | 1, dtype=state.dtype, device=state.device)
-            costs = photometric_costs(capture, state.observations, state.vertices + offset.unsqueeze(-1) * normals,
-                                      normals, state.shading_normals(), state.basis, state.weights, rows.weight,
-                                      candidates, cfg.photometric_patch, spacing * self.patch_scale(level),
-                                      options.brdf_kwargs(), cfg.photometric_photos,
-                                      within_hull, cfg.photometric_max_specular, cfg.photometric_compare,
-                                      cfg.photometric_hull_margin)
+            costs = candidate_costs(capture, compared, state.vertices + offset.unsqueeze(-1) * normals, normals,
+                                    candidates, cfg.photometric_patch, spacing * self.patch_scale(level),
+                                    within_hull, cfg.photometric_compare, cfg.photometric_hull_margin)
             if cfg.photometric_inward_only:
                 outward = (offset.unsqueeze(-1) + candidates.unsqueeze(0)) > 1e-12 * edge
                 costs = costs.masked_fill(outward, float("inf"))
@@ -370,10 +373,18 @@ class NehabGeometry(Stage):
                 offset = smooth_offsets(offset, support, edges, cfg.photometric_smooth)
         offset = torch.where(offset.abs() < cfg.photometric_min_offset * spacing, torch.zeros_like(offset), offset)
         moved = (gain > 0) & (offset != 0)
+        positions = state.vertices + offset.unsqueeze(-1) * normals
+        coverage = {}
+        if cfg.photometric_keep_silhouettes and informative_masks(capture.masks) and bool((offset != 0).any()):
+            positions, coverage = restore_lost_coverage(state.vertices, positions, state.faces, capture.masks,
+                                                        capture.cameras.intrinsics, capture.cameras.world_to_camera)
+            offset = torch.where((positions != state.vertices).any(-1), offset, torch.zeros_like(offset))
+            moved &= offset != 0
+            coverage = {f"photometric_{key}": value for key, value in coverage.items()}
         facts = {"photometric_moved": int(moved.sum()), "photometric_pixel": spacing,
                  "photometric_mean_offset": float(offset[moved].abs().mean()) if moved.any() else 0.0,
-                 "photometric_mean_gain": float(gain[moved].mean()) if moved.any() else 0.0}
-        return state.vertices + offset.unsqueeze(-1) * normals, facts
+                 "photometric_mean_gain": float(gain[moved].mean()) if moved.any() else 0.0, **coverage}
+        return positions, facts
 
     def __call__(self, capture: Capture, state: State) -> State:
         anchor, photometric = self.photometric_anchor(capture, state) if self.cfg.photometric else \

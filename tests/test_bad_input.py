@@ -518,6 +518,12 @@ def _(p):
         ["photometric_inward_only"]
 
 
+@case("new keys: geometry.photometric_keep_silhouettes not a boolean")
+def _(p):
+    return run_args(p.clean, p.out, "geometry=nehab", "geometry.photometric_keep_silhouettes=often"), \
+        ["photometric_keep_silhouettes"]
+
+
 @case("works: no such capture")
 def _(p):
     return run_args(p.tmp / "nowhere", p.out), ["capture=", "no such directory"]

@@ -22,16 +22,16 @@ photos do not vary with t (no texture, too few photos) gains nothing and keeps t
 from __future__ import annotations
 
 import math
-from typing import Tuple
+from dataclasses import dataclass
+from typing import Dict, Tuple
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
 from svflash.types import Capture, Observations
 
 __all__ = ["patch_offsets", "rank_within_groups", "smooth_offsets", "aggregate_costs", "outside_masks",
-           "photometric_costs", "best_offsets"]
+           "ComparedRows", "compared_rows", "photometric_costs", "candidate_costs", "best_offsets"]
 
 
 def patch_offsets(normals: Tensor, size: int, spacing: float) -> Tensor:
@@ -53,16 +53,6 @@ def rank_within_groups(group: Tensor, key: Tensor, count: int) -> Tensor:
     rank = torch.empty_like(order)
     rank[order] = torch.arange(len(order), device=group.device) - starts[group[order]]
     return rank
-
-
-def _sample_photo(photo: Tensor, pixel: Tensor) -> Tensor:
-    """Bilinear samples ``(N, C)`` of ``photo`` ``(C, H, W)`` at ``pixel`` ``(N, 2)``; NaN outside."""
-    height, width = photo.shape[-2:]
-    grid = torch.stack([2 * pixel[:, 0] / width - 1, 2 * pixel[:, 1] / height - 1], dim=-1)
-    values = F.grid_sample(photo[None], grid.view(1, 1, -1, 2).to(photo.dtype), mode="bilinear",
-                           padding_mode="zeros", align_corners=False)[0, :, 0].T
-    inside = (pixel[:, 0] >= 0) & (pixel[:, 0] < width) & (pixel[:, 1] >= 0) & (pixel[:, 1] < height)
-    return torch.where(inside.unsqueeze(-1), values, torch.full_like(values, float("nan")))
 
 
 def smooth_offsets(offset: Tensor, weight: Tensor, edges: Tensor, rounds: int) -> Tensor:
@@ -107,22 +97,62 @@ def aggregate_costs(costs: Tensor, edges: Tensor, rounds: int) -> Tensor:
 
 
 def outside_masks(capture: Capture, points: Tensor, margin: int = 1) -> Tensor:
-    """``(N,)`` bool: points that some photo frames more than ``margin`` pixels outside the
-    object's mask (the mask grown by ``margin`` pixels, bilinear value below 1/2), that is,
-    points outside the visual hull of the masks. The margin keeps the true surface at a
-    silhouette, which projects onto the mask's edge, inside."""
-    from svflash.render.observe import project_points
+    """``(N,)`` bool: points outside the visual hull of ``capture``'s masks
+    (:func:`svflash.geometry.silhouette.points_outside_masks`)."""
+    from svflash.geometry.silhouette import points_outside_masks
 
-    outside = torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
-    for k in range(len(capture.photos)):
-        pixel, depth = project_points(points, capture.cameras.intrinsics[k].to(points),
-                                      capture.cameras.world_to_camera[k].to(points))
-        mask = capture.masks[k].to(points.dtype)[None, None]
-        if margin > 0:
-            mask = F.max_pool2d(mask, 2 * margin + 1, stride=1, padding=margin)
-        value = _sample_photo(mask[0], pixel)[:, 0]                                    # NaN outside the frame
-        outside |= (depth > 0) & (value < 0.5)
-    return outside
+    return points_outside_masks(points, capture.masks, capture.cameras.intrinsics, capture.cameras.world_to_camera,
+                                margin)
+
+
+@dataclass(frozen=True)
+class ComparedRows:
+    """The (vertex, photo) rows a photo-consistency search compares, prepared once per mesh.
+
+    ``vertex``, ``photo`` ``(N,)`` long; ``weight`` ``(N,)`` the rows' weights; ``predicted``
+    ``(N, C)`` the model's radiance for each row; ``by_photo`` maps each photo index to the
+    positions of its rows in ``vertex`` (``(N_k,)`` long).
+    """
+    vertex: Tensor
+    photo: Tensor
+    weight: Tensor
+    predicted: Tensor
+    by_photo: Dict[int, Tensor]
+
+
+def compared_rows(observations: Observations, count: int, shading_normals: Tensor, basis: Tensor, weights: Tensor,
+                  row_weight: Tensor, brdf_kwargs=None, max_photos: int = 0,
+                  max_specular: float = 1.0) -> ComparedRows:
+    """The rows of ``observations`` a search over ``count`` vertices compares (see
+    :func:`photometric_costs` for ``max_photos`` and ``max_specular``), with the model's
+    prediction for each. They depend on the mesh's observations and the model only, not on
+    the candidate positions, so a coarse-to-fine search prepares them once."""
+    from svflash.brdf import shade
+
+    brdf_kwargs = brdf_kwargs or {}
+    vertex, photo = observations.vertex, observations.photo
+    used = row_weight > 0
+    predicted = shade(basis, weights[vertex], observations.light, observations.view, shading_normals[vertex],
+                      observations.irradiance, **brdf_kwargs)                                   # (N, C)
+    if max_specular < 1.0:
+        diffuse_basis = basis.clone()
+        diffuse_basis[..., 1:] = 0.0
+        diffuse = shade(diffuse_basis, weights[vertex], observations.light, observations.view,
+                        shading_normals[vertex], observations.irradiance, **brdf_kwargs).sum(-1)
+        total = predicted.sum(-1)
+        used &= (total - diffuse) <= max_specular * total.clamp_min(1e-30)
+    if max_photos > 0:
+        used &= rank_within_groups(vertex, -row_weight, count) < max_photos
+    vertex, photo = vertex[used], photo[used]
+    order = torch.argsort(photo, stable=True)
+    sizes = torch.bincount(photo, minlength=1).tolist()
+    by_photo, start = {}, 0
+    for k, size in enumerate(sizes):
+        if size:
+            by_photo[k] = order[start:start + size]
+        start += size
+    return ComparedRows(vertex=vertex, photo=photo, weight=row_weight[used], predicted=predicted[used],
+                        by_photo=by_photo)
 
 
 def photometric_costs(capture: Capture, observations: Observations, vertices: Tensor, normals: Tensor,
@@ -151,61 +181,55 @@ def photometric_costs(capture: Capture, observations: Observations, vertices: Te
         within_hull: candidates other than offset 0 that leave the masks' visual hull
             (:func:`outside_masks`, masks grown by ``hull_margin`` pixels) cost +inf: the object
             lies inside every silhouette cone.
-    Vertices without rows get cost 0 for every offset.
+    Vertices without rows get cost 0 for every offset. The same as :func:`compared_rows`
+    followed by :func:`candidate_costs`.
     """
-    from svflash.brdf import shade
-    from svflash.render.observe import project_points
+    rows = compared_rows(observations, vertices.shape[0], shading_normals, basis, weights, row_weight, brdf_kwargs,
+                         max_photos, max_specular)
+    return candidate_costs(capture, rows, vertices, normals, offsets, patch, spacing, within_hull, compare,
+                           hull_margin)
 
-    brdf_kwargs = brdf_kwargs or {}
+
+def candidate_costs(capture: Capture, rows: ComparedRows, vertices: Tensor, normals: Tensor, offsets: Tensor,
+                    patch: int = 3, spacing: float = 0.0, within_hull: bool = False, compare: str = "model",
+                    hull_margin: int = 1) -> Tensor:
+    """``(P, T)`` cost of each of ``offsets`` ``(T,)`` along ``normals`` ``(P, 3)`` from
+    ``vertices`` ``(P, 3)``, over the prepared ``rows`` (:func:`photometric_costs` has the
+    arguments). Each photo is converted and its rows' patch points projected once for all
+    candidates."""
+    from svflash.render.observe import project_points, sample_in_frame
+
     count, steps = vertices.shape[0], offsets.shape[0]
-    vertex, photo = observations.vertex, observations.photo
-    used = row_weight > 0
-    predicted = shade(basis, weights[vertex], observations.light, observations.view, shading_normals[vertex],
-                      observations.irradiance, **brdf_kwargs)                                   # (N, C)
-    if max_specular < 1.0:
-        diffuse_basis = basis.clone()
-        diffuse_basis[..., 1:] = 0.0
-        diffuse = shade(diffuse_basis, weights[vertex], observations.light, observations.view,
-                        shading_normals[vertex], observations.irradiance, **brdf_kwargs).sum(-1)
-        total = predicted.sum(-1)
-        used &= (total - diffuse) <= max_specular * total.clamp_min(1e-30)
-    if max_photos > 0:
-        used &= rank_within_groups(vertex, -row_weight, count) < max_photos
-    vertex, photo, row_weight, predicted = vertex[used], photo[used], row_weight[used], predicted[used]
     points_per = patch * patch
     shape = patch_offsets(normals, patch, spacing)                                    # (P, Q, 3)
     channels = capture.photos.shape[1]
-    totals = torch.zeros(3, count, steps, points_per, channels, dtype=vertices.dtype, device=vertices.device)
-    rows_photo = photo.repeat_interleave(points_per)
-    rows_vertex = vertex.repeat_interleave(points_per)
-    rows_point = torch.arange(points_per, device=vertices.device).repeat(len(vertex))
-    rows_predicted = predicted.repeat_interleave(points_per, 0)
-    rows_weight = row_weight.repeat_interleave(points_per).unsqueeze(-1)
-    slot_index = rows_vertex * points_per + rows_point
-    by_photo = {k: (rows_photo == k).nonzero().squeeze(-1) for k in torch.unique(rows_photo).tolist()}
-    excluded = torch.zeros(count, steps, dtype=torch.bool, device=vertices.device)
+    dtype, device = vertices.dtype, vertices.device
     candidates = vertices.unsqueeze(0) + offsets.view(-1, 1, 1) * normals.unsqueeze(0)           # (T, P, 3)
+    excluded = torch.zeros(count, steps, dtype=torch.bool, device=device)
     if within_hull:                                   # every candidate at once: one projection per photo
         excluded = outside_masks(capture, candidates.reshape(-1, 3), hull_margin).view(steps, count).T
         excluded &= (offsets != 0).unsqueeze(0)
-    for step in range(steps):
-        moved = candidates[step]                                                      # (P, 3)
-        points = (moved[vertex].unsqueeze(1) + shape[vertex]).reshape(-1, 3)          # (N Q, 3)
-        measured = torch.empty(points.shape[0], channels, dtype=vertices.dtype, device=vertices.device)
-        for k, mine in by_photo.items():
-            pixel, _ = project_points(points[mine], capture.cameras.intrinsics[k].to(points),
-                                      capture.cameras.world_to_camera[k].to(points))
-            measured[mine] = _sample_photo(capture.photos[k].to(points), pixel)
-        w = rows_weight * torch.isfinite(measured).all(-1, keepdim=True)
+    totals = torch.zeros(steps, count * points_per, 3 * channels, dtype=dtype, device=device)
+    for k, mine in rows.by_photo.items():
+        vertex = rows.vertex[mine]                                                       # (m,)
+        points = (candidates[:, vertex].unsqueeze(2) + shape[vertex].unsqueeze(0)).reshape(-1, 3)   # (T m Q, 3)
+        pixel, _ = project_points(points, capture.cameras.intrinsics[k].to(points),
+                                  capture.cameras.world_to_camera[k].to(points))
+        measured = sample_in_frame(capture.photos[k].to(dtype), pixel).view(steps, -1, channels)    # (T, m Q, C)
+        weight = rows.weight[mine].repeat_interleave(points_per).view(1, -1, 1).to(dtype)
+        weight = weight * torch.isfinite(measured).all(-1, keepdim=True)
         measured = torch.nan_to_num(measured)
-        reference = rows_predicted
+        reference = rows.predicted[mine].repeat_interleave(points_per, 0).unsqueeze(0).expand_as(measured)
         if compare == "patch":
-            measured, w = _over_patch_mean(measured, w, points_per)
+            flat, flat_weight = _over_patch_mean(measured.reshape(-1, channels), weight.expand(steps, -1, 1)
+                                                 .reshape(-1, 1), points_per)
+            measured, weight = flat.view(steps, -1, channels), flat_weight.view(steps, -1, 1)
             reference = torch.ones_like(measured)
-        for slot, value in enumerate((measured * measured, measured * reference, reference * reference)):
-            flat = torch.zeros(count * points_per, channels, dtype=vertices.dtype, device=vertices.device)
-            flat.index_add_(0, slot_index, w * value)
-            totals[slot, :, step] = flat.view(count, points_per, channels)
+        products = torch.cat([measured * measured, measured * reference, reference * reference], dim=-1)
+        slot = vertex.repeat_interleave(points_per) * points_per + torch.arange(points_per, device=device).repeat(
+            len(vertex))
+        totals.index_add_(1, slot, weight * products)
+    totals = totals.view(steps, count, points_per, 3, channels).permute(3, 1, 0, 2, 4)   # (3, P, T, Q, C)
     energy, cross, model = totals
     residual = (energy - cross.square() / model.clamp_min(1e-30)).sum((-2, -1))     # (P, T)
     scale = (energy - 2 * cross + model) if compare == "patch" else energy          # contrast or energy

@@ -21,7 +21,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["informative_masks", "silhouette_offset", "fit_silhouettes", "silhouette_step"]
+__all__ = ["informative_masks", "silhouette_offset", "fit_silhouettes", "silhouette_step", "uncovered_mask_pixels",
+           "restore_lost_coverage", "points_outside_masks"]
 
 
 def informative_masks(masks: Tensor) -> bool:
@@ -95,3 +96,91 @@ def silhouette_step(vertices: Tensor, faces: Tensor, capture, enabled: bool = Tr
         return vertices, {"silhouette_offset": 0.0, "silhouette_views": 0}
     return fit_silhouettes(vertices, faces, capture.masks, capture.cameras.intrinsics,
                            capture.cameras.world_to_camera, max_offset=2.0 * mean_edge_length(vertices, faces))
+
+
+def uncovered_mask_pixels(vertices: Tensor, faces: Tensor, masks: Tensor, intrinsics: Tensor,
+                          world_to_camera: Tensor, platform: str = "auto") -> list:
+    """Per photo the flat pixel indices (``(n_k,)`` numpy int64, row-major) inside the mask
+    that the mesh does not cover (no surface at the pixel's centre).
+
+    ``vertices`` ``(P, 3)``, ``faces`` ``(F, 3)``, ``masks`` ``(K, H, W)`` bool,
+    ``intrinsics`` ``(K, 3, 3)``, ``world_to_camera`` ``(K, 4, 4)``.
+    """
+    from svflash.render.rasterize import Rasterizer
+
+    count, height, width = masks.shape
+    uncovered = []
+    with Rasterizer(vertices.detach().cpu(), faces.cpu(), width, height, platform, face_ids=False) as raster:
+        for k in range(count):
+            covered = raster.depth(intrinsics[k], world_to_camera[k]) > 0
+            mask = masks[k].cpu().numpy().astype(bool)
+            uncovered.append(np.flatnonzero(mask & ~covered))
+    return uncovered
+
+
+def restore_lost_coverage(before: Tensor, after: Tensor, faces: Tensor, masks: Tensor, intrinsics: Tensor,
+                          world_to_camera: Tensor, rounds: int = 3, platform: str = "auto") -> Tuple[Tensor, dict]:
+    """``after`` ``(P, 3)`` with the vertices that uncovered mask pixels put back where
+    ``before`` ``(P, 3)`` had them (same ``faces``).
+
+    A move along the normals that reaches into a concavity leaves every silhouette covered
+    (the concavity's walls still fill it), but one that pulls in a contour, where the surface
+    meets the mask's edge, uncovers mask pixels, and no photo then shows that surface again.
+    Each round finds, per photo, the mask pixels that ``before`` covers and the current
+    vertices do not, and restores the three vertices of each face of ``before`` that covered
+    one (the face seen at that pixel's centre); until none is lost or after ``rounds``.
+    Returns the vertices and ``{"coverage_restored": vertices put back, "coverage_lost_pixels":
+    mask pixels (over all photos) the moves had uncovered, "coverage_rounds": rounds that restored}``.
+    """
+    from svflash.render.rasterize import Rasterizer
+
+    count, height, width = masks.shape
+    positions = after.clone()
+    restored = torch.zeros(after.shape[0], dtype=torch.bool, device=after.device)
+    faces_np = faces.cpu().numpy()
+    first_lost, rounds_run = None, 0
+    for _ in range(int(rounds)):
+        uncovered = uncovered_mask_pixels(positions, faces, masks, intrinsics, world_to_camera, platform)
+        if not any(len(pixels) for pixels in uncovered):
+            break
+        put_back = np.zeros(after.shape[0], dtype=bool)
+        lost_pixels = 0
+        with Rasterizer(before.detach().cpu(), faces.cpu(), width, height, platform) as raster:
+            for k, pixels in enumerate(uncovered):
+                if not len(pixels):
+                    continue
+                ids, _ = raster.face_ids(intrinsics[k], world_to_camera[k])
+                seen = ids.reshape(-1)[pixels]
+                seen = seen[seen >= 0]                                   # covered before: lost by the move
+                lost_pixels += len(seen)
+                put_back[faces_np[seen].reshape(-1)] = True
+        first_lost = lost_pixels if first_lost is None else first_lost
+        back = torch.as_tensor(put_back, device=after.device) & (positions != before).any(-1)
+        if not back.any():
+            break
+        positions[back] = before[back]
+        restored |= back
+        rounds_run += 1
+    return positions, {"coverage_restored": int(restored.sum()), "coverage_lost_pixels": int(first_lost or 0),
+                       "coverage_rounds": rounds_run}
+
+
+def points_outside_masks(points: Tensor, masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor,
+                         margin: int = 1) -> Tensor:
+    """``(N,)`` bool: ``points`` ``(N, 3)`` that some photo frames more than ``margin`` pixels
+    outside the object's mask (the mask grown by ``margin`` pixels, bilinear value below 1/2),
+    that is, points outside the visual hull of the ``masks`` ``(K, H, W)`` (cameras
+    ``intrinsics`` ``(K, 3, 3)``, ``world_to_camera`` ``(K, 4, 4)``). The margin keeps the true
+    surface at a silhouette, which projects onto the mask's edge, inside."""
+    import torch.nn.functional as F
+    from svflash.render.observe import project_points, sample_in_frame
+
+    outside = torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
+    for k in range(len(masks)):
+        pixel, depth = project_points(points, intrinsics[k].to(points), world_to_camera[k].to(points))
+        mask = masks[k].to(points.dtype)[None, None]
+        if margin > 0:
+            mask = F.max_pool2d(mask, 2 * margin + 1, stride=1, padding=margin)
+        value = sample_in_frame(mask[0], pixel)[:, 0]                               # NaN outside the frame
+        outside |= (depth > 0) & (value < 0.5)
+    return outside

@@ -101,6 +101,17 @@ def sample_bilinear(image: Tensor, pixel: Tensor) -> Tensor:
     return sampled[0, :, 0, :].T
 
 
+def sample_in_frame(image: Tensor, pixel: Tensor) -> Tensor:
+    """Bilinear samples ``(N, C)`` of ``image`` ``(C, H, W)`` at ``pixel`` ``(N, 2)``: zero
+    beyond the outermost pixel centres, NaN outside the frame."""
+    height, width = image.shape[-2:]
+    grid = torch.stack([2 * pixel[:, 0] / width - 1, 2 * pixel[:, 1] / height - 1], dim=-1)
+    values = F.grid_sample(image[None], grid.view(1, 1, -1, 2).to(image.dtype), mode="bilinear",
+                           padding_mode="zeros", align_corners=False)[0, :, 0].T
+    inside = (pixel[:, 0] >= 0) & (pixel[:, 0] < width) & (pixel[:, 1] >= 0) & (pixel[:, 1] < height)
+    return torch.where(inside.unsqueeze(-1), values, torch.full_like(values, float("nan")))
+
+
 def _sample_positions(pixel: Tensor, height: int, width: int) -> Tensor:
     """``(N, 5, 2)`` integer (x, y) of the depth samples used for a projected point: the 2x2
     samples whose centres surround it, then the sample that contains it."""
