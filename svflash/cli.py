@@ -265,7 +265,7 @@ def _run_job(cfg) -> Optional[float]:
     from hydra.types import RunMode
     from omegaconf import OmegaConf
 
-    from svflash.errors import INTERRUPTED, UserError
+    from svflash.errors import InterruptWatch, UserError
     from svflash.io.outputs import describe_os_error
     from svflash.pipeline import run_pipeline
 
@@ -273,9 +273,13 @@ def _run_job(cfg) -> Optional[float]:
     output = Path(hydra_cfg.runtime.output_dir)
     checked = _CHECKED_RUNS.pop(str(output.resolve()), None)
     start = checked[1] if checked and checked[0] == OmegaConf.to_container(cfg, resolve=True) else None
+    watch = InterruptWatch()
     try:
-        metrics = run_pipeline(cfg, output, start)
+        with watch:
+            metrics = run_pipeline(cfg, output, start)
     except (UserError, OSError) as error:
+        if watch.seen:
+            _say_interrupted()
         message = str(error) if isinstance(error, UserError) else describe_os_error(error)
         log.error("%s", message)  # into the run's log file
         if hydra_cfg.mode == RunMode.MULTIRUN:
@@ -287,12 +291,23 @@ def _run_job(cfg) -> Optional[float]:
             return None
         print(f"svflash: error: {message}", file=sys.stderr)
         raise SystemExit(2) from None
+    except Exception:  # a Ctrl-C inside a C call (OpenGL via ctypes) can arrive as another exception
+        if not watch.seen:
+            raise
+        _say_interrupted()
     except KeyboardInterrupt:
-        log.error("%s", INTERRUPTED)
-        print(f"svflash: {INTERRUPTED}", file=sys.stderr)
-        raise SystemExit(130) from None
+        _say_interrupted()
     values = [it.get("test_rmse") for it in metrics["iterations"] if it.get("test_rmse") is not None]
     return min(values) if values else None
+
+
+def _say_interrupted() -> None:
+    """A run the user interrupted: its one line (log and stderr), exit status 130."""
+    from svflash.errors import INTERRUPTED
+
+    log.error("%s", INTERRUPTED)
+    print(f"svflash: {INTERRUPTED}", file=sys.stderr)
+    raise SystemExit(130) from None
 
 
 def command_run(arguments: List[str]) -> int:
