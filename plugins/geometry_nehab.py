@@ -348,7 +348,8 @@ class NehabGeometry(Stage):
         edge = mean_edge_length(state.vertices, state.faces)
         offset = torch.zeros(state.num_vertices, dtype=state.dtype, device=state.device)
         gain = torch.zeros_like(offset)
-        within_hull = cfg.photometric_within_hull and informative_masks(capture.masks)
+        masks_informative = informative_masks(capture.masks)
+        within_hull = cfg.photometric_within_hull and masks_informative
         edges = unique_edges(state.faces) if cfg.photometric_smooth or cfg.photometric_aggregate else None
         compared = compared_rows(state.observations, state.num_vertices, state.shading_normals(), state.basis,
                                  state.weights, rows.weight, options.brdf_kwargs(), cfg.photometric_photos,
@@ -375,7 +376,7 @@ class NehabGeometry(Stage):
         moved = (gain > 0) & (offset != 0)
         positions = state.vertices + offset.unsqueeze(-1) * normals
         coverage = {}
-        if cfg.photometric_keep_silhouettes and informative_masks(capture.masks) and bool((offset != 0).any()):
+        if cfg.photometric_keep_silhouettes and masks_informative and bool((offset != 0).any()):
             positions, coverage = restore_lost_coverage(state.vertices, positions, state.faces, capture.masks,
                                                         capture.cameras.intrinsics, capture.cameras.world_to_camera)
             offset = torch.where((positions != state.vertices).any(-1), offset, torch.zeros_like(offset))

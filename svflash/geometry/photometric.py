@@ -30,7 +30,7 @@ from torch import Tensor
 
 from svflash.types import Capture, Observations
 
-__all__ = ["patch_offsets", "rank_within_groups", "smooth_offsets", "aggregate_costs", "outside_masks",
+__all__ = ["patch_offsets", "rank_within_groups", "smooth_offsets", "ring_average", "aggregate_costs", "outside_masks",
            "ComparedRows", "compared_rows", "photometric_costs", "candidate_costs", "best_offsets"]
 
 
@@ -63,12 +63,19 @@ def smooth_offsets(offset: Tensor, weight: Tensor, edges: Tensor, rounds: int) -
     weighted by ``weight`` ``(P,)`` (how much a vertex's photos agree, > 0), keeps the well-
     supported offsets and pulls the weak ones to their neighbours'. ``edges`` ``(E, 2)``.
     """
+    return ring_average(offset.unsqueeze(-1), weight, edges, rounds)[:, 0]
+
+
+def ring_average(values: Tensor, weight: Tensor, edges: Tensor, rounds: int) -> Tensor:
+    """``(P, D)`` ``values`` after ``rounds`` of a ``weight``-ed ``(P,)`` mean over each vertex
+    and its 1-ring (``edges`` ``(E, 2)``)."""
     from svflash.geometry.mesh import neighbour_mean
 
     for _ in range(int(rounds)):
-        mean, mass = neighbour_mean(offset.unsqueeze(-1), edges, weight)
-        offset = (weight * offset + mass * mean[:, 0]) / (weight + mass).clamp_min(1e-300)
-    return offset
+        mean, mass = neighbour_mean(values, edges, weight)
+        values = (weight.unsqueeze(-1) * values + mass.unsqueeze(-1) * mean) / (weight + mass).clamp_min(1e-300) \
+            .unsqueeze(-1)
+    return values
 
 
 def aggregate_costs(costs: Tensor, edges: Tensor, rounds: int) -> Tensor:
@@ -81,16 +88,11 @@ def aggregate_costs(costs: Tensor, edges: Tensor, rounds: int) -> Tensor:
     noise. A candidate that is +inf for a vertex (outside the hull) stays +inf for it and
     adds nothing to its neighbours'. ``edges`` ``(E, 2)``.
     """
-    from svflash.geometry.mesh import neighbour_mean
-
     allowed = torch.isfinite(costs)
     total = torch.where(allowed, costs, torch.zeros_like(costs))
     support = allowed.to(costs.dtype)
     ones = torch.ones(costs.shape[0], dtype=costs.dtype, device=costs.device)
-    both = torch.cat([total, support], dim=-1)                       # (P, 2T): one ring sum per round
-    for _ in range(int(rounds)):
-        ring, mass = neighbour_mean(both, edges, ones)
-        both = (both + mass.unsqueeze(-1) * ring) / (1 + mass.unsqueeze(-1))
+    both = ring_average(torch.cat([total, support], dim=-1), ones, edges, rounds)    # (P, 2T): one ring sum a round
     total, support = both.split(costs.shape[1], dim=-1)
     mean = total / support.clamp_min(1e-30)
     return torch.where(allowed, mean, torch.full_like(mean, math.inf))
@@ -109,12 +111,11 @@ def outside_masks(capture: Capture, points: Tensor, margin: int = 1) -> Tensor:
 class ComparedRows:
     """The (vertex, photo) rows a photo-consistency search compares, prepared once per mesh.
 
-    ``vertex``, ``photo`` ``(N,)`` long; ``weight`` ``(N,)`` the rows' weights; ``predicted``
-    ``(N, C)`` the model's radiance for each row; ``by_photo`` maps each photo index to the
-    positions of its rows in ``vertex`` (``(N_k,)`` long).
+    ``vertex`` ``(N,)`` long; ``weight`` ``(N,)`` the rows' weights; ``predicted`` ``(N, C)`` the
+    model's radiance for each row; ``by_photo`` maps each photo index to the positions of its
+    rows in ``vertex`` (``(N_k,)`` long).
     """
     vertex: Tensor
-    photo: Tensor
     weight: Tensor
     predicted: Tensor
     by_photo: Dict[int, Tensor]
@@ -151,8 +152,7 @@ def compared_rows(observations: Observations, count: int, shading_normals: Tenso
         if size:
             by_photo[k] = order[start:start + size]
         start += size
-    return ComparedRows(vertex=vertex, photo=photo, weight=row_weight[used], predicted=predicted[used],
-                        by_photo=by_photo)
+    return ComparedRows(vertex=vertex, weight=row_weight[used], predicted=predicted[used], by_photo=by_photo)
 
 
 def photometric_costs(capture: Capture, observations: Observations, vertices: Tensor, normals: Tensor,

@@ -25,7 +25,7 @@ from svflash.geometry.mesh import mean_edge_length, safe_normalize, vertex_norma
 from svflash.types import Capture, Observations
 
 __all__ = ["VisibilityOptions", "project_points", "flash_positions", "flash_irradiance",
-           "sample_bilinear", "visible_in_photo", "observe"]
+           "sample_bilinear", "sample_in_frame", "visible_in_photo", "observe"]
 
 
 @dataclass(frozen=True)
@@ -92,12 +92,13 @@ def interpolate_table(xs: Tensor, ys: Tensor, x: Tensor) -> Tensor:
     return ys[index - 1] * (1 - t) + ys[index] * t
 
 
-def sample_bilinear(image: Tensor, pixel: Tensor) -> Tensor:
-    """Bilinear samples of ``image`` ``(C, H, W)`` at ``pixel`` ``(N, 2)`` -> ``(N, C)``."""
+def sample_bilinear(image: Tensor, pixel: Tensor, padding: str = "border") -> Tensor:
+    """Bilinear samples of ``image`` ``(C, H, W)`` at ``pixel`` ``(N, 2)`` -> ``(N, C)``; beyond
+    the outermost pixel centres the edge value (``padding="border"``) or zero (``"zeros"``)."""
     height, width = image.shape[-2:]
     grid = torch.stack([2.0 * pixel[:, 0] / width - 1.0, 2.0 * pixel[:, 1] / height - 1.0], dim=-1)
     sampled = F.grid_sample(image.unsqueeze(0), grid.view(1, 1, -1, 2).to(image.dtype), mode="bilinear",
-                            padding_mode="border", align_corners=False)
+                            padding_mode=padding, align_corners=False)
     return sampled[0, :, 0, :].T
 
 
@@ -105,9 +106,7 @@ def sample_in_frame(image: Tensor, pixel: Tensor) -> Tensor:
     """Bilinear samples ``(N, C)`` of ``image`` ``(C, H, W)`` at ``pixel`` ``(N, 2)``: zero
     beyond the outermost pixel centres, NaN outside the frame."""
     height, width = image.shape[-2:]
-    grid = torch.stack([2 * pixel[:, 0] / width - 1, 2 * pixel[:, 1] / height - 1], dim=-1)
-    values = F.grid_sample(image[None], grid.view(1, 1, -1, 2).to(image.dtype), mode="bilinear",
-                           padding_mode="zeros", align_corners=False)[0, :, 0].T
+    values = sample_bilinear(image, pixel, padding="zeros")
     inside = (pixel[:, 0] >= 0) & (pixel[:, 0] < width) & (pixel[:, 1] >= 0) & (pixel[:, 1] < height)
     return torch.where(inside.unsqueeze(-1), values, torch.full_like(values, float("nan")))
 
