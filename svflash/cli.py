@@ -306,8 +306,7 @@ def _say_interrupted() -> None:
     from svflash.errors import INTERRUPTED
 
     log.error("%s", INTERRUPTED)
-    print(f"svflash: {INTERRUPTED}", file=sys.stderr)
-    raise SystemExit(130) from None
+    raise SystemExit(_interrupted("run")) from None
 
 
 def command_run(arguments: List[str]) -> int:
@@ -613,24 +612,35 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 0
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s] %(message)s", datefmt="%H:%M:%S")
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
-    from svflash.errors import UserError
+    from svflash.errors import InterruptWatch, UserError
     from svflash.io.outputs import describe_os_error
 
+    watch = InterruptWatch()  # every command: a Ctrl-C inside a C call (OpenGL via ctypes) is another exception
     try:
-        return HANDLERS[command](arguments)
-    except UserError as error:
-        return _fail(str(error))
-    except OSError as error:  # a path that cannot be written or read (full disk, read-only, ...)
-        return _fail(describe_os_error(error))
+        with watch:
+            return HANDLERS[command](arguments)
     except KeyboardInterrupt:
-        from svflash.errors import INTERRUPTED
-
-        print(f"svflash: {INTERRUPTED if command == 'run' else 'interrupted'}", file=sys.stderr)
-        return 130
+        return _interrupted(command)
+    except UserError as error:
+        return _interrupted(command) if watch.seen else _fail(str(error))
+    except OSError as error:  # a path that cannot be written or read (full disk, read-only, ...)
+        return _interrupted(command) if watch.seen else _fail(describe_os_error(error))
     except SystemExit as stop:  # a run's job has said its one line already (exit 2 or 130)
         if isinstance(stop.code, int) and not isinstance(stop.code, bool):
             return stop.code
         raise
+    except Exception:
+        if not watch.seen:
+            raise
+        return _interrupted(command)
+
+
+def _interrupted(command: str) -> int:
+    """A command the user interrupted: its one line on stderr, exit status 130."""
+    from svflash.errors import INTERRUPTED
+
+    print(f"svflash: {INTERRUPTED if command == 'run' else 'interrupted'}", file=sys.stderr)
+    return 130
 
 
 if __name__ == "__main__":

@@ -59,3 +59,25 @@ def test_a_plain_ctrl_c_still_raises_keyboard_interrupt_and_an_ignored_one_stays
         assert not watch.seen
     finally:
         signal.signal(signal.SIGINT, previous)
+
+
+def test_every_command_reports_a_ctrl_c_inside_a_c_call_as_an_interrupt(monkeypatch, capsys):
+    """The watch is around every command (svflash.cli.main), not only run's job: a command
+    whose OpenGL call receives the Ctrl-C exits 130 with its one line, no traceback; an error
+    without a signal still propagates."""
+    from svflash import cli
+
+    def interrupted_in_c(arguments):
+        function = _c_abs()
+        function.argtypes = [_SignalDuringConversion]
+        return function(-3)
+
+    def failing(arguments):
+        raise RuntimeError("a bug, not an interrupt")
+
+    monkeypatch.setitem(cli.HANDLERS, "plugins", interrupted_in_c)
+    assert cli.main(["plugins"]) == 130
+    assert capsys.readouterr().err.strip() == "svflash: interrupted"
+    monkeypatch.setitem(cli.HANDLERS, "plugins", failing)
+    with pytest.raises(RuntimeError, match="a bug"):
+        cli.main(["plugins"])
