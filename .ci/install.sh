@@ -10,7 +10,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python3}
 
-packages="libgl1 libopengl0 libegl1 libegl-mesa0 libgbm1 libgl1-mesa-dri libosmesa6 chromium"
+# blender + python3-numpy: the Blender import test of svflash export (tests/export, benchmarks/viewers.py)
+packages="libgl1 libopengl0 libegl1 libegl-mesa0 libgbm1 libgl1-mesa-dri libosmesa6 chromium blender python3-numpy"
 if command -v apt-get >/dev/null 2>&1; then
   missing=$(for p in $packages; do dpkg -s "$p" >/dev/null 2>&1 || echo "$p"; done)
   if [ -n "$missing" ]; then

@@ -2,16 +2,18 @@
 
 One mesh, one primitive: ``POSITION``, ``NORMAL`` (the mesh's smooth geometric normals),
 ``TANGENT`` (see :func:`svflash.export.bake.vertex_tangents`), ``TEXCOORD_0``, uint32
-indices. One material: ``baseColorTexture`` (sRGB PNG), ``metallicRoughnessTexture`` (linear
-PNG, G = roughness, B = metallic = 0), ``normalTexture`` (tangent space, linear PNG) and
-``KHR_materials_specular`` (``specularColorFactor`` scalar × ``specularColorTexture``, sRGB
-PNG: glTF's dielectric F0 is 0.04 times their product). Images are embedded in the binary
-chunk. The mapping from svflash's BRDF is documented in :mod:`svflash.export.pbr`.
+indices, in the exports' y-up frame (:mod:`svflash.export.frame`). One material:
+``baseColorTexture`` (sRGB PNG), ``metallicRoughnessTexture`` (linear PNG, G = roughness,
+B = metallic), ``normalTexture`` (tangent space, linear PNG) and, only where it helps,
+``KHR_materials_specular`` (``specularColorFactor`` 2 × ``specularColorTexture``, sRGB PNG:
+glTF's dielectric F0 is 0.04 times their product, so at most 0.08). Images are embedded in the
+binary chunk. The mapping from svflash's BRDF is documented in :mod:`svflash.export.pbr`.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 
@@ -27,16 +29,18 @@ class GltfTextures:
     """Linear float textures ``(H, W, ...)`` to encode (values in [0, 1] unless stated).
 
     Attributes:
-        base_colour: ``(H, W, 3)``. roughness: ``(H, W)``.
+        base_colour: ``(H, W, 3)``. roughness, metallic: ``(H, W)``.
         normal_tangent: ``(H, W, 3)`` unit vectors in [-1, 1].
-        specular_colour: ``(H, W, 3)`` F0 / (0.04 · specular_factor).
-        specular_factor: the scalar ``specularColorFactor`` (may exceed 1).
+        specular_colour: ``(H, W, 3)`` dielectric F0 / (0.04 · specular_factor), or None: no
+            KHR_materials_specular (the dielectric F0 is glTF's 0.04).
+        specular_factor: the scalar ``specularColorFactor`` (None without the extension).
     """
     base_colour: np.ndarray
     roughness: np.ndarray
+    metallic: np.ndarray
     normal_tangent: np.ndarray
-    specular_colour: np.ndarray
-    specular_factor: float
+    specular_colour: Optional[np.ndarray] = None
+    specular_factor: Optional[float] = None
 
 
 class _Blob:
@@ -100,21 +104,23 @@ def write_glb(path: str | Path, vertices: np.ndarray, faces: np.ndarray, normals
     gltf.samplers.append(Sampler(magFilter=LINEAR, minFilter=LINEAR_MIPMAP_LINEAR, wrapS=CLAMP_TO_EDGE,
                                  wrapT=CLAMP_TO_EDGE))
     height, width = textures.roughness.shape
-    packed = np.stack([np.ones((height, width)), textures.roughness, np.zeros((height, width))], axis=-1)
+    packed = np.stack([np.ones((height, width)), textures.roughness, textures.metallic], axis=-1)
     base = _texture(gltf, blob, encode_png(textures.base_colour, srgb=True))
     metallic_roughness = _texture(gltf, blob, encode_png(packed, srgb=False))
     normal = _texture(gltf, blob, encode_png(0.5 * textures.normal_tangent + 0.5, srgb=False))
-    specular = _texture(gltf, blob, encode_png(textures.specular_colour, srgb=True))
+    extensions = {}
+    if textures.specular_colour is not None:
+        specular = _texture(gltf, blob, encode_png(textures.specular_colour, srgb=True))
+        extensions = {"KHR_materials_specular": {
+            "specularFactor": 1.0, "specularColorFactor": [float(textures.specular_factor)] * 3,
+            "specularColorTexture": {"index": specular}}}
     gltf.materials.append(Material(
         name="svflash",
-        pbrMetallicRoughness=PbrMetallicRoughness(baseColorTexture=TextureInfo(index=base), metallicFactor=0.0,
+        pbrMetallicRoughness=PbrMetallicRoughness(baseColorTexture=TextureInfo(index=base), metallicFactor=1.0,
                                                   roughnessFactor=1.0,
                                                   metallicRoughnessTexture=TextureInfo(index=metallic_roughness)),
-        normalTexture=NormalMaterialTexture(index=normal, scale=1.0),
-        extensions={"KHR_materials_specular": {
-            "specularFactor": 1.0, "specularColorFactor": [float(textures.specular_factor)] * 3,
-            "specularColorTexture": {"index": specular}}}))
-    gltf.extensionsUsed = ["KHR_materials_specular"]
+        normalTexture=NormalMaterialTexture(index=normal, scale=1.0), extensions=extensions))
+    gltf.extensionsUsed = list(extensions)
     gltf.meshes.append(Mesh(name="svflash", primitives=[Primitive(attributes=attributes, indices=indices,
                                                                   material=0)]))
     gltf.nodes.append(Node(mesh=0, name="svflash"))

@@ -19,14 +19,25 @@ fit and measure as per basis), so a vertex dominated by one basis gets that basi
 summary reports this per-vertex error (mean, 95th percentile, max) beside the error of the
 plain linear blend ``α = Σ_b w_b α_b, k = Σ_b w_b k_b`` of the basis fits, for comparison.
 
-**glTF mapping** (KHR_materials_specular, a dielectric, metallic = 0):
+**glTF mapping** (metallic-roughness; KHR_materials_specular only where it helps):
 ``roughness = sqrt(α_v)`` (glTF's α = roughness²); the Fresnel reflectance at normal
 incidence ``F0 = k_v`` for ``fresnel: constant`` (F = 1 in svflash: ρs absorbs F), or
-``k_v·((η-1)/(η+1))²`` for ``fresnel: schlick``; since glTF's dielectric F0 is
-``0.04·specularColorFactor·specularColorTexture`` (ior 1.5), the colour
-``F0/0.04`` is split into a scalar factor (its maximum) and a [0, 1] texture. glTF's
-``fresnel_mix`` scales the diffuse lobe by ``1 - F``, so ``baseColor = ρd/(1 - F0)``, exact at
-v·h = 1 (the flash next to the lens), clipped to 1.
+``k_v·((η-1)/(η+1))²`` for ``fresnel: schlick``. glTF mixes a dielectric and a metal by
+``metallic`` m: the diffuse colour is ``(1 - m)·b`` (b = baseColor), scaled by ``1 - F`` (its
+``fresnel_mix``), and ``F0 = m·b + (1 - m)·s`` with s the dielectric F0 (0.04 in core glTF;
+``0.04·specularColorFactor·specularColorTexture`` with KHR_materials_specular, kept <= 0.08
+here). ``metallic_parameters`` chooses, per texel, the m of a 201-step grid in [0, 1] whose
+least-squares b (and s) best match svflash's diffuse albedo ρd and F0 at v·h = 1 (the flash next
+to the lens), both in albedo units: ``error = (|(1-s)(1-m)b - ρd|² + |F0' - F0|²) /
+(|ρd|² + |F0|²)`` with ``F0' = m·b + (1-m)·s`` (glTF's fresnel_mix takes the dielectric's F from
+its diffuse; the metal has none). So a conductor-like BRDF (high, coloured F0 over little diffuse) maps to
+m = 1, b = F0; a dielectric with F0 <= 0.04 (0.08 with the extension) to m = 0, b = ρd/(1-s);
+a strong white specular over a diffuse colour to a partial m (every viewer mixes the two
+lobes linearly by m, so it reads the same everywhere). The extension is written only when it
+lowers the mean error over the texture by more than ``SPECULAR_EXTENSION_GAIN`` (coloured or
+weak dielectric F0); without it no viewer has to convert it (Blender's importer turns it into
+its own Specular/Specular Tint, lossily). The export summary reports the error per basis and
+over the texture.
 
 **Specular albedo** (the EXR map): ``Σ_b w_b ∫_{θh ≤ cutoff} s_b(θh) cos θh dω_h``, the
 cosine-weighted hemispherical integral of the tabulated lobe (= ρs for an untruncated
@@ -43,11 +54,15 @@ import torch
 
 from svflash.brdf.ndf import evaluate_ndf, ggx_ndf
 
-__all__ = ["GgxFit", "QUADRATURE_POINTS", "DIELECTRIC_F0", "lobe_quadrature", "table_values", "fit_lobes",
-           "fit_basis", "fit_vertices", "linear_blend_error", "specular_albedo", "gltf_parameters"]
+__all__ = ["GgxFit", "QUADRATURE_POINTS", "DIELECTRIC_F0", "MAX_DIELECTRIC_F0", "SPECULAR_EXTENSION_GAIN",
+           "lobe_quadrature", "table_values", "fit_lobes", "fit_basis", "fit_vertices", "linear_blend_error",
+           "specular_albedo", "gltf_parameters", "metallic_parameters"]
 
 QUADRATURE_POINTS = 512
 DIELECTRIC_F0 = 0.04  # glTF's F0 of a dielectric with ior 1.5
+MAX_DIELECTRIC_F0 = 0.08  # the largest dielectric F0 written with KHR_materials_specular (specularColorFactor 2)
+SPECULAR_EXTENSION_GAIN = 0.01  # mean mapping error the extension must save to be written
+METALLIC_STEPS = 201
 ALPHA_RANGE = (1e-3, 1.0)
 ALPHA_GRID = 256
 VERTEX_POINTS, VERTEX_GRID = 128, 96  # cheaper per-vertex fits (parabolic refinement keeps α precise)
@@ -213,3 +228,65 @@ def gltf_parameters(diffuse: np.ndarray, colour: np.ndarray, alpha: np.ndarray, 
     f0 = np.clip(colour * scale, 0.0, 1.0)
     base = diffuse / np.maximum(1.0 - f0, 1e-3)
     return {"base_colour": np.clip(base, 0.0, 1.0), "roughness": np.sqrt(np.clip(alpha, 0.0, 1.0)), "f0": f0}
+
+
+def _metallic_candidates(diffuse: np.ndarray, f0: np.ndarray, metallic: np.ndarray, free_dielectric: bool):
+    """For each point (``diffuse``, ``f0`` ``(N, 3)``) and each candidate ``metallic`` (``(G,)``
+    for all points, or ``(N, G)`` per point): base colour ``(N, G, 3)``, dielectric F0
+    ``(N, G, 3)`` and relative error ``(N, G)`` (module docstring)."""
+    m = (metallic[None, :] if metallic.ndim == 1 else metallic)[..., None]
+    rho, k = diffuse[:, None, :], f0[:, None, :]
+    dielectric = np.full(np.broadcast_shapes(rho.shape, m.shape), DIELECTRIC_F0)
+    if free_dielectric:   # first guess from the diffuse equation with s = 0.04
+        first = np.clip(rho / np.maximum((1.0 - DIELECTRIC_F0) * (1.0 - m), 1e-12), 0.0, 1.0)
+        dielectric = np.clip((k - m * first) / np.maximum(1.0 - m, 1e-12), 0.0, MAX_DIELECTRIC_F0)
+    # least squares of the two linear equations in b: (1-s)(1-m)·b = ρd, m·b = F0 - (1-m)·s
+    diffuse_scale = (1.0 - dielectric) * (1.0 - m)
+    target = k - (1.0 - m) * dielectric
+    base = np.clip((diffuse_scale * rho + m * target) / np.maximum(diffuse_scale ** 2 + m ** 2, 1e-12), 0.0, 1.0)
+    if free_dielectric:
+        dielectric = np.clip((k - m * base) / np.maximum(1.0 - m, 1e-12), 0.0, MAX_DIELECTRIC_F0)
+    achieved = m * base + (1.0 - m) * dielectric
+    residual = ((((1.0 - dielectric) * (1.0 - m) * base - rho) ** 2).sum(-1) + ((achieved - k) ** 2).sum(-1))
+    scale = (rho ** 2).sum(-1) + (k ** 2).sum(-1)
+    return base, dielectric, residual / np.maximum(scale, 1e-12)
+
+
+def metallic_parameters(diffuse: np.ndarray, f0: np.ndarray, free_dielectric: bool = False,
+                        steps: int = METALLIC_STEPS, chunk: int = 65536) -> dict:
+    """glTF metallic-roughness values that best reproduce svflash's diffuse albedo and F0 at
+    v·h = 1 (module docstring), per point.
+
+    The best of ``steps`` evenly spaced metallic values in [0, 1] is found coarse to fine
+    (every ``sqrt(steps)``-th value, then the values around the best of those), which finds the
+    grid's best value wherever the error is unimodal in m.
+
+    Args:
+        diffuse: ``(..., 3)`` ρd; f0: ``(..., 3)`` F0 in [0, 1] (``gltf_parameters``' f0);
+        free_dielectric: the dielectric F0 may vary in [0, 0.08] per channel
+            (KHR_materials_specular); else it is glTF's 0.04.
+    Returns:
+        ``base_colour (..., 3)``, ``metallic (...)``, ``dielectric_f0 (..., 3)`` and the relative
+        ``error (...)``, all in [0, 1].
+    """
+    shape = np.shape(diffuse)[:-1]
+    flat_diffuse = np.reshape(np.clip(diffuse, 0.0, None), (-1, 3)).astype(np.float64)
+    flat_f0 = np.reshape(np.clip(f0, 0.0, 1.0), (-1, 3)).astype(np.float64)
+    stride = max(1, int(round(math.sqrt(steps - 1))))
+    coarse = np.arange(0, steps, stride)
+    parts = {"base_colour": [], "metallic": [], "dielectric_f0": [], "error": []}
+    for start in range(0, len(flat_diffuse), chunk):
+        rho, k = flat_diffuse[start:start + chunk], flat_f0[start:start + chunk]
+        rows = np.arange(len(rho))
+        _, _, error = _metallic_candidates(rho, k, coarse / (steps - 1), free_dielectric)
+        centre = coarse[np.argmin(error, axis=1)]                                  # (N,) grid index
+        fine = np.clip(centre[:, None] + np.arange(-stride, stride + 1), 0, steps - 1)    # (N, 2 stride + 1)
+        base, dielectric, error = _metallic_candidates(rho, k, fine / (steps - 1), free_dielectric)
+        best = np.argmin(error, axis=1)
+        parts["base_colour"].append(base[rows, best])
+        parts["metallic"].append(fine[rows, best] / (steps - 1))
+        parts["dielectric_f0"].append(dielectric[rows, best])
+        parts["error"].append(error[rows, best])
+    joined = {key: np.concatenate(values) if values else np.zeros((0, 3) if key in ("base_colour", "dielectric_f0")
+                                                                   else (0,)) for key, values in parts.items()}
+    return {key: value.reshape(shape + value.shape[1:]) for key, value in joined.items()}

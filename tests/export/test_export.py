@@ -3,6 +3,8 @@ the Khronos glTF-Validator on every glb, and a three.js render of the glb in hea
 Chromium against svflash's own render of the same view and light."""
 import json
 import math
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +16,9 @@ from svflash.io.images import read_image
 from svflash.io.result import load_mesh, load_result, save_result
 
 from .browser import render_glb_threejs, validate_gltf
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "benchmarks"))
+from viewers import blender_available, in_export_frame, render_glb_blender  # noqa: E402 (benchmarks/viewers.py)
 
 RESOLUTION = 256
 RENDER_SIZE = 256
@@ -61,7 +66,8 @@ def test_files_and_their_relations(scene):
     assert sorted(summary["files"]) == sorted(
         [f"textures/{n}.exr" for n in ("diffuse_albedo", "specular_albedo", "normal_tangent", "normal_object",
                                        "roughness", "weight_0", "weight_1")]
-        + ["basis_brdfs.json", "mesh_uv.obj", "model.glb", "mesh.ply"])
+        + [f"textures/{n}.png" for n in ("base_colour", "metallic", "roughness", "normal_tangent")]
+        + ["basis_brdfs.json", "mesh_uv.obj", "mesh_uv.mtl", "model.glb", "mesh.ply"])
     weights = np.stack([read_image(out / f"textures/weight_{b}.exr")[..., 0] for b in range(2)], axis=-1)
     diffuse = read_image(out / "textures/diffuse_albedo.exr")
     normals = read_image(out / "textures/normal_object.exr")
@@ -78,8 +84,60 @@ def test_files_and_their_relations(scene):
     # synth makes GGX bases with roughness geomspace(0.12, 0.45): the fit finds them
     assert [f["alpha"] for f in summary["basis_fits"]] == pytest.approx([0.12, 0.45], rel=0.01)
     ply = load_mesh(out / "mesh.ply")
+    rotation = np.array(summary["frame"]["rotation"])
     np.testing.assert_allclose(ply["weights"], state.weights.numpy(), atol=1e-6)
-    np.testing.assert_allclose(ply["normals"], state.normals.numpy(), atol=1e-6)
+    np.testing.assert_allclose(ply["normals"], state.normals.numpy() @ rotation.T, atol=1e-6)
+
+
+def export_positions(out):
+    """Vertex positions of each export (glb, OBJ, PLY) as numpy arrays."""
+    import trimesh
+
+    return {"glb": np.asarray(trimesh.load(out / "model.glb", process=False, force="mesh").vertices),
+            "obj": np.asarray(trimesh.load(out / "mesh_uv.obj", process=False, force="mesh").vertices),
+            "ply": load_mesh(out / "mesh.ply")["vertices"]}
+
+
+@pytest.mark.parametrize("up", [None, [0.0, -1.0, 0.0], [1.0, 2.0, 2.0]])
+def test_every_export_is_y_up_in_one_frame(scene, tmp_path, up):
+    """glTF is y up: the capture's up (+z unless up= says otherwise) becomes +y in the glb, the
+    OBJ and the PLY alike (each vertex is the rotated capture vertex, none mirrored)."""
+    from scipy.spatial import cKDTree
+
+    if up is None:
+        out, summary, axis = scene["out"], scene["summary"], np.array([0.0, 0.0, 1.0])
+    else:
+        out = tmp_path / "out"
+        assert main(["export", f"result={scene['result']}", f"out={out}", "resolution=64", "progress=false",
+                     f"up=[{','.join(map(str, up))}]", f"json={tmp_path / 'summary.json'}"]) == 0
+        summary, axis = json.loads((tmp_path / "summary.json").read_text()), np.array(up) / np.linalg.norm(up)
+    state, _ = load_result(scene["result"], dtype=torch.float64)
+    world = state.vertices.numpy()
+    rotation = np.array(summary["frame"]["rotation"])
+    np.testing.assert_allclose(rotation @ rotation.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(rotation) == pytest.approx(1.0)
+    np.testing.assert_allclose(rotation @ axis, [0.0, 1.0, 0.0], atol=1e-12)
+    if up is None:  # the default: (x, y, z) -> (x, z, -y), as Blender's glTF exporter writes
+        np.testing.assert_allclose(rotation, [[1, 0, 0], [0, 0, 1], [0, -1, 0]], atol=1e-12)
+    expected = world @ rotation.T
+    for name, positions in export_positions(out).items():
+        distance, _ = cKDTree(expected).query(positions)
+        assert distance.max() < 1e-5 * np.ptp(expected), name
+        # the highest point along the capture's up is the highest along the export's +y
+        assert positions[:, 1].max() == pytest.approx((world @ axis).max(), abs=1e-5 * np.ptp(expected)), name
+
+
+def test_obj_names_its_material_and_textures(scene):
+    out = scene["out"]
+    lines = (out / "mesh_uv.obj").read_text().splitlines()
+    assert "mtllib mesh_uv.mtl" in lines and "usemtl svflash" in lines
+    assert lines.index("usemtl svflash") < next(i for i, line in enumerate(lines) if line.startswith("f "))
+    material = (out / "mesh_uv.mtl").read_text().splitlines()
+    assert "newmtl svflash" in material
+    maps = {line.split()[0]: line.split()[-1] for line in material if line.startswith(("map_", "norm"))}
+    assert set(maps) == {"map_Kd", "map_Pr", "map_Pm", "norm", "map_Bump"}
+    for name in maps.values():
+        assert (out / name).is_file(), name
 
 
 def test_obj_uvs_are_the_glb_uvs_flipped(scene):
@@ -122,7 +180,9 @@ def psnr(image, reference, mask):
     return 20 * math.log10(reference[mask].max() / error)
 
 
-def test_threejs_render_matches_svflash(scene):
+def photo_view(scene):
+    """Photo THREEJS_VIEW's camera at RENDER_SIZE with its flash: svflash's render of the result
+    and the camera and light in the exports' frame, for a viewer to render the glb."""
     from svflash.render.shade import flash_light
 
     capture, k = scene["capture"], THREEJS_VIEW
@@ -132,9 +192,18 @@ def test_threejs_render_matches_svflash(scene):
     light = flash_light(capture, k)
     state, _ = load_result(scene["result"], dtype=torch.float64)
     reference, covered = render_svflash(state, intrinsics, world_to_camera, light)
-    distance = float(np.linalg.norm(np.linalg.inv(world_to_camera.numpy())[:3, 3]))
-    three = render_glb_threejs(scene["out"] / "model.glb", intrinsics.numpy(), world_to_camera.numpy(), RENDER_SIZE,
-                               RENDER_SIZE, light.position.numpy(), light.intensity.numpy(), 0.5 * distance,
+    camera, light_position = in_export_frame(np.array(scene["summary"]["frame"]["rotation"]), world_to_camera.numpy(),
+                                             light.position.numpy())
+    return {"state": state, "intrinsics": intrinsics, "world_to_camera": world_to_camera, "light": light,
+            "reference": reference, "covered": covered, "camera": camera, "light_position": light_position,
+            "distance": float(np.linalg.norm(np.linalg.inv(world_to_camera.numpy())[:3, 3]))}
+
+
+def test_threejs_render_matches_svflash(scene):
+    view = photo_view(scene)
+    reference, covered, distance = view["reference"], view["covered"], view["distance"]
+    three = render_glb_threejs(scene["out"] / "model.glb", view["intrinsics"].numpy(), view["camera"], RENDER_SIZE,
+                               RENDER_SIZE, view["light_position"], view["light"].intensity.numpy(), 0.5 * distance,
                                2 * distance)
     mask = binary_erosion(covered & (three[..., 3] > 0))
     assert mask.sum() > 0.9 * binary_erosion(covered).sum()  # same silhouette: camera and pose agree
@@ -142,7 +211,8 @@ def test_threejs_render_matches_svflash(scene):
     print(f"three.js vs svflash: PSNR {score:.2f} dB over {mask.sum()} pixels")
     assert score > PSNR_TOLERANCE_DB
     # the normal map carries the shading normals: without them svflash's render is farther away
-    flat, _ = render_svflash(state.replace(normals=None), intrinsics, world_to_camera, light)
+    flat, _ = render_svflash(view["state"].replace(normals=None), view["intrinsics"], view["world_to_camera"],
+                             view["light"])
     assert psnr(three[..., :3], flat, mask) < score - 3.0
 
 
@@ -153,3 +223,26 @@ def test_user_errors_exit_2(tmp_path, capsys):
     assert "format" in capsys.readouterr().err
     assert main(["export", f"result={tmp_path}", f"out={tmp_path / 'o'}", "resolution=3"]) == 2
     assert "resolution=3 is out of range" in capsys.readouterr().err
+
+
+BLENDER_PSNR_DB = 30.0  # issue 16's target for Blender 3.4 (Debian's package), measured in the notes
+
+
+def test_blender_render_matches_svflash(scene):
+    """The glb imported by Blender's own glTF importer (headless, Cycles) and rendered from a
+    photo's camera with a point light at the flash: within BLENDER_PSNR_DB of svflash's render
+    of the result, and the importer prints no warning."""
+    if not blender_available():
+        pytest.skip("blender is not installed (Debian's package; .ci/install.sh installs it)")
+    view = photo_view(scene)
+    reference, covered, distance = view["reference"], view["covered"], view["distance"]
+    image, log = render_glb_blender(scene["out"] / "model.glb", view["intrinsics"].numpy(), view["camera"],
+                                    RENDER_SIZE, RENDER_SIZE, view["light_position"], view["light"].intensity.numpy(),
+                                    0.1 * distance, 10 * distance)
+    warnings = [line for line in log.splitlines() if "warning" in line.lower() or "error" in line.lower()]
+    assert not warnings, "\n".join(warnings)
+    mask = binary_erosion(covered & (image[..., 3] > 0.99))
+    assert mask.sum() > 0.9 * binary_erosion(covered).sum()  # same silhouette: camera, pose and frame agree
+    score = psnr(image[..., :3], reference, mask)
+    print(f"Blender vs svflash: PSNR {score:.2f} dB over {mask.sum()} pixels")
+    assert score > BLENDER_PSNR_DB

@@ -86,3 +86,60 @@ def test_gltf_parameters_closed_form(fresnel, scale):
     np.testing.assert_allclose(values["f0"], colour * scale)
     np.testing.assert_allclose(values["base_colour"], diffuse / (1 - colour * scale))
     np.testing.assert_allclose(values["roughness"], [0.5])
+
+
+def glTF_errors(diffuse, f0, base, metallic, dielectric):
+    """The mapping's relative error, written out from glTF's definitions (pbr's module docstring):
+    diffuse (1-s)(1-m)b at v·h = 1, F0 = m·b + (1-m)·s."""
+    m = np.asarray(metallic)[..., None]
+    rendered_diffuse = (1 - dielectric) * (1 - m) * base
+    rendered_f0 = m * base + (1 - m) * dielectric
+    residual = ((rendered_diffuse - diffuse) ** 2).sum(-1) + ((rendered_f0 - f0) ** 2).sum(-1)
+    return residual / ((diffuse ** 2).sum(-1) + (f0 ** 2).sum(-1))
+
+
+def test_metallic_parameters_closed_forms():
+    from svflash.export.pbr import metallic_parameters
+
+    # a dielectric with glTF's F0: metallic 0, base = ρd / (1 - 0.04), exact
+    plastic = metallic_parameters(np.array([[0.5, 0.2, 0.1]]), np.full((1, 3), 0.04))
+    assert plastic["metallic"][0] == 0.0 and plastic["error"][0] < 1e-12
+    np.testing.assert_allclose(plastic["base_colour"][0], np.array([0.5, 0.2, 0.1]) / 0.96)
+    # a conductor (no diffuse, coloured F0): metallic 1, base = F0, exact
+    copper = metallic_parameters(np.zeros((1, 3)), np.array([[0.95, 0.64, 0.54]]))
+    assert copper["metallic"][0] == 1.0 and copper["error"][0] < 1e-12
+    np.testing.assert_allclose(copper["base_colour"][0], [0.95, 0.64, 0.54])
+    # grey diffuse under a strong grey specular: a partial metallic explains both exactly
+    grey = metallic_parameters(np.full((1, 3), 0.3), np.full((1, 3), 0.33))
+    assert 0.2 < grey["metallic"][0] < 0.6 and grey["error"][0] < 1e-4
+    # with KHR_materials_specular a weak or coloured dielectric F0 is matched; core glTF cannot
+    weak = [metallic_parameters(np.array([[0.4, 0.4, 0.4]]), np.array([[0.01, 0.02, 0.06]]), free)
+            for free in (False, True)]
+    assert weak[1]["error"][0] < 1e-9 < weak[0]["error"][0]
+    np.testing.assert_allclose(weak[1]["dielectric_f0"][0], [0.01, 0.02, 0.06])
+
+
+@pytest.mark.parametrize("free", [False, True])
+def test_metallic_parameters_against_scipy(free):
+    """The grid search's error is its parameters' own error (recomputed from glTF's definitions)
+    and within the grid's resolution of L-BFGS-B from several starts over (m, b, s) per point."""
+    from scipy.optimize import minimize
+
+    from svflash.export.pbr import DIELECTRIC_F0, MAX_DIELECTRIC_F0, metallic_parameters
+
+    rng = np.random.default_rng(3)
+    diffuse = rng.uniform(0.0, 0.8, (24, 3)) * rng.uniform(0, 1, (24, 1))
+    f0 = rng.uniform(0.0, 1.0, (24, 3)) ** 2
+    values = metallic_parameters(diffuse, f0, free)
+    recomputed = glTF_errors(diffuse, f0, values["base_colour"], values["metallic"], values["dielectric_f0"])
+    np.testing.assert_allclose(values["error"], recomputed, atol=1e-12)
+    if not free:
+        np.testing.assert_allclose(values["dielectric_f0"], DIELECTRIC_F0)
+    for index in range(len(diffuse)):
+        def error(x):
+            s = x[4:] if free else np.full(3, DIELECTRIC_F0)
+            return glTF_errors(diffuse[index], f0[index], x[1:4], x[0], s)
+        bounds = [(0, 1)] * 4 + ([(0, MAX_DIELECTRIC_F0)] * 3 if free else [])
+        best = min(minimize(error, np.r_[m, np.full(3, 0.5), np.full(3 if free else 0, 0.04)], bounds=bounds,
+                            method="L-BFGS-B").fun for m in (0.0, 0.25, 0.5, 0.75, 1.0))
+        assert values["error"][index] <= best + 3e-3, index
