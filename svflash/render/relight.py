@@ -30,13 +30,14 @@ from svflash.errors import UserError
 from svflash.geometry.mesh import face_normals, safe_normalize
 from svflash.reflectance import tangent_frames
 from svflash.render.shade import (BrdfOptions, PointLight, SurfacePoints, box_downsample, check_supersample, pixel_rays,
-                                  supersampled_camera, visible_surface)
+                                  point_light_rays, shade_direct, supersampled_camera, visible_surface)
 from svflash.types import State, camera_centres
 
 __all__ = ["DirectionalLight", "EnvironmentMap", "EnvmapSampler", "LightsError", "Light", "envmap_frame",
            "load_envmap", "pixel_directions", "uv_to_direction", "direction_to_uv", "lookup_envmap",
-           "build_sampler", "sample_envmap", "envmap_pdf", "cosine_hemisphere", "sample_uniforms", "ShadowCaster",
-           "estimate_envmap", "shade_surface", "render_relit", "luminance", "headlight", "lights_from_json",
+           "build_sampler", "sample_envmap", "envmap_pdf", "envmap_pdf_and_radiance", "cosine_hemisphere",
+           "sample_uniforms", "ShadowCaster", "blend_basis", "evaluate_tables", "draw_directions", "estimate_envmap",
+           "map_on_threads", "shade_surface", "render_relit", "luminance", "headlight", "lights_from_json",
            "point_lights_from_json"]
 
 LUMINANCE = (0.2126, 0.7152, 0.0722)  # Rec. 709
@@ -242,54 +243,84 @@ def _solid_angle_density(env: EnvironmentMap, probability: Tensor, v: Tensor) ->
 
 def envmap_pdf(env: EnvironmentMap, sampler: EnvmapSampler, directions: Tensor) -> Tensor:
     """Solid-angle density ``(N,)`` with which :func:`sample_envmap` draws ``directions`` ``(N, 3)``."""
+    return envmap_pdf_and_radiance(env, sampler, directions)[0]
+
+
+def envmap_pdf_and_radiance(env: EnvironmentMap, sampler: EnvmapSampler, directions: Tensor) -> tuple[Tensor, Tensor]:
+    """:func:`envmap_pdf` ``(N,)`` and the radiance ``(N, C)`` along ``directions`` ``(N, 3)``
+    (as :func:`lookup_envmap`), from one look-up of their pixels."""
     uv = direction_to_uv(env, directions.to(torch.float64))
     rows, cols = _uv_to_pixel(env, uv)
-    return _solid_angle_density(env, sampler.probability[rows, cols], uv[:, 1]).to(directions)
+    density = _solid_angle_density(env, sampler.probability[rows, cols], uv[:, 1]).to(directions)
+    return density, env.radiance[:, rows, cols].T.to(directions)
 
 
 class ShadowCaster:
-    """Shadow rays against one mesh with trimesh's embree intersector.
+    """Shadow rays against one mesh, as batched embree occlusion queries (embreex, the
+    library under trimesh's embree intersector): any number of rays in one call, split over
+    ``threads`` (embree runs without the GIL), each stopping at its first blocker.
 
     Args:
         vertices: ``(P, 3)``; faces: ``(F, 3)``.
         offset: how far rays start off the surface, along its geometric normal (scene units;
             default 1e-4 of the bounding-box diagonal).
+        threads: parallel queries (default ``torch.get_num_threads()``).
     """
 
-    def __init__(self, vertices: Tensor, faces: Tensor, offset: Optional[float] = None):
-        import trimesh
-        from trimesh.ray.ray_pyembree import RayMeshIntersector
+    def __init__(self, vertices: Tensor, faces: Tensor, offset: Optional[float] = None,
+                 threads: Optional[int] = None):
+        from embreex import rtcore_scene
+        from embreex.mesh_construction import TriangleMesh
 
         vertices_np = vertices.detach().cpu().double().numpy()
-        self._mesh = trimesh.Trimesh(vertices_np, faces.detach().cpu().numpy(), process=False)
-        self._intersector = RayMeshIntersector(self._mesh)
-        diagonal = float(np.linalg.norm(vertices_np.max(0) - vertices_np.min(0)))
+        low, high = vertices_np.min(0), vertices_np.max(0)
+        self._centre = 0.5 * (low + high)  # embree is float32: query about the mesh's own centre
+        self._scene = rtcore_scene.EmbreeScene()
+        TriangleMesh(scene=self._scene, vertices=(vertices_np - self._centre).astype(np.float32),
+                     indices=faces.detach().cpu().numpy().astype(np.int32))
+        self._scene.run(np.zeros((1, 3), np.float32), np.ones((1, 3), np.float32) / math.sqrt(3), query="OCCLUDED")
+        diagonal = float(np.linalg.norm(high - low))
         self.offset = 1e-4 * diagonal if offset is None else offset
+        self.threads = max(1, torch.get_num_threads() if threads is None else int(threads))
 
     def origins(self, points: Tensor, geometric_normals: Tensor, directions: Tensor) -> Tensor:
         """Ray starts ``(N, 3)``: ``points`` moved off the surface to the side ``directions`` leave by."""
         side = torch.sign((geometric_normals * directions).sum(-1, keepdim=True))
         return points + self.offset * side * geometric_normals
 
+    def blocked(self, origins: np.ndarray, directions: np.ndarray, limits: np.ndarray) -> np.ndarray:
+        """``(N,)`` bool: the ray from each of ``origins`` ``(N, 3)`` (world frame) along unit
+        ``directions`` ``(N, 3)`` meets the mesh within ``limits`` ``(N,)`` (inf: at any distance;
+        numpy arrays of any float type, queried in float32)."""
+        origins = np.ascontiguousarray(origins - self._centre, dtype=np.float32)
+        directions = np.ascontiguousarray(directions, dtype=np.float32)
+        limits = np.ascontiguousarray(np.maximum(limits, 0.0), dtype=np.float32)  # embree: tfar < 0 reads as blocked
+        parts = np.array_split(np.arange(len(origins)), self.threads) if len(origins) >= 1 << 15 else [None]
+
+        def query(part):
+            index = slice(None) if part is None else slice(part[0], part[-1] + 1)
+            return self._scene.run(origins[index], directions[index], dists=limits[index], query="OCCLUDED") != -1
+
+        if len(parts) == 1:
+            return query(parts[0])
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(len(parts)) as pool:
+            return np.concatenate(list(pool.map(query, parts)))
+
     def visible(self, points: Tensor, geometric_normals: Tensor, directions: Tensor,
                 distances: Optional[Tensor] = None) -> Tensor:
-        """``(N,)`` bool: nothing blocks the ray from each point along ``directions`` ``(N, 3)``
+        """``(N,)`` bool: nothing blocks the ray from each point along unit ``directions`` ``(N, 3)``
         (up to ``distances`` ``(N,)`` when given, e.g. a point light's distance)."""
         if len(points) == 0:
             return torch.zeros(0, dtype=torch.bool, device=points.device)
-        origins = self.origins(points, geometric_normals, directions).detach().cpu().double().numpy()
-        rays = directions.detach().cpu().double().numpy()
+        origins = self.origins(points, geometric_normals, directions).detach().cpu().numpy()
+        rays = directions.detach().cpu().numpy()
         if distances is None:
-            blocked = self._intersector.intersects_any(origins, rays)
-            return torch.as_tensor(~blocked, device=points.device)
-        triangles, ray_ids, locations = self._intersector.intersects_id(origins, rays, multiple_hits=False,
-                                                                         return_locations=True)
-        visible = np.ones(len(origins), dtype=bool)
-        if len(ray_ids):
-            hit_distance = np.linalg.norm(locations - origins[ray_ids], axis=-1)
-            limit = distances.detach().cpu().double().numpy()[ray_ids] - self.offset
-            visible[ray_ids[hit_distance < limit]] = False
-        return torch.as_tensor(visible, device=points.device)
+            limits = np.full(len(origins), np.inf, np.float32)
+        else:
+            limits = distances.detach().cpu().double().numpy() - self.offset
+        return torch.as_tensor(~self.blocked(origins, rays, limits), device=points.device)
 
 
 def cosine_hemisphere(normal: Tensor, uniforms: Tensor) -> Tensor:
@@ -319,6 +350,65 @@ def sample_uniforms(count: int, samples: int, generator: Optional[torch.Generato
     return (points.unsqueeze(0) + shift) % 1.0
 
 
+def blend_basis(basis: Tensor, weights: Tensor) -> Tensor:
+    """Each point's own BRDF table ``(N, M + 1, C)`` (diffuse, then the NDF nodes), the basis
+    ``(B, C, M + 1)`` blended by ``weights`` ``(N, B)``: the BRDF is linear in its table, so
+    evaluating it costs one table's lookups per sample instead of B."""
+    return torch.einsum("nb,bcm->nmc", weights, basis)
+
+
+def evaluate_tables(tables: Tensor, owner: Tensor, light: Tensor, view: Tensor, normal: Tensor,
+                    brdf: BrdfOptions) -> Tensor:
+    """BRDF values ``(K, C)`` of K samples, sample k of point ``owner[k]`` with that point's
+    table (:func:`blend_basis`, ``(N, M + 1, C)``), unit ``light``, ``view`` and ``normal``
+    ``(K, 3)``; equal to ``svflash.brdf.evaluate_brdf`` with the point's weights."""
+    from svflash.brdf import design_rows
+
+    count, nodes, channels = tables.shape
+    rows = design_rows(light, view, normal, num_bins=nodes - 1, **brdf.as_kwargs())
+    flat = tables.reshape(count * nodes, channels)
+    first = owner * nodes
+    low = first + 1 + rows.index_low
+    return rows.diffuse.unsqueeze(-1) * flat[first] + rows.weight_low.unsqueeze(-1) * flat[low] + \
+        rows.weight_high.unsqueeze(-1) * flat[low + 1]
+
+
+def draw_directions(env: EnvironmentMap, sampler: EnvmapSampler, uniforms: Tensor, normal: Tensor,
+                    sampling: str = "envmap") -> tuple[Tensor, Tensor, Tensor]:
+    """The sample directions of :func:`estimate_envmap`, for ``uniforms`` ``(N, S, 2)`` and
+    unit normals ``(N, 3)``: ``envmap`` draws all S from the map; ``mis`` the first
+    ``ceil(S/2)`` of each point from the map, the rest cosine-weighted about its normal.
+
+    Returns:
+        directions ``(N S, 3)``, the density each was drawn with ``(N S,)`` (for ``mis`` the
+        mixture ``(n_env p_env + n_cos p_cos) / S``) and the map's radiance along it ``(N S, C)``,
+        in ``normal``'s dtype, sample s of point n at row ``n S + s``.
+    """
+    if sampling not in SAMPLING:
+        raise ValueError(f"sampling={sampling!r}; use one of {', '.join(SAMPLING)}")
+    count, samples = uniforms.shape[:2]
+    if sampling == "envmap":
+        directions, density, radiance = sample_envmap(env, sampler, uniforms.reshape(-1, 2))
+        return directions.to(normal), density.to(normal), radiance.to(normal)
+    from_envmap = (samples + 1) // 2
+    from_cosine = samples - from_envmap
+    envmap_dirs, envmap_density, envmap_radiance = sample_envmap(env, sampler,
+                                                                 uniforms[:, :from_envmap].reshape(-1, 2))
+    cosine_dirs = cosine_hemisphere(normal.repeat_interleave(from_cosine, dim=0),
+                                    uniforms[:, from_envmap:].reshape(-1, 2).to(normal))
+    cosine_envmap_density, cosine_radiance = envmap_pdf_and_radiance(env, sampler, cosine_dirs)
+
+    def per_point(envmap_part: Tensor, cosine_part: Tensor) -> Tensor:  # (N S, ...), sample s of n at n S + s
+        return torch.cat([envmap_part.to(normal).view(count, from_envmap, *envmap_part.shape[1:]),
+                          cosine_part.to(normal).view(count, from_cosine, *cosine_part.shape[1:])], dim=1).flatten(0, 1)
+
+    directions = per_point(envmap_dirs, cosine_dirs)
+    cosine_density = (normal.repeat_interleave(samples, dim=0) * directions).sum(-1).clamp_min(0) / math.pi
+    envmap_density = per_point(envmap_density.unsqueeze(-1), cosine_envmap_density.unsqueeze(-1)).squeeze(-1)
+    density = (from_envmap * envmap_density + from_cosine * cosine_density) / samples
+    return directions, density, per_point(envmap_radiance, cosine_radiance)
+
+
 def estimate_envmap(basis: Tensor, weights: Tensor, normal: Tensor, view: Tensor, env: EnvironmentMap,
                     sampler: EnvmapSampler, samples: int, generator: Optional[torch.Generator] = None,
                     visibility=None, brdf: Optional[BrdfOptions] = None, sampling: str = "envmap",
@@ -331,6 +421,10 @@ def estimate_envmap(basis: Tensor, weights: Tensor, normal: Tensor, view: Tensor
     density ``(n_env p_env + n_cos p_cos) / S`` (robust where the bright part of the map is
     below the horizon).
 
+    All N S samples at once: the samples below each point's horizon (which reflect nothing)
+    are dropped, the rest go to ``visibility`` in one batch, and the BRDF of those still lit
+    is evaluated from each point's blended table (:func:`blend_basis`).
+
     Args:
         basis: ``(B, C, M + 1)``; weights: ``(N, B)``; normal, view: ``(N, 3)`` unit.
         visibility: None, or a function ``(directions (K, 3), point index (K,)) -> bool (K,)``.
@@ -338,34 +432,22 @@ def estimate_envmap(basis: Tensor, weights: Tensor, normal: Tensor, view: Tensor
     Returns:
         ``(N, S, C)`` one estimate per sample (their mean over S is the estimate).
     """
-    from svflash.brdf import shade
-
-    if sampling not in SAMPLING:
-        raise ValueError(f"sampling={sampling!r}; use one of {', '.join(SAMPLING)}")
     brdf = BrdfOptions() if brdf is None else brdf
-    count = len(normal)
+    count, channels = len(normal), basis.shape[1]
     uniforms = sample_uniforms(count, samples, generator, quasi_random).to(normal.device)
+    directions, density, radiance = draw_directions(env, sampler, uniforms, normal, sampling)
     owner = torch.arange(count, device=normal.device).repeat_interleave(samples)
-    directions, density, radiance = sample_envmap(env, sampler, uniforms.reshape(-1, 2))
-    directions, density, radiance = directions.to(normal), density.to(normal), radiance.to(normal)
-    if sampling == "mis":
-        from_envmap = (samples + 1) // 2
-        from_cosine = (torch.arange(samples, device=normal.device) >= from_envmap).repeat(count)
-        cosine_dirs = cosine_hemisphere(normal[owner[from_cosine]], uniforms.reshape(-1, 2)[from_cosine].to(normal))
-        directions = directions.clone()
-        directions[from_cosine] = cosine_dirs
-        radiance = lookup_envmap(env, directions).to(normal)
-        cosine_density = (normal[owner] * directions).sum(-1).clamp_min(0) / math.pi
-        density = (from_envmap * envmap_pdf(env, sampler, directions) +
-                   (samples - from_envmap) * cosine_density) / samples
-    irradiance = radiance / density.clamp_min(1e-30).unsqueeze(-1)
-    if visibility is not None:
-        lit = (normal[owner] * directions).sum(-1) > 0
-        seen = torch.zeros_like(lit)
-        seen[lit] = visibility(directions[lit], owner[lit])
-        irradiance = irradiance * seen.unsqueeze(-1).to(irradiance)
-    values = shade(basis, weights[owner], directions, view[owner], normal[owner], irradiance, **brdf.as_kwargs())
-    return values.view(count, samples, -1)
+    cos_light = (normal[owner] * directions).sum(-1)
+    keep = (cos_light > 0).nonzero().squeeze(-1)
+    if visibility is not None and len(keep):
+        keep = keep[visibility(directions[keep], owner[keep])]
+    values = normal.new_zeros(count * samples, channels)
+    if len(keep):
+        points = owner[keep]
+        reflected = evaluate_tables(blend_basis(basis, weights).to(normal), points, directions[keep], view[points],
+                                    normal[points], brdf)
+        values[keep] = reflected * radiance[keep] * (cos_light[keep] / density[keep].clamp_min(1e-30)).unsqueeze(-1)
+    return values.view(count, samples, channels)
 
 
 def shade_surface(state: State, surface: SurfacePoints, lights: Sequence[Light], brdf: BrdfOptions,
@@ -376,49 +458,65 @@ def shade_surface(state: State, surface: SurfacePoints, lights: Sequence[Light],
 
     Point and directional lights are evaluated exactly; environment maps with ``samples``
     directions per point (``sampling``: see :func:`estimate_envmap`). ``shadows`` (a
-    :class:`ShadowCaster`) masks light that the mesh blocks; None shades unshadowed.
+    :class:`ShadowCaster`) masks light that the mesh blocks, for every light; None shades unshadowed.
     """
-    from svflash.brdf import shade
-
-    normal, weights = surface.normals(state), surface.weights(state)
-    geometric = face_normals(state.vertices, surface.faces) if shadows is not None else None
     total = torch.zeros(len(surface), state.basis.shape[1], dtype=state.dtype, device=state.device)
     samplers = {} if samplers is None else samplers
     for light in lights:
         if isinstance(light, EnvironmentMap):
             sampler = samplers.get(id(light)) or build_sampler(light)
             samplers[id(light)] = sampler
-            visibility = None
-            if shadows is not None:
-                def visibility(directions, owner):
-                    return shadows.visible(surface.points[owner], geometric[owner], directions)
-            estimates = estimate_envmap(state.basis, weights, normal, surface.view, light, sampler, samples,
-                                        generator, visibility, brdf, sampling)
+            estimates = estimate_envmap(state.basis, surface.weights(state), surface.normals(state), surface.view,
+                                        light, sampler, samples, generator, _visibility(state, surface, shadows),
+                                        brdf, sampling)
             total = total + estimates.mean(1)
-            continue
-        if isinstance(light, PointLight):
-            to_light = light.position.to(surface.points) - surface.points
-            distance = to_light.norm(dim=-1).clamp_min(1e-12)
-            direction = to_light / distance.unsqueeze(-1)
-            irradiance = light.intensity.to(surface.points).expand(len(surface), -1) / distance.square().unsqueeze(-1)
+        elif isinstance(light, PointLight):
+            total = total + shade_direct(state, surface, *point_light_rays(light, surface.points), brdf, shadows)
         elif isinstance(light, DirectionalLight):
             direction = (-safe_normalize(light.direction.to(surface.points))).expand(len(surface), 3)
-            distance = None
             irradiance = light.irradiance.to(surface.points).expand(len(surface), -1)
+            total = total + shade_direct(state, surface, direction, None, irradiance, brdf, shadows)
         else:
             raise TypeError(f"unknown light type {type(light).__name__}")
-        if shadows is not None:
-            seen = shadows.visible(surface.points, geometric, direction, distance)
-            irradiance = irradiance * seen.unsqueeze(-1).to(irradiance)
-        total = total + shade(state.basis, weights, direction, surface.view, normal, irradiance, **brdf.as_kwargs())
     return total
+
+
+def _visibility(state: State, surface: SurfacePoints, shadows: Optional[ShadowCaster]):
+    """The ``visibility`` of :func:`estimate_envmap` for ``surface``'s points: None without ``shadows``."""
+    if shadows is None:
+        return None
+    geometric = face_normals(state.vertices, surface.faces)
+
+    def visibility(directions: Tensor, owner: Tensor) -> Tensor:
+        return shadows.visible(surface.points[owner], geometric[owner], directions)
+
+    return visibility
+
+
+def map_on_threads(function, *arguments: Sequence, workers: Optional[int] = None):
+    """Yield ``function(*a)`` for the ``zip(*arguments)``, in order, computed on ``workers``
+    threads (default ``torch.get_num_threads()``) with torch on one thread meanwhile (torch
+    releases the GIL inside its operations). An exception, Ctrl-C included, cancels the
+    calls not started and waits only for those running."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    workers = max(1, torch.get_num_threads() if workers is None else int(workers))
+    torch_threads = torch.get_num_threads()
+    pool = ThreadPoolExecutor(workers)
+    torch.set_num_threads(1)
+    try:
+        yield from pool.map(function, *arguments)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+        torch.set_num_threads(torch_threads)
 
 
 def render_relit(state: State, intrinsics: Tensor, world_to_camera: Tensor, width: int, height: int,
                  lights: Sequence[Light], samples: int = 64, shadows: Union[bool, ShadowCaster] = True,
                  seed: int = 0, rasterizer=None, background: bool = False, brdf: Optional[BrdfOptions] = None,
                  rows_per_chunk: int = 1 << 18, samplers: Optional[dict] = None,
-                 sampling: str = "envmap", progress: bool = False, supersample: int = 1) -> tuple[Tensor, Tensor]:
+                 sampling: str = "envmap", progress: bool = False, supersample: int = 1,
+                 workers: Optional[int] = None) -> tuple[Tensor, Tensor]:
     """Render one view of ``state`` under ``lights`` (point, directional, environment maps).
 
     Args:
@@ -431,6 +529,11 @@ def render_relit(state: State, intrinsics: Tensor, world_to_camera: Tensor, widt
         progress: a progress bar over the chunks of pixels.
         supersample: s² samples per pixel on a regular grid, averaged (antialiased edges); a
             ``rasterizer``, if given, must be of the supersampled size.
+        seed: the image's samples: chunk k of pixels draws from its own generator, seeded by
+            the k-th draw of ``seed``'s, so the image does not depend on ``workers``.
+        workers: chunks of pixels shaded at once, each on one torch thread (default
+            ``torch.get_num_threads()``): parallel without torch's per-operation threads,
+            which stall on a machine busy with other work.
     Returns:
         radiance ``(C, H, W)`` and coverage ``(H, W)`` bool.
     """
@@ -442,16 +545,25 @@ def render_relit(state: State, intrinsics: Tensor, world_to_camera: Tensor, widt
     fine, fine_width, fine_height = supersampled_camera(intrinsics, width, height, supersample)
     samples = max(1, math.ceil(samples / supersample ** 2))
     surface, covered = visible_surface(state, fine, world_to_camera, fine_width, fine_height, rasterizer)
-    generator = torch.Generator().manual_seed(seed)
     samplers = {} if samplers is None else samplers
+    for light in lights:
+        if isinstance(light, EnvironmentMap) and id(light) not in samplers:
+            samplers[id(light)] = build_sampler(light)
     image = torch.zeros(state.basis.shape[1], fine_height, fine_width, dtype=state.dtype, device=state.device)
     has_envmap = any(isinstance(light, EnvironmentMap) for light in lights)
     chunk = max(1, rows_per_chunk // max(1, samples)) if has_envmap else rows_per_chunk
+    starts = list(range(0, len(surface), chunk))
+    seeds = torch.randint(0, 2 ** 62, (len(starts),), generator=torch.Generator().manual_seed(seed)).tolist()
+
+    def shade_chunk(start: int, chunk_seed: int) -> tuple[SurfacePoints, Tensor]:
+        part = surface.select(slice(start, start + chunk))
+        generator = torch.Generator().manual_seed(chunk_seed)
+        return part, shade_surface(state, part, lights, brdf, samples, caster, generator, samplers, sampling)
+
     from svflash.progress import progress_bar
 
-    for start in progress_bar(range(0, len(surface), chunk), "shading", progress):
-        part = surface.select(slice(start, start + chunk))
-        values = shade_surface(state, part, lights, brdf, samples, caster, generator, samplers, sampling)
+    for part, values in progress_bar(map_on_threads(shade_chunk, starts, seeds, workers=workers), "shading",
+                                     progress, total=len(starts)):
         image[:, part.ys, part.xs] = values.T
     if background:
         envmaps = [light for light in lights if isinstance(light, EnvironmentMap)]

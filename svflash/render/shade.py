@@ -17,8 +17,8 @@ from svflash.geometry.mesh import safe_normalize
 from svflash.types import Capture, State
 
 __all__ = ["PointLight", "BrdfOptions", "SurfacePoints", "pixel_rays", "ray_triangle_barycentrics",
-           "visible_surface", "supersampled_camera", "box_downsample", "check_supersample", "render_view",
-           "render_capture_views", "photometric_error"]
+           "visible_surface", "point_light_rays", "shade_direct", "supersampled_camera", "box_downsample",
+           "check_supersample", "render_view", "render_capture_views", "photometric_error"]
 
 
 @dataclass(frozen=True)
@@ -162,16 +162,37 @@ def visible_surface(state: State, intrinsics: Tensor, world_to_camera: Tensor, w
     return SurfacePoints(ys, xs, faces, bary, points, -directions), covered
 
 
-def _shade_points(state: State, surface: "SurfacePoints", light: PointLight, brdf: BrdfOptions) -> Tensor:
-    """``(N, C)`` radiance of the surface points toward their view under one point light."""
+def point_light_rays(light: PointLight, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Unit directions ``(N, 3)`` from ``points`` ``(N, 3)`` toward ``light``, the distances
+    ``(N,)`` and the irradiance ``(N, C)`` on a surface facing it (intensity / d²)."""
+    to_light = light.position.to(points) - points
+    distance = to_light.norm(dim=-1).clamp_min(1e-12)
+    irradiance = light.intensity.to(points).expand(len(points), -1) / distance.square().unsqueeze(-1)
+    return to_light / distance.unsqueeze(-1), distance, irradiance
+
+
+def shade_direct(state: State, surface: "SurfacePoints", direction: Tensor, distance: Optional[Tensor],
+                 irradiance: Tensor, brdf: BrdfOptions, shadows=None) -> Tensor:
+    """``(N, C)`` radiance of the surface points toward their view under light arriving from
+    ``direction`` ``(N, 3)`` with ``irradiance`` ``(N, C)``; ``shadows`` (a
+    ``relight.ShadowCaster``, or None for none) zeroes it where the mesh blocks the ray up to
+    ``distance`` ``(N,)`` (None: unbounded, a directional light)."""
     from svflash.brdf import shade
 
-    points = surface.points
-    to_light = light.position.to(points) - points
-    distance = to_light.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    irradiance = light.intensity.to(points) / distance.square()
-    return shade(state.basis, surface.weights(state), to_light / distance, surface.view, surface.normals(state),
-                 irradiance, **brdf.as_kwargs())
+    if shadows is not None:
+        from svflash.geometry.mesh import face_normals
+
+        geometric = face_normals(state.vertices, surface.faces)
+        seen = shadows.visible(surface.points, geometric, direction, distance)
+        irradiance = irradiance * seen.unsqueeze(-1).to(irradiance)
+    return shade(state.basis, surface.weights(state), direction, surface.view, surface.normals(state), irradiance,
+                 **brdf.as_kwargs())
+
+
+def _shade_points(state: State, surface: "SurfacePoints", light: PointLight, brdf: BrdfOptions,
+                  shadows=None) -> Tensor:
+    """``(N, C)`` radiance of the surface points toward their view under one point light."""
+    return shade_direct(state, surface, *point_light_rays(light, surface.points), brdf, shadows)
 
 
 def supersampled_camera(intrinsics: Tensor, width: int, height: int, factor: int) -> tuple[Tensor, int, int]:
@@ -205,9 +226,12 @@ def check_supersample(supersample: int, width: int, height: int, rasterizer) -> 
 
 def render_view(state: State, intrinsics: Tensor, world_to_camera: Tensor, width: int, height: int,
                 light: PointLight, brdf: Optional[BrdfOptions] = None, rasterizer=None,
-                chunk: int = 1 << 18, supersample: int = 1) -> tuple[Tensor, Tensor]:
+                chunk: int = 1 << 18, supersample: int = 1, shadows=None) -> tuple[Tensor, Tensor]:
     """Render one view of ``state`` lit by ``light`` (BRDF options: ``state.brdf_model``
     unless ``brdf`` is given).
+
+    ``shadows``: a ``svflash.render.relight.ShadowCaster`` of the mesh (the light's shadow
+    rays, one a pixel), or None to render unshadowed (as the photos' model does).
 
     ``supersample``: render ``supersample``² samples per pixel on a regular grid and average them
     (antialiased silhouettes and occlusion edges, as a camera's pixels integrate light); the
@@ -227,7 +251,7 @@ def render_view(state: State, intrinsics: Tensor, world_to_camera: Tensor, width
     values = []
     for start in range(0, len(surface), chunk):
         part = surface.select(slice(start, start + chunk))
-        values.append(_shade_points(state, part, light, brdf))
+        values.append(_shade_points(state, part, light, brdf, shadows))
     if values:
         image[:, surface.ys, surface.xs] = torch.cat(values).T
     return box_downsample(image, covered, supersample)
