@@ -168,9 +168,9 @@ def main(argv=None) -> int:
     print_table(out["summary"])
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        from svflash.pipeline import _json_ready
+        from svflash.io.outputs import json_ready
 
-        Path(args.json).write_text(json.dumps(_json_ready(out["summary"]), indent=1))   # inf (perfect) -> null
+        Path(args.json).write_text(json.dumps(json_ready(out["summary"]), indent=1))   # inf (perfect) -> null
     if args.png:
         write_figure(Path(args.png), out["figure"])
     return 0

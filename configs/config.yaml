@@ -24,4 +24,4 @@ hydra:
     chdir: false
     config:
       override_dirname:
-        exclude_keys: [capture, output]
+        exclude_keys: [capture, output, json]

@@ -23,6 +23,8 @@ def compose(overrides: Sequence[str] = ()):
 def run(capture: str | Path, output: str | Path, overrides: Optional[List[str]] = None) -> dict:
     """Run the pipeline on ``capture`` into ``output``; returns the metrics dict."""
     from svflash.pipeline import run_pipeline
+    from svflash.progress import kept_setting
 
     cfg = compose([f"capture={capture}", f"output={output}", *(overrides or [])])
-    return run_pipeline(cfg, Path(output))
+    with kept_setting():  # progress=false holds for this run only
+        return run_pipeline(cfg, Path(output))

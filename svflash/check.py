@@ -27,7 +27,6 @@ directions). Exit status 0 when nothing is wrong, 1 when the report lists errors
 """
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,17 +34,16 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from svflash.config import output_path
+from svflash.config import CommandOptions, output_path
 
 __all__ = ["CheckOptions", "command_check", "check_capture", "vertex_theta_h_range",
            "suggest_directions", "flash_snr_db", "fibonacci_sphere"]
 
 
 @dataclass
-class CheckOptions:
-    """Options of ``svflash check``."""
+class CheckOptions(CommandOptions):
+    """Options of ``svflash check`` (and the common ``progress``, ``json``: the report as JSON)."""
     capture: str = "???"
-    json: str = output_path("file")
     mesh: str = ""
     out: str = output_path("dir")
     threshold_deg: float = field(default=10.0, metadata={"range": (0.0, 90.0)})
@@ -408,15 +406,12 @@ def _print_report(report: dict) -> None:
 
 def command_check(arguments: List[str]) -> int:
     from svflash.cli import parse_options
-    from svflash.pipeline import _json_ready
+    from svflash.io.outputs import write_json_summary
 
     options = parse_options(CheckOptions, arguments, "check")
     report, _ = check_capture(options)
     _print_report(report)
-    if options.json:
-        from svflash.io.outputs import write_text_atomic
-
-        write_text_atomic(options.json, json.dumps(_json_ready(report), indent=1))
+    write_json_summary(options.json, report)
     return 1 if report["errors"] else 0
 
 

@@ -10,6 +10,9 @@
     svflash check capture=DIR [json=FILE]
     svflash calibrate checkerboard=DIR balls=DIR ball_radius_mm=R [board=DIR] out=flash.yaml
 
+Every command also takes ``progress=true|false`` (progress bars on or off) and ``json=FILE`` (a
+JSON summary of what it did, written atomically): ``svflash.config.COMMON_KEYS``.
+
 User mistakes (bad keys, values, files, paths that cannot be written) print one error naming
 the key or file and exit 2; Ctrl-C prints one line and exits 130.
 """
@@ -23,9 +26,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import List, Optional
 
-from svflash.config import output_path
+from svflash.config import CommandOptions, output_path
 from svflash.errors import some_of
-from svflash.io.outputs import write_text_atomic
+from svflash.io.outputs import write_json_summary, write_text_atomic
 from svflash.render import DEFAULT_SUPERSAMPLE
 
 __all__ = ["main"]
@@ -65,20 +68,23 @@ def _usage() -> str:
 
 
 def parse_options(schema: type, arguments: List[str], command: str):
-    """Parse ``key=value`` arguments into a ``schema`` dataclass, strictly."""
+    """Parse ``key=value`` arguments into a ``schema`` dataclass, strictly. A schema with
+    ``progress`` (``svflash.config.CommandOptions``: every command's) has it applied here:
+    ``progress=false`` switches every progress bar off for the command."""
     from omegaconf import OmegaConf
     from omegaconf.errors import OmegaConfBaseException
 
-    from svflash.config import ConfigError, validate_fields
+    from svflash.config import COMMON_KEYS, ConfigError, validate_fields
+    from svflash.progress import set_enabled
 
     keys = [f.name for f in dataclasses.fields(schema)]
+    shown = ", ".join([k for k in keys if k not in COMMON_KEYS] + [k for k in COMMON_KEYS if k in keys])
     for argument in arguments:
         if "=" not in argument:
-            raise ConfigError(f"`svflash {command}` takes key=value arguments, got {argument!r}; "
-                              f"keys: {', '.join(keys)}")
+            raise ConfigError(f"`svflash {command}` takes key=value arguments, got {argument!r}; keys: {shown}")
         key = argument.split("=", 1)[0].lstrip("+")
         if key.split(".")[0] not in keys:
-            raise ConfigError(f"unknown key {key!r} for `svflash {command}`; allowed keys: {', '.join(keys)}")
+            raise ConfigError(f"unknown key {key!r} for `svflash {command}`; allowed keys: {shown}")
     base = OmegaConf.structured(schema)
     try:
         merged = OmegaConf.merge(base, OmegaConf.from_dotlist([a.lstrip("+") for a in arguments]))
@@ -89,6 +95,8 @@ def parse_options(schema: type, arguments: List[str], command: str):
     except OmegaConfBaseException as error:
         raise ConfigError(_omegaconf_message(error)) from None
     validate_fields(options)
+    if "progress" in keys:
+        set_enabled(options.progress)
     return options
 
 
@@ -309,6 +317,20 @@ def _say_interrupted() -> None:
     raise SystemExit(_interrupted("run")) from None
 
 
+def run_summary(output: Path, multirun: bool) -> dict:
+    """What ``svflash run json=FILE`` writes: the output folder and the kept iteration's metrics
+    (``svflash.report.sweep.final_metrics``) of a single run, or each job's of a sweep."""
+    from svflash.report.sweep import final_metrics, read_sweep
+
+    if multirun:
+        return {"output": str(output.resolve()), "jobs": [
+            {"directory": str(job.directory.resolve()), "overrides": job.overrides, "status": job.status,
+             **job.metrics} for job in read_sweep(output)]}
+    metrics = json.loads((output / "metrics.json").read_text())
+    return {"output": str(output.resolve()), "capture": metrics.get("capture"), "stopped": metrics.get("stopped"),
+            **final_metrics(metrics)}
+
+
 def command_run(arguments: List[str]) -> int:
     import os
     import tempfile
@@ -321,9 +343,10 @@ def command_run(arguments: List[str]) -> int:
 
     arguments = [hydra_override(a) for a in arguments]
     flags, overrides = _split_run_arguments(arguments)
-    multirun = False
+    multirun, summary_file = False, ""
     if "--help" not in flags and "-h" not in flags and "--cfg" not in flags:
         composed = validate_run_overrides(overrides)
+        summary_file = str(composed[0].json)
         multirun = _is_multirun(flags, overrides)
         if multirun:
             from svflash.io.capture import plan_capture
@@ -336,6 +359,7 @@ def command_run(arguments: List[str]) -> int:
             if start.finished is not None:  # nothing to do: Hydra would only rewrite .hydra/ and the log
                 from svflash.pipeline import finished_message
                 log.info("%s", finished_message(output))
+                write_json_summary(summary_file, run_summary(output, False))
                 return 0
             _CHECKED_RUNS[str(output.resolve())] = (OmegaConf.to_container(cfg, resolve=True), start)
     else:
@@ -353,6 +377,8 @@ def command_run(arguments: List[str]) -> int:
         _CHECKED_RUNS.clear()
         if failures:
             os.environ.pop(SWEEP_FAILURES, None)
+    if summary_file:
+        write_json_summary(summary_file, run_summary(Path(composed[0].output), multirun))
     if failures:
         import shutil
 
@@ -394,6 +420,7 @@ class RenderOptions:
     png: bool = True
     exposure: float = dataclasses.field(default=1.0, metadata={"range": (0.0, None)})
     json: str = output_path("file")
+    progress: bool = True  # svflash.config.COMMON_KEYS; parse_options applies it
 
 
 def _read_lights(path: str, dtype, device) -> tuple[dict, list]:
@@ -486,7 +513,7 @@ def command_render(arguments: List[str]) -> int:
                               "lights=JSON or envmap=FILE")
         flash = read_flash(flash_file)
     relit = bool(scene_lights) or model_dir is None
-    caster = ShadowCaster(state.vertices, state.faces) if relit and options.shadows else False
+    caster = ShadowCaster(state.vertices, state.faces) if options.shadows else False  # every light's shadows
     samplers = {}
     out = Path(options.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -512,7 +539,8 @@ def command_render(arguments: List[str]) -> int:
                     position = rotation.T @ (local - translation)
                     light = PointLight(position, torch.as_tensor(flash["intensity"], dtype=dtype, device=device))
                 image, _ = render_view(state, intrinsics, world_to_camera, width, height, light,
-                                       rasterizer=rasterizers[size], supersample=options.supersample)
+                                       rasterizer=rasterizers[size], supersample=options.supersample,
+                                       shadows=caster or None)
             array = image.permute(1, 2, 0).cpu().numpy()
             stem = Path(name).stem
             write_exr(out / f"{stem}.exr", array)
@@ -546,19 +574,18 @@ def command_synth(arguments: List[str]) -> int:
     from svflash.synth import SynthOptions, make_capture
 
     options = parse_options(SynthOptions, arguments, "synth")
-    summary = make_capture(options)
+    summary = make_capture(options, progress=options.progress)
     print(f"wrote a synthetic capture of {summary['photos']} photos ({summary['vertices']} vertices) "
           f"to {summary['out']}; ground truth in {summary['out']}/ground_truth")
-    if options.json:
-        write_text_atomic(options.json, json.dumps(summary, indent=1))
+    write_json_summary(options.json, summary)
     return 0
 
 
 # ------------------------------------------------------------------------- plugins
 
 @dataclass
-class PluginsOptions:
-    json: str = output_path("file")
+class PluginsOptions(CommandOptions):
+    """Options of ``svflash plugins``: only the common ones (json=FILE: the table as JSON)."""
 
 
 def command_plugins(arguments: List[str]) -> int:
@@ -577,13 +604,12 @@ def command_plugins(arguments: List[str]) -> int:
         print(f"\nconflict: {kind}={name} is registered by {' and by '.join(sources)}")
     for failure in failures:
         print(f"\nplugin {failure.entry_point!r} from {failure.distribution} failed to load: {failure.error}")
-    if options.json:
-        write_text_atomic(options.json, json.dumps({
-            "stages": [{"kind": s.kind, "name": s.name, "distribution": s.distribution, "source": s.source,
-                        "summary": s.summary} for s in stages],
-            "failed": [{"entry_point": f.entry_point, "distribution": f.distribution, "error": f.error}
-                       for f in failures],
-            "conflicts": [{"kind": k, "name": n, "sources": s} for (k, n), s in conflicts.items()]}, indent=1))
+    write_json_summary(options.json, {
+        "stages": [{"kind": s.kind, "name": s.name, "distribution": s.distribution, "source": s.source,
+                    "summary": s.summary} for s in stages],
+        "failed": [{"entry_point": f.entry_point, "distribution": f.distribution, "error": f.error}
+                   for f in failures],
+        "conflicts": [{"kind": k, "name": n, "sources": s} for (k, n), s in conflicts.items()]})
     return 0
 
 
@@ -614,10 +640,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
     from svflash.errors import InterruptWatch, UserError
     from svflash.io.outputs import describe_os_error
+    from svflash.progress import kept_setting
 
     watch = InterruptWatch()  # every command: a Ctrl-C inside a C call (OpenGL via ctypes) is another exception
     try:
-        with watch:
+        with watch, kept_setting():  # progress=false holds for this command only
             return HANDLERS[command](arguments)
     except KeyboardInterrupt:
         return _interrupted(command)

@@ -18,8 +18,8 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, List, Optional
 
-__all__ = ["ConfigError", "PipelineConfig", "RunConfig", "SKIP", "validate_fields", "register_configs",
-           "stage_config", "choices", "value_range", "output_path"]
+__all__ = ["ConfigError", "PipelineConfig", "RunConfig", "CommandOptions", "COMMON_KEYS", "SKIP",
+           "validate_fields", "register_configs", "stage_config", "choices", "value_range", "output_path"]
 
 SKIP = "none"
 OPTIONAL_KINDS = ("brdf", "weights", "normals", "geometry")
@@ -123,6 +123,20 @@ def _check_type(key: str, value, hint) -> None:
         raise ConfigError(f"{key}={value!r} must be of type {hint.__name__}")
 
 
+PROGRESS_HELP = "progress bars on (true) or off (false)"
+JSON_HELP = "write a JSON summary of what the command did to FILE (atomically)"
+COMMON_KEYS = ("progress", "json")  # what every command takes, with the same meaning
+
+
+@dataclass
+class CommandOptions:
+    """The options every command takes (``COMMON_KEYS``): the base of the commands' option
+    dataclasses. ``progress`` switches every progress bar on or off (``svflash.cli.parse_options``
+    applies it); ``json`` names a file the command writes its summary to (``""``: none)."""
+    progress: bool = field(default=True, metadata={"help": PROGRESS_HELP})
+    json: str = output_path("file", help=JSON_HELP)
+
+
 @dataclass
 class PipelineConfig:
     """How the stages are run."""
@@ -147,7 +161,8 @@ class RunConfig:
     device: str = choices("auto", "cpu", "cuda")
     dtype: str = choices("float32", "float64")
     seed: int = 0
-    progress: bool = True
+    progress: bool = field(default=True, metadata={"help": PROGRESS_HELP})
+    json: str = output_path("file", help=JSON_HELP)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
     init: Any = None
     observe: Any = None

@@ -10,7 +10,6 @@ loop stops when the test RMSE rises (the best iteration's state is kept) or at
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import logging
 import math
@@ -22,10 +21,13 @@ from typing import Dict, Optional
 import torch
 
 from svflash.errors import UserError, some_of
+from svflash.io.checkpoint import LEGACY_FILE, RECORD_FILE, CheckpointError, read_checkpoint, write_checkpoint
+from svflash.io.outputs import json_ready
 from svflash.types import Capture, State
 
 __all__ = ["split_photos", "resolve_device", "run_pipeline", "check_run", "RunStart", "RunError",
-           "run_fingerprint", "fingerprint_difference", "CHECKPOINT_DIR", "FINGERPRINT_FILE", "RUN_OUTPUTS"]
+           "run_fingerprint", "fingerprint_difference", "stored_config", "CHECKPOINT_DIR", "FINGERPRINT_FILE",
+           "RUN_OUTPUTS", "PATH_KEYS"]
 
 log = logging.getLogger("svflash")
 CHECKPOINT_DIR = "checkpoints"
@@ -36,10 +38,14 @@ FINGERPRINT_FILE = "fingerprint.json"
 PREVIOUS_DIR = ".previous_run"
 RUN_OUTPUTS = ("metrics.json", "mesh.ply", "basis.json", "init_mesh.ply", "iterations.png", "report.html",
                "config.yaml", FINGERPRINT_FILE, CHECKPOINT_DIR, "sfm")
-# Outputs that hold work: an output folder with one of them resumes only a run of the same fingerprint.
-PROGRESS_FILES = ("metrics.json", "mesh.ply", "basis.json", f"{CHECKPOINT_DIR}/latest.pt")
+# Outputs that hold work: an output folder with one of them resumes only a run of the same fingerprint
+# (an older svflash's pickled checkpoint too: it is refused, never silently replaced by a fresh start).
+PROGRESS_FILES = ("metrics.json", "mesh.ply", "basis.json", f"{CHECKPOINT_DIR}/{RECORD_FILE}",
+                  f"{CHECKPOINT_DIR}/{LEGACY_FILE}")
 # Config keys that do not change the result (left out of the fingerprint).
-NEUTRAL_KEYS = ("capture", "output", "progress", "pipeline.resume")
+NEUTRAL_KEYS = ("capture", "output", "progress", "json", "pipeline.resume")
+# Root config keys that name a file or folder: config.yaml stores them absolute (stored_config).
+PATH_KEYS = ("capture", "output", "json")
 # Config keys a resume may raise: the run goes on from its checkpoint to the result a fresh run
 # with the new value gives (a run is never cut back: more iterations done than allowed is refused).
 EXTENDABLE_KEYS = ("pipeline.max_iterations",)
@@ -70,48 +76,32 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-def _json_ready(value):
-    if isinstance(value, dict):
-        return {str(k): _json_ready(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_json_ready(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, torch.Tensor):
-        return value.tolist()
-    return value
-
-
 def _summarise_info(info: dict) -> dict:
     return {k: v for k, v in info.items() if isinstance(v, (int, float, str, bool))}
 
 
 def _checkpoint(output: Path, state: State, metrics: dict, best: Optional[State]) -> None:
-    """``checkpoints/latest.pt``, written whole or not at all (serialised in memory first, so a
-    full disk is an ``OSError`` naming the file and leaves nothing behind)."""
-    from svflash.io.outputs import write_bytes_atomic
-
-    payload = {"state": dataclasses.replace(state, observations=None), "metrics": metrics,
-               "best": None if best is None else dataclasses.replace(best, observations=None)}
-    buffer = io.BytesIO()
-    torch.save(payload, buffer)
-    write_bytes_atomic(output / CHECKPOINT_DIR / "latest.pt", buffer.getvalue())
+    """The run after an iteration as data in ``checkpoints/`` (``write_checkpoint``: an NPZ of its
+    tensors, then ``latest.json``, each written whole or not at all, so a full disk is an
+    ``OSError`` naming the file and leaves no partial checkpoint). Observations are left out:
+    the observe stage makes them anew."""
+    write_checkpoint(output / CHECKPOINT_DIR, state.replace(observations=None), metrics,
+                     None if best is None else best.replace(observations=None))
 
 
 def _load_checkpoint(output: Path, device, dtype):
-    path = output / CHECKPOINT_DIR / "latest.pt"
-    if not path.is_file():
-        return None
+    """``(state, metrics, best)`` of ``output``'s checkpoint on ``device`` in ``dtype``, or None
+    when it has none. A checkpoint that cannot be resumed (the pickle of an older svflash,
+    another format version, damaged files) is a ``RunError`` naming the file and the fix."""
     try:
-        payload = torch.load(path, weights_only=False, map_location=device)
-        state = payload["state"].to(device, dtype)
-        best = payload["best"].to(device, dtype) if payload["best"] is not None else None
-        metrics = payload["metrics"]
-    except Exception as error:  # noqa: BLE001 - any unreadable checkpoint is the same user problem
-        reason = (str(error).splitlines() or [""])[0][:120]
-        raise RunError(f"{path}: the checkpoint cannot be read ({type(error).__name__}: {reason}); rerun with "
-                       "pipeline.resume=false to start again (or use a new output=)") from None
-    return state, metrics, best
+        loaded = read_checkpoint(output / CHECKPOINT_DIR)
+    except CheckpointError as error:
+        raise RunError(f"{error}; resume is not possible: rerun with pipeline.resume=false to start again in "
+                       f"{output} (or use a new output=)") from None
+    if loaded is None:
+        return None
+    state, metrics, best = loaded
+    return state.to(device, dtype), metrics, None if best is None else best.to(device, dtype)
 
 
 def run_fingerprint(cfg, plan) -> dict:
@@ -134,6 +124,22 @@ def run_fingerprint(cfg, plan) -> dict:
         stat = path.stat()
         files[path.relative_to(plan.root).as_posix()] = [stat.st_size, stat.st_mtime_ns]
     return {"format": "svflash-fingerprint", "version": 1, "config": config, "capture": files}
+
+
+def stored_config(cfg) -> dict:
+    """The resolved run config as ``config.yaml`` keeps it: ``PATH_KEYS`` made absolute (against
+    the folder the run was started from), so what reads it later (``svflash report``) finds the
+    capture from any folder. The fingerprint leaves these keys out (``NEUTRAL_KEYS``), so a
+    resume typed with relative paths matches a run stored with absolute ones."""
+    import os
+
+    from omegaconf import OmegaConf
+
+    config = OmegaConf.to_container(cfg, resolve=True) if not isinstance(cfg, dict) else dict(cfg)
+    for key in PATH_KEYS:
+        if config.get(key):
+            config[key] = os.path.abspath(str(config[key]))
+    return config
 
 
 def _flatten(tree, prefix: str = "") -> dict:
@@ -442,7 +448,7 @@ def run_pipeline(cfg, output: Path, start: Optional[RunStart] = None) -> dict:
     aside = None
     if not start.resume:
         aside = _set_aside_outputs(output)
-        write_text_atomic(output / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+        write_text_atomic(output / "config.yaml", OmegaConf.to_yaml(stored_config(cfg)))
         write_text_atomic(output / FINGERPRINT_FILE, json.dumps(start.fingerprint, indent=1))
     try:
         capture_dir = type(stages["init"]).prepare(cfg.capture, output, stages["init"].cfg, cfg.progress)
@@ -465,8 +471,9 @@ def run_pipeline(cfg, output: Path, start: Optional[RunStart] = None) -> dict:
         state, metrics, best = resumed
         log.info("resuming from %s after iteration %d", output / CHECKPOINT_DIR, state.iteration)
     else:
-        metrics = {"capture": str(cfg.capture), "photos": {"train": [n for n, t in zip(capture.names, capture.train) if t],
-                                                           "test": [n for n, t in zip(capture.names, capture.train) if not t]},
+        metrics = {"capture": stored_config(cfg)["capture"],  # absolute, as config.yaml's
+                   "photos": {"train": [n for n, t in zip(capture.names, capture.train) if t],
+                              "test": [n for n, t in zip(capture.names, capture.train) if not t]},
                    "init": {}, "iterations": [], "stopped": None}
         best = None
         tick = time.perf_counter()
@@ -537,11 +544,11 @@ def run_pipeline(cfg, output: Path, start: Optional[RunStart] = None) -> dict:
     metrics["seconds_total"] = earlier_seconds + time.perf_counter() - started
     save_result(output, final)
     from svflash.plots import plot_iterations
-    plot_iterations(metrics, output / "iterations.png")
+    plot_iterations(metrics, output / "iterations.png", capture.units)
     # the config that made this result (a resume may have raised pipeline.max_iterations)
-    write_text_atomic(output / "config.yaml", OmegaConf.to_yaml(cfg, resolve=True))
+    write_text_atomic(output / "config.yaml", OmegaConf.to_yaml(stored_config(cfg)))
     write_text_atomic(output / FINGERPRINT_FILE, json.dumps(start.fingerprint, indent=1))
-    write_text_atomic(output / "metrics.json", json.dumps(_json_ready(metrics), indent=1))  # last: marks it finished
+    write_text_atomic(output / "metrics.json", json.dumps(json_ready(metrics), indent=1))  # last: marks it finished
     log.info("wrote %s (mesh.ply%s, metrics.json, config.yaml) in %.1f s", output,
              ", basis.json" if final.basis is not None else "", metrics["seconds_total"])
     return metrics

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 import yaml
 
-from svflash.config import choices, output_path, value_range
+from svflash.config import CommandOptions, choices, output_path, value_range
 from svflash.geometry.mesh import vertex_normals
 from svflash.types import Cameras, Capture, Flash, State
 
@@ -27,8 +27,9 @@ PROCEDURAL_SHAPES = ("sphere", "bumpy_sphere", "torus", "twisted_box")
 
 
 @dataclass
-class SynthOptions:
-    """Options of ``svflash synth`` (also its ``key=value`` arguments; ranges checked before any work)."""
+class SynthOptions(CommandOptions):
+    """Options of ``svflash synth`` (also its ``key=value`` arguments; ranges checked before any work;
+    the common ``progress`` and ``json``: the summary of what was written)."""
     mesh: str = "bumpy_sphere"
     out: str = output_path("dir", "???")
     num_photos: int = value_range(24, 1, 100000)
@@ -46,7 +47,6 @@ class SynthOptions:
     subdivisions: int = value_range(5, 0, 7)
     seed: int = 0
     half: bool = False
-    json: str = output_path("file")
 
 
 def procedural_mesh(shape: str, subdivisions: int = 5) -> tuple[np.ndarray, np.ndarray]:

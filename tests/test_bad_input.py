@@ -243,6 +243,16 @@ def _(p):
     return ["export", f"result={p.out}", f"out={p.out / 'mesh.ply'}"], ["out=", "is a file"]
 
 
+@case("6 export up= is the zero vector")
+def _(p):
+    return ["export", f"result={p.out}", f"out={p.tmp / 'export_up'}", "up=[0,0,0]"], ["up=", "non-zero axis"]
+
+
+@case("6 export up= has two numbers")
+def _(p):
+    return ["export", f"result={p.out}", f"out={p.tmp / 'export_up2'}", "up=[0,1]"], ["up"]
+
+
 @case("6 check json= is a folder")
 def _(p):
     return ["check", f"capture={p.clean}", f"json={p.tmp}"], ["json=", "is a folder"]
@@ -291,9 +301,9 @@ def _(p):
 @case("6 corrupt checkpoint")
 def _(p):
     (p.out / "metrics.json").unlink()  # not finished: the run resumes from its checkpoint
-    checkpoint = p.out / "checkpoints" / "latest.pt"
-    checkpoint.write_bytes(checkpoint.read_bytes()[:1000])
-    return run_args(p.clean, p.out), ["latest.pt", "pipeline.resume=false"]
+    arrays = p.out / "checkpoints" / "iteration_1.npz"  # the tensors of checkpoints/latest.json
+    arrays.write_bytes(arrays.read_bytes()[:1000])
+    return run_args(p.clean, p.out), ["iteration_1.npz", "truncated", "pipeline.resume=false"]
 
 
 @case("6 render without basis.json")
@@ -623,13 +633,13 @@ def test_resume_false_starts_afresh_without_stale_files(tmp_path, synthetic_capt
 
 
 def test_ctrl_c_is_one_line_and_the_rerun_resumes_counting_every_second(tmp_path, synthetic_capture):
-    import torch
+    from svflash.io.checkpoint import read_checkpoint
 
     out = tmp_path / "out"
     command = [sys.executable, "-m", "svflash.cli", *run_args(synthetic_capture, out),
                "pipeline.max_iterations=4", "pipeline.stop_when_test_rises=false", "geometry=none"]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    checkpoint = out / "checkpoints" / "latest.pt"
+    checkpoint = out / "checkpoints" / "latest.json"
     deadline = time.monotonic() + 300
     while not checkpoint.is_file() and process.poll() is None and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -641,7 +651,7 @@ def test_ctrl_c_is_one_line_and_the_rerun_resumes_counting_every_second(tmp_path
     assert "Traceback" not in stderr
     assert [line for line in error_lines(stderr) if line.startswith("svflash:")] == \
         ["svflash: interrupted; rerun the same command to resume"]
-    before = torch.load(checkpoint, weights_only=False)["metrics"]
+    before = read_checkpoint(checkpoint.parent)[1]
     assert before["stopped"] is None and len(before["iterations"]) >= 1
     result = subprocess.run(command, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-2000:]
@@ -741,5 +751,5 @@ def test_a_checkpoint_on_a_full_disk_is_one_line_and_leaves_nothing(tmp_path, sm
     with pytest.raises(OSError) as raised:
         _checkpoint(tmp_path, state, {"iterations": []}, None)
     assert raised.value.errno == errno.ENOSPC
-    assert list((tmp_path / CHECKPOINT_DIR).iterdir()) == []  # no latest.pt, no temporary file
-    assert "the disk is full" in describe_os_error(OSError(errno.ENOSPC, "No space left on device", "latest.pt"))
+    assert list((tmp_path / CHECKPOINT_DIR).iterdir()) == []  # no NPZ, no latest.json, no temporary file
+    assert "the disk is full" in describe_os_error(OSError(errno.ENOSPC, "No space left on device", "latest.json"))

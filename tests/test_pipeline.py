@@ -42,13 +42,14 @@ def test_resume_continues_from_the_last_checkpoint(tmp_path, synthetic_capture):
     first = svflash("run", f"capture={synthetic_capture}", f"output={out}", "progress=false",
                     "pipeline.max_iterations=1")
     assert first.returncode == 0, first.stderr[-3000:]
-    assert (out / "checkpoints" / "latest.pt").is_file()
+    assert sorted(path.name for path in (out / "checkpoints").iterdir()) == ["iteration_1.npz", "latest.json"]
     second = svflash("run", f"capture={synthetic_capture}", f"output={out}", "progress=false",
                      "pipeline.max_iterations=2")
     assert second.returncode == 0, second.stderr[-3000:]
     assert "resuming from" in (second.stdout + second.stderr)
     metrics = json.loads((out / "metrics.json").read_text())
     assert [it["iteration"] for it in metrics["iterations"]] == [1, 2]
+    assert sorted(path.name for path in (out / "checkpoints").iterdir()) == ["iteration_2.npz", "latest.json"]
 
 
 def test_killed_run_resumes_to_the_same_result(tmp_path, synthetic_capture):
@@ -69,7 +70,7 @@ def test_killed_run_resumes_to_the_same_result(tmp_path, synthetic_capture):
 
     out = tmp_path / "interrupted"
     process = subprocess.Popen(arguments + [f"output={out}"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    checkpoint = out / "checkpoints" / "latest.pt"
+    checkpoint = out / "checkpoints" / "latest.json"  # written last: the checkpoint is whole
     deadline = time.time() + 600
     while not checkpoint.exists() and time.time() < deadline and process.poll() is None:
         time.sleep(0.05)

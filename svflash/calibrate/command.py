@@ -23,8 +23,8 @@ from svflash.calibrate.chrome_ball import (BallObservation, centre_on_board, clo
 from svflash.calibrate.intrinsics import (CalibrationError, Intrinsics, board_pose, calibrate_intrinsics,
                                           colmap_matrix, find_corners, list_photos, parse_pattern, pixel_rays,
                                           read_grey)
-from svflash.config import choices, output_path, value_range
-from svflash.io.outputs import write_text_atomic
+from svflash.config import CommandOptions, choices, output_path, value_range
+from svflash.io.outputs import write_json_summary, write_text_atomic
 
 __all__ = ["CalibrateOptions", "FlashEstimate", "estimate_flash", "write_flash_yaml", "command_calibrate"]
 
@@ -32,8 +32,9 @@ UNIT_PER_MM = {"m": 1e-3, "cm": 0.1, "mm": 1.0}
 
 
 @dataclass
-class CalibrateOptions:
-    """Options of ``svflash calibrate`` (its ``key=value`` arguments)."""
+class CalibrateOptions(CommandOptions):
+    """Options of ``svflash calibrate`` (its ``key=value`` arguments; the common ``progress``, and
+    ``json``: the calibration report, the same as ``report=``'s, plus the files written)."""
     checkerboard: str = ""          # folder or glob of checkerboard photos (default: the ball photos)
     balls: str = ""                 # folder or glob of photos of chrome balls beside the checkerboard
     board: str = ""                 # optional: photos of a white diffuse board (with the checkerboard) for the falloff
@@ -48,7 +49,6 @@ class CalibrateOptions:
     intensity: List[float] = field(default_factory=lambda: [1.0, 1.0, 1.0], metadata={"length": 3, "positive": True})
     out: str = output_path("file", "flash.yaml")
     report: str = output_path("file")  # default: calibration.json beside out
-    progress: bool = True
 
 
 @dataclass(frozen=True)
@@ -169,4 +169,6 @@ def command_calibrate(arguments: List[str]) -> int:
               f"wrote {out}")
     write_text_atomic(report_path, json.dumps(report, indent=1))
     print(f"wrote {report_path}")
+    write_json_summary(options.json, {**report, "report": str(report_path),
+                                      "flash_yaml": str(out) if options.balls else None})
     return 0

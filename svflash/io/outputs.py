@@ -7,10 +7,13 @@ them are said in one line naming the file and what to do.
     with atomic_path(out / "mesh.ply") as temporary:   # same folder, same suffix
         mesh.export(str(temporary))
     write_text_atomic(out / "metrics.json", text)
+    write_json_summary(options.json, {"out": str(out)})   # every command's json=FILE ('' = none)
 """
 from __future__ import annotations
 
 import errno
+import json
+import math
 import os
 from contextlib import contextmanager
 from pathlib import Path
@@ -19,7 +22,7 @@ from typing import Iterator, Optional
 from svflash.errors import UserError
 
 __all__ = ["OutputError", "atomic_path", "write_text_atomic", "write_bytes_atomic", "check_output_path",
-           "describe_os_error", "is_temporary"]
+           "describe_os_error", "is_temporary", "json_ready", "write_json_summary"]
 
 TEMPORARY_MARK = ".partial"
 
@@ -61,6 +64,27 @@ def write_bytes_atomic(path: str | Path, data: bytes) -> None:
 def write_text_atomic(path: str | Path, text: str, encoding: str = "utf-8") -> None:
     """Write ``text`` to ``path`` through :func:`atomic_path`."""
     write_bytes_atomic(path, text.encode(encoding))
+
+
+def json_ready(value):
+    """``value`` with what JSON cannot hold made plain: dict keys as text, tuples as lists,
+    arrays and tensors (anything with ``tolist``) as nested lists, non-finite floats as None."""
+    if isinstance(value, dict):
+        return {str(k): json_ready(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [json_ready(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if hasattr(value, "tolist") and not isinstance(value, (str, bytes)):
+        return json_ready(value.tolist())
+    return value
+
+
+def write_json_summary(path: str | Path, summary: dict) -> None:
+    """A command's ``json=FILE`` summary: ``summary`` as indented JSON (``json_ready``), written
+    atomically to ``path``; nothing when ``path`` is empty (``json=`` not given)."""
+    if path:
+        write_text_atomic(path, json.dumps(json_ready(summary), indent=1))
 
 
 def _existing_ancestor(path: Path) -> Path:

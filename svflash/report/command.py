@@ -2,35 +2,35 @@
 
     svflash report result=DIR [out=FILE] [capture=DIR] [views=3] [device=cpu]
     svflash sweep-report DIR [out=DIR] [key=brdf.num_basis]      (or dir=DIR)
+
+Both take the common ``progress=true|false`` and ``json=FILE`` (a summary of what was written).
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import List
 
-from svflash.config import output_path, value_range
-from svflash.io.outputs import write_bytes_atomic, write_text_atomic
+from svflash.config import CommandOptions, output_path, value_range
+from svflash.io.outputs import write_bytes_atomic, write_json_summary, write_text_atomic
 
 __all__ = ["ReportOptions", "SweepReportOptions", "command_report", "command_sweep_report"]
 
 
 @dataclass
-class ReportOptions:
+class ReportOptions(CommandOptions):
     result: str = "???"
     out: str = output_path("file")  # default: RESULT/report.html
-    capture: str = ""      # default: config.yaml's capture (or RESULT/sfm/capture)
+    capture: str = ""      # default: config.yaml's capture (or RESULT/sfm/capture; stored absolute)
     views: int = value_range(3, 0, 50, help="training and held-out photos shown (each)")
     device: str = "cpu"
 
 
 @dataclass
-class SweepReportOptions:
+class SweepReportOptions(CommandOptions):
     dir: str = "???"
     out: str = output_path("dir")  # default: DIR (writes sweep.csv, sweep.md, sweep.png, sweep.html)
     key: str = ""          # default: the override that varies
-    json: str = output_path("file")
 
 
 def command_report(arguments: List[str]) -> int:
@@ -43,6 +43,9 @@ def command_report(arguments: List[str]) -> int:
     out = Path(options.out) if options.out else result / "report.html"
     write_text_atomic(out, page)
     print(f"wrote {out} ({len(page) / 1e6:.1f} MB, {len(facts['views'])} views re-rendered from {facts['capture']})")
+    write_json_summary(options.json, {"out": str(out.resolve()), "bytes": len(page), "capture": facts["capture"],
+                                      "views": [dict(zip(("view", "split", "rmse", "pixels"), row))
+                                                for row in facts["views"]]})
     return 0
 
 
@@ -69,7 +72,5 @@ def command_sweep_report(arguments: List[str]) -> int:
     print(f"\n{len(report['jobs'])} jobs ({failed} without metrics); test RMSE against {report['key']} "
           f"({'numeric' if report['numeric'] else 'categorical'} axis); wrote sweep.csv, sweep.md, sweep.png, "
           f"sweep.html in {out}")
-    if options.json:
-        write_text_atomic(options.json, json.dumps({"key": report["key"], "columns": report["columns"],
-                                                  "rows": report["rows"]}, indent=1))
+    write_json_summary(options.json, {"key": report["key"], "columns": report["columns"], "rows": report["rows"]})
     return 0

@@ -1,15 +1,18 @@
-"""The report's figures: matplotlib (Agg) figures returned as PNG bytes, and the arrays they show.
+"""The report's figures: matplotlib (Agg) figures (``figure_png`` makes PNG bytes of one), and
+the arrays they show. Every numeric axis is labelled ``name (unit)`` (``svflash.report.units``)
+and text is ``TEXT_PT`` (10 pt) at ``DPI``, in figures no wider than the page
+(``svflash.report.html.PAGE_WIDTH_PX``), so it keeps its size there.
 
 Pure functions of tensors/arrays; nothing here reads a result directory (``command.py`` does).
 
     view_error(photo, render, valid)          per-pixel error map and the view's RMSE
-    view_comparison_png(views, errors)        photo | render | error map, one row per view
+    view_comparison_figure(views, errors)     photo | render | error map, one row per view
     basis_spheres(basis, model, size)         each basis BRDF on a sphere lit by a point light
-    basis_figure_png(basis, model)            spheres + tabulated NDF per channel (paper Fig. 14)
+    basis_figure(basis, model)                spheres + tabulated NDF per channel (paper Fig. 14)
     vertex_values_image(...)                  per-vertex values interpolated into a camera's image
-    weight_maps_png(maps, coverage)           one map per basis + an RGB composite
-    timings_png(rows, columns, table)         seconds per stage and iteration (stacked bars)
-    sweep_png(series, key, numeric)           test RMSE against a swept key (paper Fig. 13)
+    weight_maps_figure(maps, coverage)        one map per basis + an RGB composite
+    timings_figure(rows, columns, table)      seconds per stage and iteration (stacked bars)
+    sweep_figure(series, key, numeric)        test RMSE against a swept key (paper Fig. 13)
 """
 from __future__ import annotations
 
@@ -22,9 +25,15 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["ViewPanel", "crop_box", "figure_png", "display_image", "view_error", "view_comparison_png", "basis_spheres",
-           "basis_figure_png", "vertex_values_image", "weight_maps_png", "timings_png", "stage_seconds",
-           "sweep_png"]
+from svflash.report.units import (DEGREES, PER_STERADIAN, RADIANCE, RELATIVE, SECONDS, key_label,
+                                  with_unit)
+
+__all__ = ["ViewPanel", "crop_box", "figure_png", "display_image", "view_error", "view_comparison_figure",
+           "basis_spheres", "basis_figure", "vertex_values_image", "weight_maps_figure", "timings_figure",
+           "stage_seconds", "sweep_figure", "DPI", "TEXT_PT"]
+
+DPI = 90        # figure_png's resolution: the page shows a PNG at its size, up to html.PAGE_WIDTH_PX
+TEXT_PT = 10.0  # titles, labels, ticks and legends
 
 BASIS_COLOURS = np.array([[0.12, 0.47, 0.71], [1.0, 0.5, 0.05], [0.17, 0.63, 0.17], [0.84, 0.15, 0.16],
                           [0.58, 0.4, 0.74], [0.55, 0.34, 0.29], [0.89, 0.47, 0.76], [0.5, 0.5, 0.5],
@@ -40,7 +49,7 @@ def _pyplot():
     return plt
 
 
-def figure_png(figure, dpi: int = 90) -> bytes:
+def figure_png(figure, dpi: int = DPI) -> bytes:
     """Encode a matplotlib figure as PNG bytes and close it."""
     plt = _pyplot()
     buffer = io.BytesIO()
@@ -101,9 +110,9 @@ class ViewPanel:
     valid: np.ndarray
 
 
-def view_comparison_png(views: Sequence[ViewPanel], errors: Sequence[Dict[str, object]]) -> bytes:
-    """Photo | render | error map (one shared error scale) for each view, one row each;
-    ``errors`` are the views' ``view_error`` results."""
+def view_comparison_figure(views: Sequence[ViewPanel], errors: Sequence[Dict[str, object]]):
+    """Photo | render | error map (one shared error scale, in linear radiance) for each view,
+    one row each; ``errors`` are the views' ``view_error`` results."""
     plt = _pyplot()
     top = max([float(np.percentile(e["map"][v.valid], 99)) for e, v in zip(errors, views) if v.valid.any()]
               or [1.0]) or 1.0
@@ -113,15 +122,15 @@ def view_comparison_png(views: Sequence[ViewPanel], errors: Sequence[Dict[str, o
         scale = exposure_for(view.photo, view.valid)
         box = crop_box(view.valid)
         axes[row, 0].imshow(display_image(view.photo[box], scale))
-        axes[row, 0].set_title(f"{view.name} ({view.split}) photo", fontsize=9)
+        axes[row, 0].set_title(f"{view.name} ({view.split}) photo", fontsize=TEXT_PT)
         axes[row, 1].imshow(display_image(view.render[box], scale))
-        axes[row, 1].set_title("render (same exposure)", fontsize=9)
+        axes[row, 1].set_title("render (same exposure)", fontsize=TEXT_PT)
         shown = axes[row, 2].imshow(error["map"][box], cmap="inferno", vmin=0.0, vmax=top)
-        axes[row, 2].set_title(f"|error|, RMSE {error['rmse']:.3g}", fontsize=9)
+        axes[row, 2].set_title(f"|error|, RMSE {error['rmse']:.3g}", fontsize=TEXT_PT)
         for axis in axes[row]:
             axis.set_axis_off()
-    figure.colorbar(shown, cax=figure.add_axes([0.88, 0.3, 0.015, 0.4]), label="|error| (radiance)")
-    return figure_png(figure)
+    figure.colorbar(shown, cax=figure.add_axes([0.88, 0.3, 0.015, 0.4]), label=with_unit("|error|", RADIANCE))
+    return figure
 
 
 def sphere_geometry(size: int, dtype=torch.float64) -> tuple[Tensor, Tensor]:
@@ -163,9 +172,16 @@ def basis_spheres(basis: Tensor, model: dict, size: int = 96, light_degrees: flo
     return images.numpy()
 
 
-def basis_figure_png(basis: Tensor, model: dict, size: int = 96, light_degrees: float = 0.0) -> bytes:
+def basis_figure(basis: Tensor, model: dict, size: int = 96, light_degrees: float = 0.0):
     """The paper's Figure 14: each basis BRDF on a sphere (one shared exposure) next to its
-    tabulated specular lobe ρs·F·D(θh) per colour channel."""
+    tabulated specular lobe ρs·F·D(θh) per colour channel (1/sr against degrees).
+
+    Args:
+        basis: ``(B, C, M + 1)``; model: ``brdf_model`` options (cutoff_degrees, ...).
+    Returns:
+        the figure: one (sphere, lobe) pair per basis, two pairs a row beyond three bases,
+        at most ``svflash.report.html.PAGE_WIDTH_PX`` wide at ``DPI`` (the page does not shrink it).
+    """
     from svflash.brdf.ndf import node_angles
 
     plt = _pyplot()
@@ -178,27 +194,26 @@ def basis_figure_png(basis: Tensor, model: dict, size: int = 96, light_degrees: 
     colours = ["tab:red", "tab:green", "tab:blue"]
     pairs = 1 if count <= 3 else 2  # (sphere, NDF) pairs per row
     rows = math.ceil(count / pairs)
-    figure, axes = plt.subplots(rows, 2 * pairs, figsize=(7.0 * pairs, 2.3 * rows), squeeze=False,
-                                gridspec_kw={"width_ratios": [1, 2] * pairs})
-    figure.subplots_adjust(left=0.03, right=0.98, bottom=0.5 / (2.3 * rows), top=1 - 0.3 / (2.3 * rows),
-                           wspace=0.3, hspace=0.45)
+    figure, axes = plt.subplots(rows, 2 * pairs, figsize=(6.0 * pairs, 2.9 * rows), squeeze=False,
+                                gridspec_kw={"width_ratios": [1.3, 2] * pairs}, layout="constrained")
     for axis in axes.flat:
         axis.set_axis_off()
     for b in range(count):
         sphere_axis, ndf_axis = axes[b // pairs, 2 * (b % pairs)], axes[b // pairs, 2 * (b % pairs) + 1]
         sphere_axis.imshow(display_image(spheres[b], scale))
-        diffuse = ", ".join(f"{v:.3g}" for v in basis[b, :, 0].tolist())
-        sphere_axis.set_title(f"basis {b}: ρd = ({diffuse})", fontsize=8)
+        diffuse = ", ".join(f"{v:.2g}" for v in basis[b, :, 0].tolist())  # the table has more digits
+        sphere_axis.set_title(f"basis {b}\nρd = ({diffuse})", fontsize=TEXT_PT)
         ndf_axis.set_axis_on()
         for c in range(specular.shape[1]):
             ndf_axis.plot(angles, specular[b, c], color=colours[c % 3], label="rgb"[c] if c < 3 else str(c))
         ndf_axis.set_xlim(0, model.get("cutoff_degrees", 60.0) * 1.05)
-        ndf_axis.set_ylabel("ρs·F·D", fontsize=8)
-        ndf_axis.set_xlabel("θh (degrees)", fontsize=8)
+        ndf_axis.set_ylabel(with_unit("ρs·F·D", PER_STERADIAN), fontsize=TEXT_PT)
+        ndf_axis.set_xlabel(with_unit("θh", DEGREES), fontsize=TEXT_PT)
+        ndf_axis.tick_params(labelsize=TEXT_PT)
         ndf_axis.grid(alpha=0.3)
         if b == 0:
-            ndf_axis.legend(fontsize=7)
-    return figure_png(figure)
+            ndf_axis.legend(fontsize=TEXT_PT)
+    return figure
 
 
 def vertex_values_image(state, values: Tensor, intrinsics: Tensor, world_to_camera: Tensor, width: int,
@@ -219,7 +234,7 @@ def vertex_values_image(state, values: Tensor, intrinsics: Tensor, world_to_came
     return image, covered
 
 
-def weight_maps_png(maps: np.ndarray, coverage: np.ndarray) -> bytes:
+def weight_maps_figure(maps: np.ndarray, coverage: np.ndarray):
     """One panel per basis weight ``(B, H, W)`` in [0, 1] (viridis) plus an RGB composite
     (each basis a fixed colour, blended by its weights; white = off the mesh)."""
     plt = _pyplot()
@@ -239,9 +254,9 @@ def weight_maps_png(maps: np.ndarray, coverage: np.ndarray) -> bytes:
         axis.set_axis_off()
     for axis, (image, title, colour) in zip(axes.flat, panels):
         shown = axis.imshow(image, cmap="viridis", vmin=0.0, vmax=1.0) if image.ndim == 2 else axis.imshow(image)
-        axis.set_title(title, fontsize=8, color=colour if colour is not None else "black")
-    figure.colorbar(shown, cax=figure.add_axes([0.92, 0.25, 0.015, 0.5]), label="weight")
-    return figure_png(figure)
+        axis.set_title(title, fontsize=TEXT_PT, color=colour if colour is not None else "black")
+    figure.colorbar(shown, cax=figure.add_axes([0.92, 0.25, 0.015, 0.5]), label=with_unit("weight", RELATIVE))
+    return figure
 
 
 def stage_seconds(metrics: dict) -> tuple[List[str], List[str], np.ndarray]:
@@ -256,31 +271,36 @@ def stage_seconds(metrics: dict) -> tuple[List[str], List[str], np.ndarray]:
     return [label for label, _ in records], columns, table.reshape(len(records), len(columns))
 
 
-def timings_png(rows: List[str], columns: List[str], table: np.ndarray) -> bytes:
-    """Horizontal stacked bars: seconds per stage for init and each iteration (``stage_seconds``)."""
+def timings_figure(rows: List[str], columns: List[str], table: np.ndarray):
+    """Horizontal stacked bars: seconds per stage for init and each iteration (``stage_seconds``:
+    ``rows`` labels, ``columns`` stages, ``(rows, columns)`` seconds); the legend sits above
+    the axes, outside them, so it covers no bar however long the bars are."""
     plt = _pyplot()
-    figure, axis = plt.subplots(figsize=(8.0, 0.5 * len(rows) + 1.4), constrained_layout=True)
+    legend_rows = math.ceil(len(columns) / 4)
+    figure, axis = plt.subplots(figsize=(8.0, 0.5 * len(rows) + 1.2 + 0.3 * legend_rows), layout="constrained")
     left = np.zeros(len(rows))
     for j, name in enumerate(columns):
         axis.barh(rows, table[:, j], left=left, label=name)
         left += table[:, j]
     axis.invert_yaxis()
-    axis.set_xlabel("seconds")
-    axis.legend(ncol=min(len(columns), 6), fontsize=8, loc="lower right")
+    axis.set_xlabel(with_unit("time", SECONDS))
+    axis.set_ylabel("step")
+    figure.legend(loc="outside upper center", ncol=min(len(columns), 4), fontsize=TEXT_PT)
     axis.grid(axis="x", alpha=0.3)
-    return figure_png(figure)
+    return figure
 
 
-def sweep_png(series: Dict[str, Sequence[Tuple[str, Optional[float]]]], key: str, numeric: bool,
-              ylabel: str = "test RMSE (radiance)") -> bytes:
+def sweep_figure(series: Dict[str, Sequence[Tuple[str, Optional[float]]]], key: str, numeric: bool,
+                 ylabel: str = with_unit("test RMSE", RADIANCE)):
     """The paper's Figure 13: a metric (test RMSE) against the swept ``key``.
 
     Args:
         series: name -> ``[(value of key as text, metric or None), ...]``, one line per name.
         numeric: the key's values on a numeric axis (sorted); else categorical, in first-seen order.
+    Several series get a legend outside the axes, on the right.
     """
     plt = _pyplot()
-    figure, axis = plt.subplots(figsize=(6.0, 3.6), constrained_layout=True)
+    figure, axis = plt.subplots(figsize=(6.0, 3.6), layout="constrained")
     categories = list(dict.fromkeys(label for points in series.values() for label, _ in points))
     for name, points in series.items():
         points = [(label, value) for label, value in points if value is not None]
@@ -296,9 +316,9 @@ def sweep_png(series: Dict[str, Sequence[Tuple[str, Optional[float]]]], key: str
         from matplotlib.ticker import MaxNLocator
 
         axis.xaxis.set_major_locator(MaxNLocator(integer=True))
-    axis.set_xlabel(key)
+    axis.set_xlabel(key_label(key, numeric))
     axis.set_ylabel(ylabel)
     axis.grid(alpha=0.3)
     if len(series) > 1:
-        axis.legend(fontsize=8)
-    return figure_png(figure)
+        figure.legend(loc="outside right upper", fontsize=TEXT_PT)
+    return figure

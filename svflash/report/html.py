@@ -9,17 +9,18 @@ import html
 from dataclasses import dataclass
 from typing import Iterable, Sequence
 
-__all__ = ["Section", "escape", "image_tag", "table_html", "preformatted", "paragraph", "html_page"]
+__all__ = ["Section", "escape", "image_tag", "table_html", "preformatted", "paragraph", "html_page", "PAGE_WIDTH_PX"]
 
+PAGE_WIDTH_PX = 1100  # the body's width: wider images are shrunk to it (and their text with them)
 STYLE = """
-body { font-family: system-ui, sans-serif; margin: 1.5em auto; max-width: 1100px; color: #222; background: #fff; }
+body { font-family: system-ui, sans-serif; margin: 1.5em auto; max-width: PAGE_WIDTHpx; color: #222; background: #fff; }
 h1 { font-size: 1.6em; } h2 { border-bottom: 1px solid #ccc; padding-bottom: .2em; margin-top: 1.6em; }
 table { border-collapse: collapse; font-size: .85em; margin: .6em 0; }
 th, td { border: 1px solid #ccc; padding: .25em .6em; text-align: right; }
 th { background: #f2f2f2; } td:first-child, th:first-child { text-align: left; }
 img { max-width: 100%; } pre { background: #f7f7f7; padding: .8em; overflow: auto; font-size: .8em; }
 nav a { margin-right: 1em; }
-"""
+""".replace("PAGE_WIDTH", str(PAGE_WIDTH_PX))
 
 
 @dataclass

@@ -7,12 +7,13 @@ Sections (``<section id=...>``): ``summary``, ``views`` (photo | render | error 
 and test views, re-rendered with the saved result and the run's own train/test split),
 ``curves`` (per-iteration RMSE, Hausdorff, normal angle), ``basis`` (each basis BRDF on a
 sphere and its NDF), ``weights`` (weight maps on the mesh), ``timings`` (seconds per stage)
-and ``config`` (the resolved config.yaml).
+and ``config`` (the resolved config.yaml). Every numeric table column and plot axis carries
+its unit (``svflash.report.units``): radiance, dB, s, degrees, 1/sr, and lengths in mm when
+the capture's ``units`` give the scale (else scene units).
 """
 from __future__ import annotations
 
 import json
-import tempfile
 from pathlib import Path
 from typing import List, Sequence
 
@@ -22,7 +23,7 @@ import torch
 from svflash.errors import UserError
 
 __all__ = ["ReportError", "REQUIRED_FILES", "SECTION_IDS", "read_run", "resolve_capture_dir", "run_split",
-           "pick_evenly", "final_record", "build_run_report"]
+           "pick_evenly", "final_record", "curve_rows", "build_run_report"]
 
 REQUIRED_FILES = ("mesh.ply", "basis.json", "metrics.json", "config.yaml")
 SECTION_IDS = ("summary", "views", "curves", "basis", "weights", "timings", "config")
@@ -103,8 +104,9 @@ def _view_panels(state, capture, indices: List[int]):
 
 
 def _views_section(state, capture, views: int):
-    from svflash.report.figures import view_comparison_png, view_error
+    from svflash.report.figures import figure_png, view_comparison_figure, view_error
     from svflash.report.html import Section, image_tag, paragraph, table_html
+    from svflash.report.units import COUNT, RADIANCE, with_unit
 
     train = capture.train.nonzero().squeeze(-1).tolist()
     test = capture.test.nonzero().squeeze(-1).tolist()
@@ -116,44 +118,57 @@ def _views_section(state, capture, views: int):
                      f"{len([p for p in panels if p.split == 'test'])} of {len(test)} held-out photos, "
                      "re-rendered with the saved result lit by their flash; error = per-pixel RMS over "
                      "channels inside the mask.")
-    body += table_html(("view", "split", "RMSE", "pixels"), rows, "view-errors")
+    body += table_html(("view", "split", with_unit("RMSE", RADIANCE), with_unit("pixels", COUNT)), rows,
+                       "view-errors")
     if panels:
-        body += image_tag(view_comparison_png(panels, errors), "photos, renders and error maps")
+        body += image_tag(figure_png(view_comparison_figure(panels, errors)), "photos, renders and error maps")
     return Section("views", "Photos and renders", body), rows
 
 
-def _curves_section(metrics: dict):
-    from svflash.plots import plot_iterations
-    from svflash.report.html import Section, image_tag, table_html
-
-    with tempfile.TemporaryDirectory(prefix="svflash-report-") as folder:
-        png = plot_iterations(metrics, Path(folder) / "iterations.png").read_bytes()
-    rows = [[record.get("iteration")] + [record.get(key) for key in CURVE_KEYS]
+def curve_rows(metrics: dict, factor: float = 1.0) -> List[list]:
+    """One row per iteration record: its number and its ``CURVE_KEYS`` values (None when
+    absent), distances (Hausdorff) multiplied by ``factor`` (``units.length_unit``)."""
+    scales = {key: factor if key.startswith("hausdorff") else 1.0 for key in CURVE_KEYS}
+    return [[record.get("iteration")] + [None if record.get(key) is None else record[key] * scales[key]
+                                         for key in CURVE_KEYS]
             for record in metrics.get("iterations", [])]
-    body = table_html(("iteration",) + CURVE_KEYS, rows, "iterations") + image_tag(png, "per-iteration curves")
+
+
+def _curves_section(metrics: dict, units: str):
+    from svflash.plots import iterations_figure
+    from svflash.report.figures import figure_png
+    from svflash.report.html import Section, image_tag, table_html
+    from svflash.report.units import length_unit, metric_label
+
+    length, factor = length_unit(units)
+    header = [metric_label(key, length) for key in ("iteration",) + CURVE_KEYS]
+    png = figure_png(iterations_figure(metrics, units))
+    body = table_html(header, curve_rows(metrics, factor), "iterations") + image_tag(png, "per-iteration curves")
     return Section("curves", "Per-iteration curves", body)
 
 
 def _basis_section(state):
-    from svflash.report.figures import basis_figure_png
+    from svflash.report.figures import basis_figure, figure_png
     from svflash.report.html import Section, image_tag, paragraph, table_html
+    from svflash.report.units import NUMBER, PER_STERADIAN, RELATIVE, with_unit
 
     model = dict(state.brdf_model)
     diffuse = state.basis[:, :, 0].cpu().numpy()
     peak = state.basis[:, :, 1:].amax(-1).cpu().numpy()
     rows = [[b] + diffuse[b].tolist() + peak[b].tolist() for b in range(state.basis.shape[0])]
     channels = "rgb"[:diffuse.shape[1]] if diffuse.shape[1] <= 3 else [str(c) for c in range(diffuse.shape[1])]
-    header = ("basis",) + tuple(f"ρd {c}" for c in channels) + tuple(f"max ρs·F·D {c}" for c in channels)
+    header = (with_unit("basis", NUMBER),) + tuple(with_unit(f"ρd {c}", RELATIVE) for c in channels) + \
+        tuple(with_unit(f"max ρs·F·D {c}", PER_STERADIAN) for c in channels)
     body = paragraph(f"Each basis BRDF alone on a sphere lit by a light co-located with the camera "
                      f"(one exposure for all), and its tabulated specular lobe over θh; "
                      f"fresnel={model.get('fresnel', 'constant')}, cut-off {model.get('cutoff_degrees', 60.0)}°.")
     body += table_html(header, rows, "basis-table")
-    body += image_tag(basis_figure_png(state.basis, model), "basis BRDFs on spheres and their NDFs")
+    body += image_tag(figure_png(basis_figure(state.basis, model)), "basis BRDFs on spheres and their NDFs")
     return Section("basis", "Basis BRDFs", body)
 
 
 def _weights_section(state, capture, view: int):
-    from svflash.report.figures import vertex_values_image, weight_maps_png
+    from svflash.report.figures import figure_png, vertex_values_image, weight_maps_figure
     from svflash.report.html import Section, image_tag, paragraph
 
     cameras = capture.cameras
@@ -161,25 +176,28 @@ def _weights_section(state, capture, view: int):
                                          cameras.world_to_camera[view], cameras.width, cameras.height)
     body = paragraph(f"Blending weights on the mesh, seen from {capture.names[view]}'s camera; the composite "
                      "gives each basis a colour and blends them by the weights.")
-    body += image_tag(weight_maps_png(image.cpu().numpy(), covered.cpu().numpy()), "weight maps on the mesh")
+    body += image_tag(figure_png(weight_maps_figure(image.cpu().numpy(), covered.cpu().numpy())),
+                      "weight maps on the mesh")
     return Section("weights", "Weight maps", body)
 
 
 def _timings_section(metrics: dict):
-    from svflash.report.figures import stage_seconds, timings_png
+    from svflash.report.figures import figure_png, stage_seconds, timings_figure
     from svflash.report.html import Section, image_tag, paragraph, table_html
+    from svflash.report.units import SECONDS, with_unit
 
     rows, columns, table = stage_seconds(metrics)
-    body = table_html(("step",) + tuple(columns) + ("total",),
+    body = table_html(("step",) + tuple(with_unit(name, SECONDS) for name in columns + ["total"]),
                       [[label] + values.tolist() + [float(values.sum())] for label, values in zip(rows, table)],
                       "timings-table")
     body += paragraph(f"whole run: {metrics.get('seconds_total', float('nan')):.1f} s")
-    body += image_tag(timings_png(rows, columns, table), "seconds per stage")
+    body += image_tag(figure_png(timings_figure(rows, columns, table)), "seconds per stage")
     return Section("timings", "Timings", body)
 
 
 def _summary_section(result_dir: Path, capture_dir: Path, metrics: dict, config: dict, state, capture):
     from svflash.report.html import Section, table_html
+    from svflash.report.units import COUNT, metric_label, with_unit
 
     record = final_record(metrics)
     stopped = metrics.get("stopped") or {}
@@ -189,12 +207,12 @@ def _summary_section(result_dir: Path, capture_dir: Path, metrics: dict, config:
              ("photos", f"{len(capture)} ({int(capture.train.sum())} train, {int(capture.test.sum())} test), "
                         f"{capture.cameras.width}x{capture.cameras.height}"),
              ("mesh", f"{state.num_vertices} vertices, {len(state.faces)} faces"),
-             ("basis BRDFs", state.basis.shape[0]), ("stages", stages),
-             ("kept iteration", metrics.get("best_iteration")),
-             ("stopped", f"{stopped.get('reason')} (iteration {stopped.get('iteration')})"),
-             ("train RMSE", record.get("train_rmse")), ("test RMSE", record.get("test_rmse")),
-             ("test PSNR (dB)", record.get("test_psnr_db")), ("seconds", metrics.get("seconds_total"))]
-    return Section("summary", "Summary", table_html(("", "value"), facts, "summary-table"))
+             ("scene units", capture.units), (with_unit("basis BRDFs", COUNT), state.basis.shape[0]),
+             ("stages", stages), (metric_label("best_iteration"), metrics.get("best_iteration")),
+             ("stopped", f"{stopped.get('reason')} (iteration {stopped.get('iteration')})")]
+    facts += [(metric_label(key), record.get(key)) for key in ("train_rmse", "test_rmse", "test_psnr_db")]
+    facts += [(metric_label("seconds_total"), metrics.get("seconds_total"))]
+    return Section("summary", "Summary", table_html(("quantity", "value"), facts, "summary-table"))
 
 
 def _config_section(result_dir: Path):
@@ -245,7 +263,7 @@ def build_run_report(result_dir: str | Path, capture: str = "", views: int = 3,
     views_section, view_rows = _views_section(state, loaded, views)
     test = loaded.test.nonzero().squeeze(-1).tolist()
     sections = [_summary_section(result_dir, capture_dir, metrics, config, state, loaded), views_section,
-                _curves_section(metrics), _basis_section(state),
+                _curves_section(metrics, loaded.units), _basis_section(state),
                 _weights_section(state, loaded, test[0] if test else 0), _timings_section(metrics),
                 _config_section(result_dir)]
     page = html_page(f"svflash report: {result_dir.name}", sections,

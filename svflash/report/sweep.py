@@ -7,7 +7,8 @@ with its status instead of stopping the summary.
 
     jobs = read_sweep(Path("outputs/sweep"))
     key = choose_key(jobs, "")                 # the one override that varies
-    columns, rows = sweep_table(jobs)
+    columns, rows = sweep_table(jobs)          # machine keys (CSV, JSON)
+    labels = column_labels(columns, rows)      # the same with units (HTML, markdown)
 """
 from __future__ import annotations
 
@@ -21,10 +22,11 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 from svflash.report.run_report import ReportError, final_record
 
-__all__ = ["Job", "METRIC_COLUMNS", "read_job", "read_sweep", "varying_keys", "choose_key", "is_numeric",
-           "sweep_table", "table_csv", "table_markdown", "plot_series", "build_sweep_report"]
+__all__ = ["Job", "METRIC_COLUMNS", "read_job", "final_metrics", "read_sweep", "varying_keys", "choose_key",
+           "is_numeric", "sweep_table", "column_labels", "table_csv", "table_markdown", "plot_series",
+           "build_sweep_report"]
 
-HIDDEN_KEYS = ("capture", "output")  # the same for every job (Hydra leaves them out of job names too)
+HIDDEN_KEYS = ("capture", "output", "json")  # the same for every job (Hydra leaves them out of job names too)
 METRIC_COLUMNS = ("best_iteration", "train_rmse", "test_rmse", "test_psnr_db", "hausdorff_mean", "hausdorff_max",
                   "normal_angle_deg", "seconds_total")
 
@@ -72,11 +74,17 @@ def read_job(directory: Path) -> Job:
         metrics = json.loads(metrics_file.read_text())
     except json.JSONDecodeError as problem:
         return Job(directory, number, overrides, f"failed (unreadable metrics.json: {problem})")
+    return Job(directory, number, overrides, "ok", final_metrics(metrics))
+
+
+def final_metrics(metrics: dict) -> Dict[str, Optional[float]]:
+    """``METRIC_COLUMNS`` of a run's ``metrics.json``: the kept iteration's record, its number
+    and the run's total seconds."""
     record = final_record(metrics)
     values = {key: record.get(key) for key in METRIC_COLUMNS}
     values["best_iteration"] = metrics.get("best_iteration")
     values["seconds_total"] = metrics.get("seconds_total")
-    return Job(directory, number, overrides, "ok", values)
+    return values
 
 
 def read_sweep(sweep_dir: Path) -> List[Job]:
@@ -137,6 +145,26 @@ def sweep_table(jobs: Sequence[Job], varying: Optional[Sequence[str]] = None) ->
     return columns, rows
 
 
+def column_labels(columns: Sequence[str], rows: Sequence[Sequence]) -> List[str]:
+    """``sweep_table``'s columns as a person reads them: metrics and numeric overrides with
+    their units (``svflash.report.units``; distances in scene units: a sweep may span
+    captures), the job number, and text columns (status, option overrides) as they are."""
+    from svflash.report.units import NUMBER, key_label, metric_label, with_unit
+
+    labels = []
+    for index, column in enumerate(columns):
+        if column == "job":
+            labels.append(with_unit("job", NUMBER))
+        elif column in METRIC_COLUMNS:
+            labels.append(metric_label(column))
+        elif column == "status":
+            labels.append(column)
+        else:
+            labels.append(key_label(column, is_numeric([None if row[index] is None else str(row[index])
+                                                        for row in rows])))
+    return labels
+
+
 def _text(value) -> str:
     if value is None:
         return ""
@@ -174,9 +202,10 @@ def plot_series(jobs: Sequence[Job], key: str,
 
 
 def build_sweep_report(sweep_dir: str | Path, key: str = "") -> dict:
-    """Everything ``svflash sweep-report`` writes: ``columns``, ``rows``, ``key``, ``numeric``,
-    ``csv``, ``markdown``, ``png`` (bytes) and ``html`` (a self-contained page)."""
-    from svflash.report.figures import sweep_png
+    """Everything ``svflash sweep-report`` writes: ``columns`` (machine keys, the CSV's and
+    the JSON's), ``labels`` (the columns with units, the markdown's and the page's), ``rows``,
+    ``key``, ``numeric``, ``csv``, ``markdown``, ``png`` (bytes) and ``html`` (a self-contained page)."""
+    from svflash.report.figures import figure_png, sweep_figure
     from svflash.report.html import Section, html_page, image_tag, paragraph, table_html
 
     sweep_dir = Path(sweep_dir)
@@ -185,14 +214,15 @@ def build_sweep_report(sweep_dir: str | Path, key: str = "") -> dict:
     key = choose_key(jobs, key, varying)
     columns, rows = sweep_table(jobs, varying)
     numeric = is_numeric([job.overrides.get(key) for job in jobs])
-    png = sweep_png(plot_series(jobs, key, varying), key, numeric)
+    png = figure_png(sweep_figure(plot_series(jobs, key, varying), key, numeric))
     failed = [job for job in jobs if job.status != "ok"]
     notes = paragraph("without metrics: " + "; ".join(f"{job.directory.name}: {job.status}" for job in failed)) \
         if failed else ""
-    sections = [Section("table", "Jobs", table_html(columns, rows, "jobs") + notes),
+    labels = column_labels(columns, rows)
+    sections = [Section("table", "Jobs", table_html(labels, rows, "jobs") + notes),
                 Section("plot", f"Test RMSE against {key}", image_tag(png, f"test RMSE against {key}"))]
     summary = f"{len(jobs)} jobs ({len(failed)} without metrics) in {sweep_dir}; swept: " + \
         (", ".join(varying) or "nothing")
-    return {"jobs": jobs, "columns": columns, "rows": rows, "key": key, "numeric": numeric,
-            "csv": table_csv(columns, rows), "markdown": table_markdown(columns, rows), "png": png,
+    return {"jobs": jobs, "columns": columns, "labels": labels, "rows": rows, "key": key, "numeric": numeric,
+            "csv": table_csv(columns, rows), "markdown": table_markdown(labels, rows), "png": png,
             "html": html_page(f"svflash sweep: {sweep_dir.name}", sections, summary)}

@@ -121,3 +121,90 @@ def test_crop_box_keeps_the_object_and_a_margin():
     assert (rows.start, rows.stop, columns.start, columns.stop) == (25, 45, 5, 75)
     assert mask[rows, columns].sum() == mask.sum()
     assert crop_box(np.zeros((4, 4), bool)) == (slice(None), slice(None))
+
+
+# ------------------------------------------------------------------ units, text size, legends
+
+def timings_example():
+    """Init and two iterations whose bars all reach the longest one's end (a legend inside the
+    axes, wherever it sits, covers one)."""
+    columns = ["init", "observe", "brdf", "weights", "normals", "geometry", "evaluate"]
+    table = np.zeros((3, len(columns)))
+    table[0, 0] = 7.0
+    table[1:, 1:] = 7.0 / 6
+    return ["init", "iteration 1", "iteration 2"], columns, table
+
+
+def test_timings_legend_covers_no_bar_and_the_axes_say_seconds():
+    from report_helpers import axis_problems, legend_overlaps
+    from svflash.report.figures import timings_figure
+
+    figure = timings_figure(*timings_example())
+    assert figure.legends or any(axes.get_legend() for axes in figure.axes)
+    assert legend_overlaps(figure) == []
+    assert axis_problems(figure) == []
+    assert "(s)" in figure.axes[0].get_xlabel()
+
+
+@pytest.mark.parametrize("count", [2, 5])
+def test_lobe_plots_have_readable_text_and_units(count):
+    from report_helpers import axis_problems, small_texts
+    from svflash.report.figures import DPI, basis_figure
+    from svflash.report.html import PAGE_WIDTH_PX
+
+    basis = two_bases().repeat(3, 1, 1)[:count]
+    figure = basis_figure(basis, {"cutoff_degrees": 60.0}, size=24)
+    assert small_texts(figure, DPI, PAGE_WIDTH_PX, minimum_pt=10.0) == []
+    assert axis_problems(figure) == []
+    lobes = [axes for axes in figure.axes if axes.axison]
+    assert len(lobes) == count and all("(1/sr)" in axes.get_ylabel() and "(degrees)" in axes.get_xlabel()
+                                       for axes in lobes)
+
+
+def test_every_figure_labels_its_numeric_axes_with_units():
+    from report_helpers import axis_problems, legend_overlaps, small_texts
+    from svflash.plots import iterations_figure
+    from svflash.report.figures import (DPI, ViewPanel, sweep_figure, timings_figure, view_comparison_figure,
+                                        view_error, weight_maps_figure)
+    from svflash.report.html import PAGE_WIDTH_PX
+
+    generator = np.random.default_rng(1)
+    valid = np.zeros((16, 16), bool)
+    valid[3:13, 3:13] = True
+    panel = ViewPanel("view_000.exr", "train", generator.random((16, 16, 3)), generator.random((16, 16, 3)), valid)
+    metrics = {"best_iteration": 1, "iterations": [
+        {"iteration": i, "train_rmse": 0.02, "test_rmse": 0.03, "hausdorff_mean": 1e-3, "hausdorff_max": 3e-3,
+         "normal_angle_deg": 2.0} for i in (1, 2)]}
+    figures = {"views": view_comparison_figure([panel], [view_error(panel.photo, panel.render, valid)]),
+               "weights": weight_maps_figure(generator.random((3, 16, 16)), valid),
+               "timings": timings_figure(*timings_example()),
+               "curves": iterations_figure(metrics, "m"),
+               "sweep": sweep_figure({"a=1": [("1", 0.1), ("3", 0.2)], "a=2": [("1", 0.2), ("3", 0.1)]},
+                                     "brdf.num_basis", True),
+               "categorical sweep": sweep_figure({"test RMSE": [("constant", 0.1), ("schlick", 0.2)]},
+                                                 "brdf.fresnel", False)}
+    for name, figure in figures.items():
+        assert axis_problems(figure) == [], name
+        assert small_texts(figure, DPI, PAGE_WIDTH_PX) == [], name
+        assert legend_overlaps(figure) == [], name
+    curves = figures["curves"].axes
+    assert curves[1].get_ylabel() == "distance (mm)"  # metres known: Hausdorff shown in mm
+    assert iterations_figure(metrics, "unit").axes[1].get_ylabel() == "distance (scene units)"
+    assert figures["sweep"].axes[0].get_xlabel() == "brdf.num_basis (count)"
+    assert figures["views"].axes[-1].get_ylabel() == "|error| (linear radiance)"  # the colour bar
+
+
+def test_units_of_lengths_metrics_and_keys():
+    from svflash.report.run_report import curve_rows
+    from svflash.report.units import key_label, length_unit, metric_label
+
+    assert length_unit("m") == ("mm", 1000.0) and length_unit("cm") == ("mm", 10.0)
+    assert length_unit("mm") == ("mm", 1.0) and length_unit("unit") == ("scene units", 1.0)
+    assert metric_label("hausdorff_max", "mm") == "Hausdorff max (mm)"
+    assert metric_label("test_psnr_db") == "test PSNR (dB)" and metric_label("seconds_total") == "run time (s)"
+    assert key_label("init.cutoff_degrees") == "init.cutoff_degrees (degrees)"
+    assert key_label("brdf.num_basis") == "brdf.num_basis (count)"
+    assert key_label("brdf.fresnel", numeric=False) == "brdf.fresnel"
+    rows = curve_rows({"iterations": [{"iteration": 1, "hausdorff_mean": 0.002, "test_rmse": 0.5}]}, 1000.0)
+    assert rows[0][0] == 1 and rows[0][1] is None  # train_rmse absent
+    assert rows[0][2] == 0.5 and rows[0][5] == pytest.approx(2.0)  # RMSE as it is, Hausdorff in mm

@@ -7,65 +7,47 @@ import json
 import math
 import shutil
 import subprocess
-from html.parser import HTMLParser
 from pathlib import Path
 
 import pytest
 
-from report_helpers import decode_png
+from report_helpers import PageParser, decode_png
 from svflash.cli import main
 from svflash.report.run_report import SECTION_IDS
 
 CHROMIUM = Path("/usr/bin/chromium")
 
 
-class PageParser(HTMLParser):
-    """Sections (id -> image sources) and tables (id -> rows of cell texts) of a page."""
-
-    def __init__(self):
-        super().__init__()
-        self.sections, self.tables, self.external = {}, {}, []
-        self._section, self._table, self._row, self._cell = None, None, None, None
-
-    def handle_starttag(self, tag, attrs):
-        attrs = dict(attrs)
-        if tag == "section":
-            self._section = attrs["id"]
-            self.sections[self._section] = []
-        elif tag == "img":
-            self.sections[self._section].append(attrs["src"])
-        elif tag == "table":
-            self._table = attrs.get("id", f"table{len(self.tables)}")
-            self.tables[self._table] = []
-        elif tag == "tr":
-            self._row = []
-        elif tag in ("td", "th"):
-            self._cell = ""
-        for name in ("src", "href"):
-            if name in attrs and not attrs[name].startswith(("data:", "#")):
-                self.external.append(attrs[name])
-
-    def handle_data(self, data):
-        if self._cell is not None:
-            self._cell += data
-
-    def handle_endtag(self, tag):
-        if tag in ("td", "th"):
-            self._row.append(self._cell)
-            self._cell = None
-        elif tag == "tr":
-            self.tables[self._table].append(self._row)
-        elif tag == "table":
-            self._table = None
-
-
 @pytest.fixture(scope="module")
 def report(finished_run, tmp_path_factory):
+    """The page (views=20: every photo) and, as ``parser.figures``, what each of its figures
+    would leave a reader without (``figure_problems``), checked as figure_png encoded it."""
+    from svflash.report import figures
+
     out = tmp_path_factory.mktemp("page") / "report.html"
-    assert main(["report", f"result={finished_run}", f"out={out}", "views=20"]) == 0
+    checked = []
+    encode = figures.figure_png
+
+    def checking(figure, dpi=figures.DPI):
+        checked.append(figure_problems(figure, dpi))
+        return encode(figure, dpi)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(figures, "figure_png", checking)
+        assert main(["report", f"result={finished_run}", f"out={out}", "views=20"]) == 0
     parser = PageParser()
     parser.feed(out.read_text())
+    parser.figures = checked
     return out, parser
+
+
+def figure_problems(figure, dpi: float) -> list:
+    """Axes without a label or unit, text under 10 pt on the page, legends over bars."""
+    from report_helpers import axis_problems, legend_overlaps, small_texts
+    from svflash.report.html import PAGE_WIDTH_PX
+
+    small = [f"text {text!r} at {size:.1f} pt" for text, size in small_texts(figure, dpi, PAGE_WIDTH_PX)]
+    return axis_problems(figure) + small + legend_overlaps(figure)
 
 
 def test_page_has_every_section_with_decodable_non_constant_images(report):
@@ -98,7 +80,8 @@ def test_timings_table_matches_metrics(report, finished_run):
     _, page = report
     metrics = json.loads((finished_run / "metrics.json").read_text())
     header, *rows = page.tables["timings-table"]
-    iteration = dict(zip(header, rows[1]))
+    assert header[1:] == [f"{name} (s)" for name in ["init", *metrics["iterations"][0]["seconds"], "total"]]
+    iteration = dict(zip([name.removesuffix(" (s)") for name in header], rows[1]))
     for stage, seconds in metrics["iterations"][0]["seconds"].items():
         assert float(iteration[stage]) == pytest.approx(seconds, rel=1e-5)
     assert float(iteration["total"]) == pytest.approx(sum(metrics["iterations"][0]["seconds"].values()), rel=1e-5)
@@ -137,3 +120,66 @@ def test_missing_capture_names_config_and_the_fix(finished_run, tmp_path, capsys
     assert "nowhere" in error and "capture=DIR" in error
     assert main(["report", f"result={finished_run}", "views=-1"]) == 2
     assert "views" in capsys.readouterr().err
+
+
+def test_every_figure_has_units_readable_text_and_a_legend_over_no_bar(report):
+    _, page = report
+    assert len(page.figures) == sum(len(page.sections[s]) for s in ("views", "curves", "basis", "weights",
+                                                                    "timings"))
+    assert page.figures and all(problems == [] for problems in page.figures), page.figures
+
+
+def test_every_numeric_table_column_has_its_unit(report, finished_run):
+    from report_helpers import UNIT, is_number, unitless_columns
+
+    _, page = report
+    metrics = json.loads((finished_run / "metrics.json").read_text())
+    assert set(page.tables) == {"summary-table", "view-errors", "iterations", "basis-table", "timings-table"}
+    for table, rows in page.tables.items():
+        if table != "summary-table":
+            assert unitless_columns(rows) == [], table
+    facts = dict(page.tables["summary-table"][1:])
+    numeric = [label for label, value in facts.items() if is_number(value)]
+    assert {"test RMSE (linear radiance)", "test PSNR (dB)", "run time (s)"} <= set(numeric)
+    assert all(UNIT.search(label) for label in numeric), numeric
+    assert facts["scene units"] == "m"  # svflash synth's capture.yaml: metres, so distances are shown in mm
+    header, first = page.tables["iterations"][:2]
+    shown = float(dict(zip(header, first))["Hausdorff mean (mm)"])
+    assert shown == pytest.approx(1000 * metrics["iterations"][0]["hausdorff_mean"], rel=1e-5)
+
+
+def test_report_from_another_folder_finds_a_capture_given_relative(synthetic_capture, tmp_path, monkeypatch):
+    """`svflash run` stores capture= and output= absolute: a report made from elsewhere finds the
+    capture without capture=, and the same run typed with relative or absolute paths resumes."""
+    import os
+    import sys
+
+    import yaml
+    from support import FINISHED_RUN_OVERRIDES
+
+    out = tmp_path / "run"
+    relative = [f"capture={synthetic_capture.name}", f"output={os.path.relpath(out, synthetic_capture.parent)}",
+                f"json={os.path.relpath(tmp_path / 'run.json', synthetic_capture.parent)}", *FINISHED_RUN_OVERRIDES]
+
+    def run(arguments, folder):
+        return subprocess.run([sys.executable, "-m", "svflash.cli", "run", *arguments], cwd=folder,
+                              capture_output=True, text=True, timeout=600)
+
+    done = run(relative, synthetic_capture.parent)
+    assert done.returncode == 0, done.stderr[-2000:]
+    config = yaml.safe_load((out / "config.yaml").read_text())
+    for key in ("capture", "output", "json"):
+        assert Path(config[key]).is_absolute(), (key, config[key])
+    assert Path(config["capture"]).samefile(synthetic_capture) and Path(config["output"]).samefile(out)
+    summary = json.loads((tmp_path / "run.json").read_text())  # run's json=: where it wrote and what it kept
+    assert Path(summary["output"]).samefile(out) and summary["best_iteration"] == 1 and summary["test_rmse"] > 0
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    assert main(["report", f"result={out}", "views=1", "progress=false", "json=report.json"]) == 0
+    written = json.loads((elsewhere / "report.json").read_text())
+    assert Path(written["capture"]).samefile(synthetic_capture) and Path(written["out"]).samefile(out / "report.html")
+    absolute = [f"capture={synthetic_capture}", f"output={out}", *FINISHED_RUN_OVERRIDES]
+    for arguments, folder in ((relative, synthetic_capture.parent), (absolute, elsewhere)):
+        again = run(arguments, folder)  # the fingerprint leaves the paths out: the finished run is found
+        assert again.returncode == 0 and "already holds the finished result" in again.stderr, again.stderr[-2000:]

@@ -121,3 +121,23 @@ def test_not_a_sweep_and_nothing_varying_fail_with_the_fix(tmp_path, capsys):
     assert main(["sweep-report", str(tmp_path / "one")]) == 2
     assert "pass key=NAME" in capsys.readouterr().err
     assert main(["sweep-report", str(tmp_path / "one"), "key=brdf.num_basis"]) == 0
+
+
+def test_page_and_markdown_columns_carry_units_the_csv_keeps_its_keys(numeric_sweep, tmp_path):
+    from report_helpers import PageParser, axis_problems, unitless_columns
+    from svflash.report.figures import sweep_figure
+
+    summary = tmp_path / "sweep.json"
+    assert main(["sweep-report", str(numeric_sweep), f"json={summary}", "progress=false"]) == 0
+    page = PageParser()
+    page.feed((numeric_sweep / "sweep.html").read_text())
+    header = page.tables["jobs"][0]
+    assert unitless_columns(page.tables["jobs"]) == []
+    assert {"job (number)", "brdf.num_basis (count)", "test RMSE (linear radiance)", "test PSNR (dB)",
+            "Hausdorff mean (scene units)", "normal angle (degrees)", "run time (s)"} <= set(header)
+    assert (numeric_sweep / "sweep.md").read_text().splitlines()[0] == "| " + " | ".join(header) + " |"
+    with open(numeric_sweep / "sweep.csv") as file:
+        assert next(csv.reader(file)) == json.loads(summary.read_text())["columns"]  # machine keys
+    report = build_sweep_report(numeric_sweep)
+    figure = sweep_figure({"test RMSE": [("1", 0.05), ("3", 0.02)]}, report["key"], report["numeric"])
+    assert axis_problems(figure) == [] and figure.axes[0].get_xlabel() == "brdf.num_basis (count)"
