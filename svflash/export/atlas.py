@@ -1,7 +1,10 @@
 """A UV atlas of the final mesh with xatlas.
 
 xatlas cuts the mesh into charts and packs them into one square atlas; vertices on chart
-seams are duplicated. UVs follow glTF: (0, 0) is the top-left corner of the image, u to the
+seams are duplicated. It sees the mesh centred and scaled to a bounding-box diagonal of
+``ATLAS_DIAGONAL``: xatlas's chart growing is not scale-invariant (a 9 cm object in metres,
+40k vertices, came out as 3,800 charts of a few texels each, covering 2.5% of the texture;
+the same mesh at 10 units: 176 charts, 59%), and UVs do not depend on the scale. UVs follow glTF: (0, 0) is the top-left corner of the image, u to the
 right, v down, texel (row i, column j) centred at ``((j + 0.5)/W, (i + 0.5)/H)``.
 """
 from __future__ import annotations
@@ -12,7 +15,9 @@ import numpy as np
 
 from svflash.errors import UserError
 
-__all__ = ["UvMesh", "build_atlas"]
+__all__ = ["UvMesh", "ATLAS_DIAGONAL", "build_atlas", "atlas_coordinates"]
+
+ATLAS_DIAGONAL = 10.0
 
 
 @dataclass(frozen=True)
@@ -31,13 +36,22 @@ class UvMesh:
     source: np.ndarray
 
 
+def atlas_coordinates(vertices: np.ndarray) -> np.ndarray:
+    """``(P, 3)`` float32 positions for xatlas: ``vertices`` ``(P, 3)`` centred on their bounding
+    box and scaled to a diagonal of ``ATLAS_DIAGONAL`` (a degenerate box is left unscaled)."""
+    low, high = vertices.min(0), vertices.max(0)
+    diagonal = float(np.linalg.norm(high - low))
+    scale = ATLAS_DIAGONAL / diagonal if diagonal > 0 else 1.0
+    return np.ascontiguousarray((vertices - 0.5 * (low + high)) * scale, np.float32)
+
+
 def build_atlas(vertices: np.ndarray, faces: np.ndarray, resolution: int, padding: int = 4) -> UvMesh:
     """Parametrise ``vertices (P, 3)``, ``faces (F, 3)`` into one ``resolution``² atlas with
     ``padding`` texels (at that resolution) between charts."""
     import xatlas
 
     atlas = xatlas.Atlas()
-    atlas.add_mesh(np.ascontiguousarray(vertices, np.float32), np.ascontiguousarray(faces, np.uint32))
+    atlas.add_mesh(atlas_coordinates(np.asarray(vertices, np.float64)), np.ascontiguousarray(faces, np.uint32))
     pack = xatlas.PackOptions()
     pack.resolution = int(resolution)
     pack.padding = int(padding)

@@ -99,3 +99,24 @@ def test_tangent_space_inverts_the_renderers_frame():
     facing = local[:, 2] > 1e-3
     np.testing.assert_allclose(rebuilt[facing], shading[facing], atol=1e-9)
     np.testing.assert_allclose(np.linalg.norm(local, axis=-1), 1.0)
+
+
+def test_atlas_does_not_depend_on_the_mesh_scale():
+    """xatlas's charts depend on absolute sizes: a 5 mm sphere in metres used to get no atlas at
+    all (and a 9 cm object of 40k vertices 3,800 charts covering 2.5% of the texture). The atlas
+    of a mesh does not depend on its units now."""
+    import trimesh
+
+    from svflash.export.atlas import build_atlas
+    from svflash.export.bake import rasterize_uv
+
+    sphere = trimesh.creation.icosphere(subdivisions=4)
+    coverage = {}
+    for radius in (1.0, 0.005):
+        atlas = build_atlas(np.asarray(sphere.vertices) * radius + 0.3, np.asarray(sphere.faces), 256)
+        assert np.isfinite(atlas.uvs).all() and atlas.uvs.min() >= 0 and atlas.uvs.max() <= 1
+        np.testing.assert_allclose(atlas.vertices, np.asarray(sphere.vertices)[atlas.source] * radius + 0.3)
+        face_map, _ = rasterize_uv(atlas.uvs, atlas.faces, 256, 256)
+        coverage[radius] = (face_map >= 0).mean()
+    assert coverage[0.005] == pytest.approx(coverage[1.0], abs=0.02)
+    assert coverage[0.005] > 0.4
