@@ -133,6 +133,7 @@ def _write_mtl(path: Path, textures: dict) -> None:
 def _bake(atlas, fields: dict, resolution: int) -> dict:
     """Texture maps ``(R, R, ...)`` of the per-vertex fields on the atlas."""
     from svflash.export.bake import dilate, interpolate, rasterize_uv, tangent_space, vertex_tangents
+    from svflash.export.pbr import DIELECTRIC_F0
 
     source = atlas.source
     geometric = fields["geometric_normals"][source]
@@ -145,7 +146,7 @@ def _bake(atlas, fields: dict, resolution: int) -> dict:
              "alpha": fields["alpha"][source, None]}
     material = fields["material"]
     parts.update({"base_colour": material["base_colour"][source], "metallic": material["metallic"][source, None],
-                  "dielectric_f0": (np.full((len(source), 3), np.nan) if material["dielectric_f0"] is None
+                  "dielectric_f0": (np.full((len(source), 3), DIELECTRIC_F0) if material["dielectric_f0"] is None
                                     else material["dielectric_f0"][source])})
     names = list(parts)
     sizes = [parts[n].shape[1] for n in names]
