@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import List
 
 from svflash.config import value_range
+from svflash.geometry.visual_hull import MAX_REJECTIONS
 from svflash.registry import get_stage, register
 from svflash.stage import Stage
 from svflash.types import Capture, State
@@ -66,6 +67,9 @@ class AutoInit(Stage):
         refine_intrinsics: bool = True  # SfM only: false keeps camera_params fixed
         mask_subpixel: float = value_range(1.0, 0.0, 4.0, help="visual hull: blur (pixels) placing the masks' "
                                                                "outlines between pixels; 0: binary")
+        max_rejections: float = value_range(0.0, 0.0, None, below=MAX_REJECTIONS,
+                                            help="visual hull: fraction of the photos that see a voxel allowed to "
+                                                 "put it outside their masks (init=visual_hull's)")
 
     outputs = ("vertices", "faces", "normals", "basis", "weights", "observations", "iteration", "info")
 

@@ -22,6 +22,7 @@ from typing import List
 from svflash.config import choices, value_range
 from svflash.errors import UserError
 from svflash.geometry.sfm import CAMERA_MODELS, MAPPERS, cuda_mvs_available, ensure_poses, sfm_report
+from svflash.geometry.visual_hull import MAX_REJECTIONS
 from svflash.registry import register
 from svflash.stage import Stage
 from svflash.types import Capture, State
@@ -58,6 +59,9 @@ class ColmapInit(Stage):
         target_vertices: int = value_range(40000, 0, 10_000_000, help="about how many vertices")
         mask_subpixel: float = value_range(1.0, 0.0, 4.0, help="visual hull fallback: blur (pixels) placing the "
                                                                "masks' outlines between pixels; 0: binary")
+        max_rejections: float = value_range(0.0, 0.0, None, below=MAX_REJECTIONS,
+                                            help="visual hull fallback: fraction of the photos that see a voxel "
+                                                 "allowed to put it outside their masks (init=visual_hull's)")
         mvs: bool = True
         mvs_depth: int = value_range(7, 4, 12, help="screened Poisson depth of the MVS points")
 
@@ -133,6 +137,6 @@ class ColmapInit(Stage):
                                 f"CUDA), and it is not available: {error}; reinstall svflash "
                                 "(pip install -e .) or use init=mesh") from error
         hull = hull_cls({"resolution": self.cfg.resolution, "target_vertices": self.cfg.target_vertices,
-                         "mask_subpixel": self.cfg.mask_subpixel})
+                         "mask_subpixel": self.cfg.mask_subpixel, "max_rejections": self.cfg.max_rejections})
         result = hull(capture, None)
         return result.replace(info={**result.info, **info})

@@ -3,23 +3,32 @@
 The masks are carved into a voxel grid (``svflash.geometry.visual_hull.carve``), the hull's
 surface is extracted by marching cubes, and, as in the paper's recipe for its MVS points,
 a coarse screened Poisson surface (octree depth 7) is refined to the working resolution.
+
+``init.max_rejections = f`` lets a voxel stay inside while at most ``floor(f * views)`` of the
+photos that see it put it outside their masks (thresholded masks of dark, shadowed parts miss
+them in a few views); the voxels kept only thanks to that, and the photos that rejected the
+most of them, are logged and stored in ``state.info``.
 """
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
-from typing import List
+from typing import List, Optional
 
 import torch
 
 from svflash.config import ConfigError, choices, value_range
-from svflash.geometry.visual_hull import (REFINE_METHODS, VisualHullError, carve, hull_surface, poisson_refine,
-                                          remove_small_components)
+from svflash.geometry.visual_hull import (MAX_REJECTIONS, REFINE_METHODS, VisualHullError, carve, hull_surface,
+                                          mask_distance_maps, poisson_refine, remove_small_components,
+                                          tolerated_voxels)
 from svflash.registry import register
 from svflash.stage import Stage
 from svflash.types import Capture, State
 
-__all__ = ["VisualHullInit"]
+__all__ = ["VisualHullInit", "most_rejecting", "tolerance_facts"]
+
+log = logging.getLogger(__name__)
 
 MASKS_HINT = "init=visual_hull needs object masks: add masks/ (same stems as images, nonzero = object)"
 
@@ -52,6 +61,36 @@ def _check_masks(capture: Capture, min_photos: int = 3) -> dict:
             "mask_coverage": float(capture.masks.to(torch.float64).mean())}
 
 
+def most_rejecting(names: List[str], per_photo: torch.Tensor, limit: int = 3) -> str:
+    """``"IMG_7 (812), IMG_3 (40)"``: the ``limit`` photos with the most rejections ``(K,)``
+    (ties in photo order), those with none left out."""
+    order = sorted(range(len(names)), key=lambda k: (-int(per_photo[k]), k))[:limit]
+    return ", ".join(f"{names[k]} ({int(per_photo[k])})" for k in order if int(per_photo[k]) > 0)
+
+
+def tolerance_facts(capture: Capture, grid, max_rejections: float, subpixel_sigma: float,
+                    maps: Optional[torch.Tensor] = None) -> dict:
+    """``state.info`` facts of what ``init.max_rejections`` kept in the (cleaned) ``grid``: the
+    voxels inside only thanks to it, their share of the hull, and the photos that rejected
+    the most of them; logged in one line. Zeros without tolerance."""
+    facts = {"max_rejections": float(max_rejections), "tolerated_voxels": 0, "tolerated_share": 0.0,
+             "most_rejecting": ""}
+    if max_rejections <= 0:
+        return facts
+    tolerated, per_photo = tolerated_voxels(grid, capture.masks, capture.cameras.intrinsics,
+                                            capture.cameras.world_to_camera, subpixel_sigma, maps)
+    count = int(tolerated.sum())
+    facts.update(tolerated_voxels=count, tolerated_share=count / max(1, int(grid.occupancy.sum())),
+                 most_rejecting=most_rejecting(capture.names, per_photo))
+    if count:
+        log.info("init.max_rejections=%g kept %d voxels (%.1f%% of the hull) that some masks put outside; "
+                 "the photos rejecting the most: %s", max_rejections, count, 100 * facts["tolerated_share"],
+                 facts["most_rejecting"])
+    else:
+        log.info("init.max_rejections=%g kept no voxel beyond the strict hull: every mask agrees", max_rejections)
+    return facts
+
+
 def _names(capture: Capture, which: torch.Tensor, limit: int = 5) -> str:
     index = which.nonzero().squeeze(-1).tolist()
     names = [capture.names[i] for i in index[:limit]]
@@ -72,6 +111,10 @@ class VisualHullInit(Stage):
         mask_subpixel: float = value_range(1.0, 0.0, 4.0, help="Gaussian sigma (pixels) that places each mask's "
                                                                "outline between pixels (its blurred 0.5 level); "
                                                                "0: the binary staircase")
+        max_rejections: float = value_range(0.0, 0.0, None, below=MAX_REJECTIONS,
+                                            help="fraction of the photos that see a voxel allowed to put it outside "
+                                                 "their masks (masks that miss dark parts in a few views); 0: every "
+                                                 "photo must agree")
         min_component: float = value_range(0.05, 0.0, 1.0,
                                            help="drop hull pieces smaller than this fraction of the largest")
         poisson_depth: int = value_range(7, 0, 12, help="screened Poisson octree depth (0: keep the hull's "
@@ -111,13 +154,18 @@ class VisualHullInit(Stage):
                                   "zmax] with min < max, or empty")
             bounds = torch.tensor([float(b) for b in cfg.bounds], dtype=torch.float64).reshape(2, 3)
         min_views = cfg.min_views or max(1, math.ceil(len(capture) / 2))
+        # the distance maps are computed once, for the carving and for the tolerance's report
+        maps = mask_distance_maps(capture.masks, cfg.mask_subpixel) if cfg.max_rejections > 0 else None
         grid = carve(capture.masks, capture.cameras.intrinsics, capture.cameras.world_to_camera, bounds,
-                     cfg.resolution, min_views, subpixel_sigma=cfg.mask_subpixel)
+                     cfg.resolution, min_views, subpixel_sigma=cfg.mask_subpixel, max_rejections=cfg.max_rejections,
+                     distance_maps=maps)
         inside = int(grid.occupancy.sum())
         if inside == 0:
             raise VisualHullError(
                 f"the visual hull of the {len(capture)} masks is empty on its {'x'.join(map(str, grid.shape))} grid: "
-                "no point projects inside the mask of every photo that sees it"
+                + ("no point projects inside the mask of every photo that sees it" if cfg.max_rejections <= 0 else
+                   f"no point projects inside the masks of all but {100 * cfg.max_rejections:g}% of the photos that "
+                   f"see it (init.max_rejections={cfg.max_rejections:g})")
                 + (f" ({counts['masks_empty']} of {len(capture)} masks have no object pixels: "
                    f"{counts['empty_names']}; fix or remove them)" if counts["masks_empty"] else "")
                 + ". Check that masks/ belong to the images (same stems) and the COLMAP poses are right"
@@ -136,5 +184,6 @@ class VisualHullInit(Stage):
         info = {"hull_voxels": inside,
                 "grid": "x".join(map(str, grid.shape)), "voxel_size": float(grid.voxel_size),
                 "hull_vertices": int(len(hull_vertices)), "min_views": int(min_views),
-                "mask_subpixel": float(cfg.mask_subpixel), **counts}
+                "mask_subpixel": float(cfg.mask_subpixel), **counts,
+                **tolerance_facts(capture, grid, cfg.max_rejections, cfg.mask_subpixel, maps)}
         return grid, hull_vertices, hull_faces, info

@@ -36,9 +36,13 @@ def choices(*allowed, default=None, help: str = ""):
                  metadata={"choices": tuple(allowed), "help": help})
 
 
-def value_range(default, low=None, high=None, help: str = ""):
-    """A numeric dataclass field restricted to ``[low, high]`` (None = unbounded)."""
-    return field(default=default, metadata={"range": (low, high), "help": help})
+def value_range(default, low=None, high=None, help: str = "", below=None):
+    """A numeric dataclass field restricted to ``[low, high]`` (None = unbounded), and to
+    values ``< below`` when given (an open upper end)."""
+    metadata = {"range": (low, high), "help": help}
+    if below is not None:
+        metadata["below"] = below
+    return field(default=default, metadata=metadata)
 
 
 def output_path(kind: str = "file", default: str = "", help: str = ""):
@@ -47,7 +51,9 @@ def output_path(kind: str = "file", default: str = "", help: str = ""):
     return field(default=default, metadata={"output": kind, "help": help})
 
 
-def _describe_range(low, high) -> str:
+def _describe_range(low, high, below=None) -> str:
+    if below is not None:
+        return " and ".join(([f">= {low}"] if low is not None else []) + [f"< {below}"])
     if low is not None and high is not None:
         return f"between {low} and {high}"
     return f">= {low}" if low is not None else f"<= {high}"
@@ -57,7 +63,8 @@ def validate_fields(cfg: Any, prefix: str = "") -> None:
     """Check ranges, choices, types and output paths of a config dataclass instance (recursively).
 
     Field metadata: ``choices``; ``item_choices`` (the values a list's elements may take);
-    ``range`` ``(low, high)`` inclusive, None = unbounded (a list's every element); ``positive``
+    ``range`` ``(low, high)`` inclusive, None = unbounded (a list's every element); ``below``
+    (an exclusive upper bound, with ``range``); ``positive``
     (> 0, a list's every element); ``length``, ``min_length`` (of a list);
     ``output`` ``"file"`` or ``"dir"``: a path that must be writable (checked before any work,
     nothing is created; ``""`` means not given)."""
@@ -75,7 +82,7 @@ def validate_fields(cfg: Any, prefix: str = "") -> None:
         unknown = [item for item in (value or []) if item not in each] if each is not None else []
         if unknown:
             raise ConfigError(f"{key}: {unknown[0]!r} is not allowed; use some of: {', '.join(map(str, each))}")
-        _check_type(key, value, hints.get(f.name))
+        _check_type(key, value, hints.get(f.name), f.metadata)
         _check_values(key, value, f.metadata)
         kind = f.metadata.get("output")
         if kind and value:
@@ -83,6 +90,15 @@ def validate_fields(cfg: Any, prefix: str = "") -> None:
             problem = check_output_path(value, kind, key)
             if problem:
                 raise ConfigError(problem)
+
+
+def _allowed_range(metadata) -> str:
+    """The field's ``range`` / ``below`` in words (``">= 0.0 and < 0.5"``), or "" without bounds."""
+    low, high = metadata.get("range") or (None, None)
+    below = metadata.get("below")
+    if low is None and high is None and below is None:
+        return ""
+    return _describe_range(low, high, below)
 
 
 def _check_values(key: str, value, metadata) -> None:
@@ -107,11 +123,14 @@ def _check_values(key: str, value, metadata) -> None:
             raise ConfigError(f"{key}={value!r} is out of range; {subject} must be > 0")
         if bounds is not None:
             low, high = bounds
-            if (low is not None and item < low) or (high is not None and item > high):
-                raise ConfigError(f"{key}={value!r} is out of range; {subject} must be {_describe_range(low, high)}")
+            below = metadata.get("below")
+            if (low is not None and item < low) or (high is not None and item > high) \
+                    or (below is not None and not item < below):
+                raise ConfigError(f"{key}={value!r} is out of range; {subject} must be "
+                                  f"{_describe_range(low, high, below)}")
 
 
-def _check_type(key: str, value, hint) -> None:
+def _check_type(key: str, value, hint, metadata=None) -> None:
     if hint is None or value is None:
         return
     origin = typing.get_origin(hint)
@@ -120,7 +139,8 @@ def _check_type(key: str, value, hint) -> None:
     if hint in (int, float, str, bool) and not isinstance(value, hint):
         if hint is float and isinstance(value, int) and not isinstance(value, bool):
             return
-        raise ConfigError(f"{key}={value!r} must be of type {hint.__name__}")
+        allowed = _allowed_range(metadata or {})
+        raise ConfigError(f"{key}={value!r} must be of type {hint.__name__}" + (f", {allowed}" if allowed else ""))
 
 
 PROGRESS_HELP = "progress bars on (true) or off (false)"

@@ -500,6 +500,29 @@ def _(p):
     return run_args(p.clean, p.out, "init=mvs", "init.window=99"), ["init.window=99"]
 
 
+@case("new keys: init.max_rejections negative")
+def _(p):
+    return run_args(p.clean, p.out, "init=visual_hull", "init.max_rejections=-0.1"), \
+        ["init.max_rejections=-0.1", ">= 0.0 and < 0.5"]
+
+
+@case("new keys: init.max_rejections of half the photos")
+def _(p):
+    return run_args(p.clean, p.out, "init=visual_hull", "init.max_rejections=0.5"), \
+        ["init.max_rejections=0.5", ">= 0.0 and < 0.5"]
+
+
+@case("new keys: init=auto max_rejections above a half")
+def _(p):
+    return run_args(p.clean, p.out, "init.max_rejections=0.8"), ["init.max_rejections=0.8", "< 0.5"]
+
+
+@case("new keys: init.max_rejections not a number")
+def _(p):
+    return run_args(p.clean, p.out, "init=visual_hull", "init.max_rejections=some"), \
+        ["init.max_rejections", "some"]
+
+
 @case("new keys: brdf=free_diffuse num_basis out of range")
 def _(p):
     return run_args(p.clean, p.out, "brdf=free_diffuse", "brdf.num_basis=0"), ["brdf.num_basis=0"]

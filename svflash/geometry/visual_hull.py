@@ -2,14 +2,17 @@
 
 A point of space is *inside* the hull when it projects inside the object's mask in every
 photo whose image it projects into (photos that do not see it do not carve it), and at
-least ``min_views`` photos see it.
+least ``min_views`` photos see it. With ``max_rejections = f > 0`` a point stays inside while
+at most ``floor(f * views)`` of the ``views`` photos that see it put it outside their masks
+(a mask that misses a dark part in a few photos no longer cuts that part off).
 
 The carving evaluates, at every voxel centre, a signed distance estimate to the hull in
 world units (negative inside): in photo k, the signed pixel distance of the projection to
 the mask boundary (a Euclidean distance transform of the mask, refined near the outline to
 its sub-pixel position found by blurring the mask; bilinearly interpolated) times depth /
 focal length, which is the lateral distance to the silhouette cone; the hull
-is the intersection of the cones, so its field is the maximum over the photos. Occupancy is
+is the intersection of the cones, so its field is the maximum over the photos (with k
+rejections allowed, the (k+1)-th largest: ``tolerant_field``). Occupancy is
 ``field < 0``; marching cubes runs on the (optionally Gaussian-smoothed) field, which puts
 the surface between voxel centres with sub-voxel accuracy. Voxels far from the surface are
 settled on a coarse grid first, so only a narrow band around the surface is evaluated at
@@ -18,6 +21,9 @@ full resolution.
 Pure functions on tensors and arrays:
 
 - ``carve(masks, intrinsics, world_to_camera, bounds, resolution, min_views)`` -> ``HullGrid``
+- ``tolerant_field(lateral, views, max_rejections)`` -> the (k+1)-th largest per-photo distance
+- ``tolerated_voxels(grid, masks, intrinsics, world_to_camera)`` -> the voxels inside only
+  thanks to ``max_rejections`` and how many of them each photo rejects
 - ``estimate_bounds(masks, intrinsics, world_to_camera)`` -> ``(2, 3)`` box around the hull
 - ``remove_small_components(grid, fraction)`` -> ``HullGrid`` without the small pieces
 - ``hull_surface(grid, sigma)`` -> marching-cubes ``(vertices, faces)``, oriented outward
@@ -37,7 +43,8 @@ from torch import Tensor
 from svflash.errors import UserError
 from svflash.geometry.surface import REMESH_METHODS, remesh
 
-__all__ = ["VisualHullError", "HullGrid", "mask_distance_maps", "estimate_bounds", "carve",
+__all__ = ["VisualHullError", "HullGrid", "mask_distance_maps", "estimate_bounds", "carve", "allowed_rejections",
+           "tolerant_field", "tolerated_voxels", "check_max_rejections", "MAX_REJECTIONS",
            "remove_small_components", "hull_surface", "poisson_refine", "poisson_start_mesh", "signed_volume", "orient_outward",
            "REFINE_METHODS"]
 
@@ -45,6 +52,7 @@ REFINE_METHODS = REMESH_METHODS
 _BAND_VOXELS = 3.0          # the field is clamped to +-3 voxels (enough for the smoothing)
 _MAX_PAIRS = 1 << 22        # voxel x photo pairs evaluated at once (~4M: ~200 MB of temporaries)
 _FAR = 1e6                  # the signed pixel distance of a mask with no boundary (all True / all False)
+MAX_REJECTIONS = 0.5        # max_rejections must stay below: a point half the photos reject is outside
 
 
 class VisualHullError(UserError, ValueError):
@@ -195,21 +203,59 @@ def mask_distance_maps(masks: Tensor, subpixel_sigma: float = 1.0) -> Tensor:
     return torch.from_numpy(np.stack(maps)).to(masks.device)
 
 
+def check_max_rejections(max_rejections) -> float:
+    """``max_rejections`` as a float in ``[0, MAX_REJECTIONS)``; ``ValueError`` otherwise."""
+    if isinstance(max_rejections, bool) or not isinstance(max_rejections, (int, float)) \
+            or not 0.0 <= float(max_rejections) < MAX_REJECTIONS:
+        raise ValueError(f"max_rejections={max_rejections!r} must be a number >= 0 and < {MAX_REJECTIONS}")
+    return float(max_rejections)
+
+
+def allowed_rejections(views: Tensor, max_rejections: float) -> Tensor:
+    """``(N,)`` int64 ``floor(max_rejections * views)``: how many of the ``views`` ``(N,)``
+    photos that see a point may put it outside their masks (a hair of slack keeps 0.1 * 10
+    at 1 in floating point)."""
+    return torch.floor(views.to(torch.float64) * float(max_rejections) + 1e-9).to(torch.int64)
+
+
+def tolerant_field(lateral: Tensor, views: Tensor, max_rejections: float) -> Tensor:
+    """The hull's field with rejections allowed: ``(K, N)`` per-photo lateral distances
+    (``-inf`` where the photo does not see the point) and ``(N,)`` view counts -> ``(N,)`` the
+    (k+1)-th largest distance over the photos, ``k = allowed_rejections(views, max_rejections)``
+    (k < views for ``max_rejections < 0.5``, so a photo that sees the point gives it).
+
+    ``max_rejections = 0``: the maximum (the strict intersection of the cones), exactly.
+    """
+    if max_rejections <= 0:
+        return lateral.max(dim=0).values
+    allowed = allowed_rejections(views, max_rejections).to(lateral.device)
+    most = min(int(allowed.max()) + 1 if allowed.numel() else 1, lateral.shape[0])
+    largest = lateral.topk(most, dim=0).values                                              # (most, N), descending
+    return largest.gather(0, allowed.clamp_max(most - 1).unsqueeze(0)).squeeze(0)
+
+
 class _Projector:
     """Evaluates the hull's field and view counts at arbitrary points, chunked.
 
     The projection is folded into one ``(K, 3, 4)`` float32 matrix per photo, relative to a
     centre near the points (so float32 keeps its precision in any world frame), whose rows
     give the normalised grid_sample coordinates times depth and the depth itself.
+    ``maps``: precomputed ``mask_distance_maps(masks, subpixel_sigma)`` ``(K, H, W)``, or None.
     """
 
     def __init__(self, masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor, min_views: int,
-                 centre: Optional[Tensor] = None, subpixel_sigma: float = 1.0):
+                 centre: Optional[Tensor] = None, subpixel_sigma: float = 1.0, max_rejections: float = 0.0,
+                 maps: Optional[Tensor] = None):
         _check_inputs(masks, intrinsics, world_to_camera)
         self.device = masks.device
         self.count, self.height, self.width = masks.shape
         self.min_views = int(min_views)
-        self.maps = mask_distance_maps(masks, subpixel_sigma).to(self.device, torch.float32).unsqueeze(1)   # (K, 1, H, W)
+        self.max_rejections = check_max_rejections(max_rejections)
+        if maps is None:
+            maps = mask_distance_maps(masks, subpixel_sigma)
+        elif tuple(maps.shape) != tuple(masks.shape):
+            raise ValueError(f"maps must be {tuple(masks.shape)} like the masks, got {tuple(maps.shape)}")
+        self.maps = maps.to(self.device, torch.float32).unsqueeze(1)                           # (K, 1, H, W)
         self._intrinsics = intrinsics.detach().to(self.device, torch.float64)
         self._pose = world_to_camera.detach().to(self.device, torch.float64)
         self.chunk = max(1024, _MAX_PAIRS // max(1, self.count))
@@ -240,7 +286,23 @@ class _Projector:
             field[start:stop], views[start:stop] = self._evaluate(points[start:stop], band)
         return field, views
 
-    def _evaluate(self, points: Tensor, band: float) -> Tuple[Tensor, Tensor]:
+    def rejections(self, points: Tensor) -> Tuple[Tensor, Tensor]:
+        """At ``points`` ``(N, 3)`` (relative to ``self.centre``): ``(N,)`` int16 how many photos
+        that see each point put it outside (or on) their mask's outline, and ``(K,)`` int64 how
+        many of the points each photo puts outside."""
+        per_point = torch.empty(points.shape[0], dtype=torch.int16, device=self.device)
+        per_photo = torch.zeros(self.count, dtype=torch.int64, device=self.device)
+        for start in range(0, points.shape[0], self.chunk):
+            stop = min(start + self.chunk, points.shape[0])
+            rejected = self._lateral(points[start:stop])[0] >= 0                                  # (K, n); -inf: unseen
+            per_point[start:stop] = rejected.sum(dim=0, dtype=torch.int16)
+            per_photo += rejected.sum(dim=1)
+        return per_point, per_photo
+
+    def _lateral(self, points: Tensor) -> Tuple[Tensor, Tensor]:
+        """``(K, N)`` float32 signed lateral distance (world units) of ``points`` ``(N, 3)`` to each
+        photo's silhouette cone, ``-inf`` where the photo does not frame the point, and the
+        ``(K, N)`` bool ``inside_frame``."""
         count = self.count
         rows = torch.addmm(self._rows[:, 3:4], self._rows[:, :3], points.to(torch.float32).T)   # (3K, N)
         rows = rows.view(count, 3, -1)              # per photo: x * z/f, y * z/f, z/f (x, y in [-1, 1])
@@ -249,9 +311,12 @@ class _Projector:
         grid = rows[:, :2] / scaled_depth.clamp_min(1e-30).unsqueeze(1)                       # (K, 2, N)
         sampled = F.grid_sample(self.maps, grid.transpose(1, 2).unsqueeze(1), mode="bilinear",
                                 padding_mode="border", align_corners=False)[:, 0, 0]          # (K, N) pixels
-        lateral = (sampled * scaled_depth).masked_fill_(~inside_frame, -math.inf)             # world units
-        field = lateral.max(dim=0).values
+        return (sampled * scaled_depth).masked_fill_(~inside_frame, -math.inf), inside_frame  # world units
+
+    def _evaluate(self, points: Tensor, band: float) -> Tuple[Tensor, Tensor]:
+        lateral, inside_frame = self._lateral(points)
         views = inside_frame.sum(dim=0, dtype=torch.int16)
+        field = tolerant_field(lateral, views, self.max_rejections)
         field = field.masked_fill_(views < self.min_views, band)
         return field.clamp_(-band, band), views
 
@@ -336,7 +401,8 @@ def _carve_grid(projector: _Projector, bounds: Tensor, resolution: int, hierarch
 
 def carve(masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor, bounds: Optional[Tensor] = None,
           resolution: int = 128, min_views: int = 1, coarse_resolution: int = 32,
-          narrow_band: bool = True, subpixel_sigma: float = 1.0) -> HullGrid:
+          narrow_band: bool = True, subpixel_sigma: float = 1.0, max_rejections: float = 0.0,
+          distance_maps: Optional[Tensor] = None) -> HullGrid:
     """The visual hull of ``masks`` on a voxel grid.
 
     Args:
@@ -353,6 +419,10 @@ def carve(masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor, bounds: Op
             resolution: the same grid up to the field's clamping, much faster at 256^3.
         subpixel_sigma: blur (pixels) that locates the masks' outlines to sub-pixel accuracy
             (``mask_distance_maps``); 0 keeps the binary staircase.
+        max_rejections: fraction in [0, 0.5) of the photos that see a voxel allowed to put it
+            outside their masks (``tolerant_field``); 0: the strict intersection.
+        distance_maps: ``mask_distance_maps(masks, subpixel_sigma)`` ``(K, H, W)`` when already
+            computed (e.g. to reuse for ``tolerated_voxels``); None: computed here.
     Returns:
         a ``HullGrid`` (occupancy, signed field, view counts, origin, voxel size, bounds).
     """
@@ -360,11 +430,38 @@ def carve(masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor, bounds: Op
     intrinsics, world_to_camera = intrinsics.to(masks.device), world_to_camera.to(masks.device)
     if resolution < 2:
         raise ValueError(f"resolution must be at least 2, got {resolution}")
-    projector = _Projector(masks, intrinsics, world_to_camera, min_views, subpixel_sigma=subpixel_sigma)
+    projector = _Projector(masks, intrinsics, world_to_camera, min_views, subpixel_sigma=subpixel_sigma,
+                           max_rejections=max_rejections, maps=distance_maps)
     if bounds is None:
         bounds = _estimate_bounds(projector, masks, intrinsics, world_to_camera, coarse_resolution, resolution)
     bounds = torch.as_tensor(bounds, dtype=torch.float64).reshape(2, 3).cpu()
     return _carve_grid(projector, bounds, resolution, hierarchical=narrow_band)
+
+
+def tolerated_voxels(grid: HullGrid, masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor,
+                     subpixel_sigma: float = 1.0, distance_maps: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+    """What a tolerant hull (``carve(..., max_rejections > 0)``) kept that the strict one would not.
+
+    Args:
+        grid: a carved (possibly cleaned) ``HullGrid``.
+        masks, intrinsics, world_to_camera, subpixel_sigma, distance_maps: as given to ``carve``.
+    Returns:
+        ``(X, Y, Z)`` bool: occupied voxels whose centre some photo that sees it puts outside
+        (or on) its mask's outline, i.e. inside only thanks to the tolerance; and ``(K,)``
+        int64: how many of those voxels each photo puts outside.
+    """
+    _check_inputs(masks, intrinsics, world_to_camera)
+    projector = _Projector(masks, intrinsics.to(masks.device), world_to_camera.to(masks.device), 0,
+                           subpixel_sigma=subpixel_sigma, maps=distance_maps)
+    centre = 0.5 * (grid.bounds[0] + grid.bounds[1]).to(torch.float64)
+    projector.recentre(centre)
+    occupancy = grid.occupancy.to(projector.device)
+    index = occupancy.reshape(-1).nonzero().squeeze(-1)
+    points = _grid_points((grid.origin - centre).to(projector.device), grid.voxel_size, index, grid.shape)
+    per_point, per_photo = projector.rejections(points)
+    tolerated = torch.zeros(occupancy.numel(), dtype=torch.bool, device=projector.device)
+    tolerated[index] = per_point > 0
+    return tolerated.view(grid.shape).to(grid.occupancy.device), per_photo.cpu()
 
 
 # ----------------------------------------------------------------------------------------------
@@ -475,17 +572,19 @@ def _estimate_bounds(projector: _Projector, masks: Tensor, intrinsics: Tensor, w
 
 
 def estimate_bounds(masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor, coarse_resolution: int = 32,
-                    resolution: int = 128, min_views: int = 1, subpixel_sigma: float = 1.0) -> Tensor:
+                    resolution: int = 128, min_views: int = 1, subpixel_sigma: float = 1.0,
+                    max_rejections: float = 0.0) -> Tensor:
     """``(2, 3)`` float64 box around the visual hull, padded by 2 voxels of a ``resolution`` grid.
 
     The rays through the mask centroids meet (least squares) near the object; the masks'
     extents times depth / focal give its size. A coarse carve (``coarse_resolution``) in
     that box gives the hull's bounding box; where the hull runs into the box the box grows
     that way, else it shrinks to the hull and is carved again, until it settles (6 passes
-    at most).
+    at most). ``max_rejections``: as in ``carve``, the box of the tolerant hull.
     """
     intrinsics, world_to_camera = intrinsics.to(masks.device), world_to_camera.to(masks.device)
-    projector = _Projector(masks, intrinsics, world_to_camera, min_views, subpixel_sigma=subpixel_sigma)
+    projector = _Projector(masks, intrinsics, world_to_camera, min_views, subpixel_sigma=subpixel_sigma,
+                           max_rejections=max_rejections)
     return _estimate_bounds(projector, masks, intrinsics, world_to_camera, coarse_resolution, resolution)
 
 
