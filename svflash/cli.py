@@ -3,7 +3,7 @@
     svflash run capture=DIR output=DIR [group=option] [key=value ...] [-m for sweeps]
     svflash render result=DIR (cameras=COLMAP_MODEL_DIR | turntable=N) [lights=JSON] [envmap=EXR] out=DIR [json=FILE]
     svflash synth out=DIR [mesh=bumpy_sphere|sphere|torus|twisted_box|FILE] [num_photos=24 ...]
-    svflash plugins [json=FILE]
+    svflash plugins [KIND/NAME] [json=FILE]
     svflash export result=DIR format=exr|gltf|ply|all out=DIR
     svflash report result=DIR [out=FILE]
     svflash sweep-report DIR
@@ -37,7 +37,8 @@ COMMANDS = {
     "run": "run the configured reconstruction on a capture",
     "render": "render a result for COLMAP cameras or a turntable: flash, point, directional or env-map lights",
     "synth": "write a synthetic capture (with ground truth) in the capture format",
-    "plugins": "list the registered stages, their distributions, and plugins that failed to load",
+    "plugins": "list the registered stages, their distributions, and plugins that failed to load; "
+               "plugins KIND/NAME: one stage's config keys (type, default, range, help) and its contract",
     "export": "export a result as textures (EXR), glTF 2.0 (.glb) and per-vertex PLY",
     "report": "write a self-contained HTML report of a finished run",
     "sweep-report": "tabulate and plot the jobs of a sweep (svflash run -m ...)",
@@ -331,6 +332,31 @@ def run_summary(output: Path, multirun: bool) -> dict:
             **final_metrics(metrics)}
 
 
+def _run_help(overrides: List[str]) -> str:
+    """What ``svflash run --help`` adds to Hydra's help: every key of the run config and of the
+    stage each group selects (after ``overrides``) with its type, default, allowed values and
+    help text ("" when the overrides do not compose: Hydra's help then says why)."""
+    from svflash import registry
+    from svflash.config import SKIP, RunConfig
+    from svflash.fieldhelp import format_field_docs
+
+    try:
+        cfg = _compose([o for o in overrides if not o.lstrip("+~").startswith("hydra")])
+    except Exception:  # noqa: BLE001 - Hydra reports a bad override itself
+        return ""
+    lines = ["== Config keys (svflash) ==", "The run config (key=value):",
+             *format_field_docs(RunConfig, skip=registry.KINDS)]
+    for kind in registry.KINDS:
+        name = cfg[kind].name if cfg[kind] is not None else SKIP
+        if name == SKIP:
+            lines += ["", f"{kind}={SKIP}: this kind is skipped"]
+            continue
+        info = registry.find_stage(f"{kind}/{name}")
+        lines += ["", f"{kind}={name}: {info.summary} (svflash plugins {kind}/{name})",
+                  *(format_field_docs(info.cls.Config, kind) or ["  (no keys)"])]
+    return "\n".join(lines)
+
+
 def command_run(arguments: List[str]) -> int:
     import os
     import tempfile
@@ -364,6 +390,7 @@ def command_run(arguments: List[str]) -> int:
             _CHECKED_RUNS[str(output.resolve())] = (OmegaConf.to_container(cfg, resolve=True), start)
     else:
         register_configs()
+    stage_help = _run_help(overrides) if "--help" in flags or "-h" in flags else ""
     task = hydra.main(version_base=None, config_path="pkg://svflash_configs", config_name="config")(_run_job)
     saved = sys.argv
     sys.argv = ["svflash run"] + arguments
@@ -375,6 +402,8 @@ def command_run(arguments: List[str]) -> int:
     finally:
         sys.argv = saved
         _CHECKED_RUNS.clear()
+        if stage_help:  # after Hydra's help (which ends in SystemExit(0))
+            print(stage_help)
         if failures:
             os.environ.pop(SWEEP_FAILURES, None)
     if summary_file:
@@ -585,13 +614,59 @@ def command_synth(arguments: List[str]) -> int:
 
 @dataclass
 class PluginsOptions(CommandOptions):
-    """Options of ``svflash plugins``: only the common ones (json=FILE: the table as JSON)."""
+    """Options of ``svflash plugins [KIND/NAME]``: only the common ones (json=FILE: the table, or
+    the one stage's description, as JSON). ``KIND/NAME`` (or ``KIND=NAME``, or ``NAME`` when one
+    kind has it) describes one stage: its config keys and its kind's contract."""
+
+
+def _stage_selection(arguments: List[str]) -> tuple:
+    """``(stage names, the other arguments)``: a word without ``=``, or ``KIND=NAME`` with a
+    stage kind as key, names a stage; the rest are ``PluginsOptions`` keys."""
+    from svflash.registry import KINDS
+
+    names = [a for a in arguments if "=" not in a or a.split("=", 1)[0] in KINDS]
+    return names, [a for a in arguments if a not in names]
+
+
+def stage_description(info) -> tuple:
+    """``(lines, summary)`` of ``svflash plugins KIND/NAME``: the stage's doc, config keys (type,
+    default, allowed values, help) and its kind's contract; the summary is for json=FILE."""
+    import inspect
+
+    from svflash.contracts import CONTRACTS, describe_contract, kind_rules
+    from svflash.fieldhelp import field_docs, format_field_docs
+
+    contract = CONTRACTS[info.kind]
+    lines = [f"{info.kind}/{info.name}  (from {info.source})"]
+    lines += [f"  {line}".rstrip() for line in inspect.cleandoc(info.cls.__doc__ or "").splitlines()]
+    lines += ["", f"select it: svflash run {info.kind}={info.name} [{info.kind}.KEY=VALUE ...]",
+              f"outputs (the State fields it may change): {', '.join(info.cls.outputs) or 'none'}"]
+    keys = format_field_docs(info.cls.Config, info.kind)
+    lines += ["", "config keys:", *(keys or ["  (none)"]), "", f"contract of a {info.kind} stage "
+              "(README, Stage contracts; checked by svflash.testing.check_stage):", *describe_contract(info.kind)]
+    summary = {"kind": info.kind, "name": info.name, "distribution": info.distribution, "source": info.source,
+               "summary": info.summary, "outputs": list(info.cls.outputs),
+               "config": [dataclasses.asdict(doc) for doc in field_docs(info.cls.Config, info.kind)],
+               "contract": {"needs": list(contract.needs), "produces": list(contract.produces),
+                            "rules": [{"field": r.field, "text": r.text} for r in kind_rules(info.kind)],
+                            "note": contract.note}}
+    return lines, summary
 
 
 def command_plugins(arguments: List[str]) -> int:
     from svflash import registry
+    from svflash.config import ConfigError
 
+    names, arguments = _stage_selection(arguments)
     options = parse_options(PluginsOptions, arguments, "plugins")
+    if len(names) > 1:
+        raise ConfigError(f"`svflash plugins` describes one stage at a time, got {', '.join(names)}; "
+                          "e.g. `svflash plugins geometry/nehab`")
+    if names:
+        lines, summary = stage_description(registry.find_stage(names[0]))
+        print("\n".join(lines))
+        write_json_summary(options.json, summary)
+        return 0
     stages = registry.list_stages()
     failures = registry.failed_plugins()
     conflicts = registry.conflicts()

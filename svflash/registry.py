@@ -27,7 +27,7 @@ from typing import Dict, List, Optional, Tuple
 ENTRY_POINT_GROUP = "svflash.plugins"
 KINDS = ("init", "observe", "brdf", "weights", "normals", "geometry")
 
-__all__ = ["ENTRY_POINT_GROUP", "KINDS", "register", "get_stage", "list_stages", "failed_plugins",
+__all__ = ["ENTRY_POINT_GROUP", "KINDS", "register", "get_stage", "find_stage", "list_stages", "failed_plugins",
            "RegistryError", "StageInfo", "PluginFailure", "discover", "reset"]
 
 
@@ -179,3 +179,23 @@ def get_stage(kind: str, name: str) -> type:
         available = ", ".join(info.name for info in list_stages(kind)) or "none"
         raise RegistryError(f"no stage {kind}={name}; available for {kind}: {available}{failure_hint()}")
     return _stages[key].cls
+
+
+def find_stage(text: str) -> StageInfo:
+    """The stage named ``KIND/NAME`` (or ``KIND=NAME``), or ``NAME`` alone when only one kind
+    has a stage of that name; a ``RegistryError`` saying what to type otherwise."""
+    for separator in ("/", "="):
+        if separator in text:
+            kind, name = text.split(separator, 1)
+            if kind not in KINDS:
+                raise RegistryError(f"{text}: unknown stage kind {kind!r}; kinds are {', '.join(KINDS)}")
+            get_stage(kind, name)  # the error naming what is available
+            return _stages[(kind, name)]
+    matches = [info for info in list_stages() if info.name == text]
+    if len(matches) == 1:
+        return matches[0]
+    if matches:
+        raise RegistryError(f"{text} is a stage of several kinds; give one of "
+                            f"{', '.join(f'{info.kind}/{info.name}' for info in matches)}")
+    known = ", ".join(f"{info.kind}/{info.name}" for info in list_stages()) or "none"
+    raise RegistryError(f"no stage named {text!r}; stages: {known}{failure_hint()}")

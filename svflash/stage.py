@@ -22,7 +22,9 @@ class Stage(ABC):
         outputs: the ``State`` fields the stage may change (checked by
             ``svflash.testing.check_stage``).
     and implement ``__call__``, which must not modify its inputs and must return a new
-    ``State`` (``state.replace(...)``) on the same device and dtype.
+    ``State`` (``state.replace(...)``) on the same device and dtype. What a stage of each kind
+    is given, must set and must keep true is ``svflash.contracts.CONTRACTS`` (the README's
+    "Stage contracts"), which ``check_stage`` enforces.
 
     ``kind`` and ``name`` are set by ``svflash.registry.register``.
     """

@@ -111,3 +111,26 @@ def flash_capture(state, count: int = 24, resolution: int = 128, seed: int = 0):
                                       resolution, PointLight(lights[k], flash.intensity[k])) for k in range(count)])
     return Capture(names=blank.names, photos=torch.stack(photos), masks=torch.stack(masks), cameras=cameras,
                    flash=flash, train=blank.train, units="m")
+
+
+def faulty_stage(kind: str, body, outputs=("normals",), prepare=None) -> type:
+    """An unregistered ``kind`` stage (``kind=faulty``, a ``scale`` key) whose ``__call__`` is
+    ``body(capture, state)`` and ``prepare`` the given function (a classmethod), for the tests
+    of ``svflash.testing.check_stage``."""
+    from dataclasses import dataclass
+
+    from svflash.stage import Stage
+
+    class Faulty(Stage):
+        @dataclass
+        class Config:
+            scale: float = 1.0
+
+        def __call__(self, capture, state):
+            return body(capture, state)
+
+    Faulty.outputs = tuple(outputs)
+    Faulty.kind, Faulty.name = kind, "faulty"
+    if prepare is not None:
+        Faulty.prepare = classmethod(prepare)
+    return Faulty

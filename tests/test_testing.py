@@ -1,11 +1,9 @@
 """The conformance suite passes good stages and catches the faults it promises to catch."""
-from dataclasses import dataclass
-
 import pytest
 import torch
 
+from support import faulty_stage
 from svflash import registry
-from svflash.stage import Stage
 from svflash.testing import check_stage
 
 
@@ -16,17 +14,7 @@ def test_builtin_stages_conform(small_scene, kind, name):
 
 
 def stage(body, outputs=("normals",)):
-    class Faulty(Stage):
-        @dataclass
-        class Config:
-            scale: float = 1.0
-
-        def __call__(self, capture, state):
-            return body(capture, state)
-
-    Faulty.outputs = outputs
-    Faulty.kind, Faulty.name = "normals", "faulty"
-    return Faulty
+    return faulty_stage("normals", body, outputs)
 
 
 def test_catches_in_place_modification(small_scene):
