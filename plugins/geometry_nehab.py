@@ -47,7 +47,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from svflash.config import choices, value_range
+from svflash.config import choices, switch, value_range
 from svflash.registry import register
 from svflash.stage import Stage
 from svflash.types import Capture, State
@@ -278,11 +278,11 @@ class NehabGeometry(Stage):
         solver: str = choices("direct", "cg", help="SuperLU on the normal equations, or preconditioned CG")
         motion: str = choices("free", "normal", help="free: 3 unknowns per vertex; normal: move only along "
                                                      "the vertex normal (no tangential drift)")
-        silhouettes: bool = False  # then a uniform offset along the normals matching the masks' areas; with
-        #                            the sub-pixel hull it no longer helps with exact poses, and hurts with SfM
-        #                            poses (benchmarks/geometry.py --silhouettes true)
-        photometric: bool = True  # first move the positions along the normals to where the photos agree
-        #                           (svflash.geometry.photometric), then combine them with the normals
+        silhouettes: bool = switch(False, help="then a uniform offset along the normals matching the masks' "
+                                   "areas (with the sub-pixel hull it no longer helps with exact poses, and hurts "
+                                   "with SfM poses: benchmarks/geometry.py --silhouettes true)")
+        photometric: bool = switch(True, help="first move the positions along the normals to where the photos "
+                                   "agree (svflash.geometry.photometric), then combine them with the normals")
         photometric_range: float = value_range(3.0, 0.0, 100.0, help="coarsest search, +- this many mean edge "
                                                "lengths along the normal")
         photometric_levels: int = value_range(3, 1, 8, help="coarse-to-fine levels, each a third of the last")
@@ -303,14 +303,17 @@ class NehabGeometry(Stage):
                                            "mean (shading errors cancel; texture must line up; it lost on both geometry "
                                            "benchmarks: distance ratio 1.65 against 0.33 on the bunny, 34.9 against "
                                            "1.86 on the relief sphere)")
-        photometric_within_hull: bool = True  # no candidate outside the masks' visual hull (the object lies inside
-        #                                        every silhouette cone; off where the masks are not trusted)
+        photometric_within_hull: bool = switch(True, help="no candidate outside the masks' visual hull (the object "
+                                               "lies inside every silhouette cone; off where the masks are not "
+                                               "trusted)")
         photometric_hull_margin: int = value_range(0, 0, 8, help="pixels the masks are grown by for "
                                                    "photometric_within_hull (0: the masks' own edge)")
-        photometric_keep_silhouettes: bool = True  # vertices whose move uncovered mask pixels go back (a move
-        #                                             into a concavity keeps the silhouettes; one that pulls in a
-        #                                             contour does not: svflash.geometry.silhouette.restore_lost_coverage)
-        photometric_inward_only: bool = False  # only moves into the current mesh (the hull is an outer bound)
+        photometric_keep_silhouettes: bool = switch(True, help="vertices whose move uncovered mask pixels go back "
+                                                    "(a move into a concavity keeps the silhouettes; one that pulls "
+                                                    "in a contour does not: "
+                                                    "svflash.geometry.silhouette.restore_lost_coverage)")
+        photometric_inward_only: bool = switch(False, help="only moves into the current mesh (the hull is an outer "
+                                               "bound)")
         photometric_aggregate: int = value_range(6, 0, 20, help="rounds of a 1-ring mean of the cost curves "
                                                  "before each vertex's best offset is chosen (0 = each vertex alone)")
         photometric_smooth: int = value_range(3, 0, 20, help="rounds of a gain-weighted 1-ring mean of the "

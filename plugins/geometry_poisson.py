@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from svflash.config import choices, value_range
+from svflash.config import choices, switch, value_range
 from svflash.geometry.mesh import safe_normalize
 from svflash.geometry.surface import closest_point_transfer, remesh, screened_poisson, trim_low_density
 from svflash.registry import register
@@ -34,9 +34,9 @@ class PoissonGeometry(Stage):
         target_vertices: int = value_range(-1, -1, 10_000_000, help="remesh to about this many vertices "
                                            "(-1: as many as the current mesh; 0: as Poisson gives)")
         remesh: str = choices("isotropic", "loop", "none", help="how to reach target_vertices")
-        silhouettes: bool = False  # then a uniform offset along the normals matching the masks' areas; with
-        #                            the sub-pixel hull it no longer helps with exact poses, and hurts with SfM
-        #                            poses (benchmarks/geometry.py --silhouettes true)
+        silhouettes: bool = switch(False, help="then a uniform offset along the normals matching the masks' "
+                                   "areas (with the sub-pixel hull it no longer helps with exact poses, and hurts "
+                                   "with SfM poses: benchmarks/geometry.py --silhouettes true)")
 
     outputs = ("vertices", "faces", "normals", "weights", "observations", "info")
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import List
 
-from svflash.config import value_range
+from svflash.config import switch, value_range
 from svflash.geometry.visual_hull import MAX_REJECTIONS
 from svflash.registry import get_stage, register
 from svflash.stage import Stage
@@ -55,7 +55,8 @@ class AutoInit(Stage):
 
     @dataclass
     class Config:
-        path: str = ""
+        path: str = field(default="", metadata={"help": "init=mesh: the start mesh (relative to the capture "
+                                                            "folder); empty: the capture's mesh.ply or mesh.obj"})
         subdivisions: int = value_range(0, 0, 4, help="init=mesh: midpoint subdivision levels")
         target_vertices: int = value_range(40000, 0, 10_000_000, help="about how many vertices for a hull or "
                                                                       "MVS start (a given mesh is kept as is)")
@@ -64,7 +65,7 @@ class AutoInit(Stage):
                                              "in capture units, to scale the SfM model")
         camera_params: List[float] = field(default_factory=list,
                                            metadata={"help": "SfM only: known intrinsics (init=colmap's camera_params)"})
-        refine_intrinsics: bool = True  # SfM only: false keeps camera_params fixed
+        refine_intrinsics: bool = switch(True, help="SfM only: false keeps camera_params fixed")
         mask_subpixel: float = value_range(1.0, 0.0, 4.0, help="visual hull: blur (pixels) placing the masks' "
                                                                "outlines between pixels; 0: binary")
         max_rejections: float = value_range(0.0, 0.0, None, below=MAX_REJECTIONS,

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import List
 
-from svflash.config import choices, value_range
+from svflash.config import choices, switch, value_range
 from svflash.errors import UserError
 from svflash.geometry.sfm import CAMERA_MODELS, MAPPERS, cuda_mvs_available, ensure_poses, sfm_report
 from svflash.geometry.visual_hull import MAX_REJECTIONS
@@ -43,18 +43,18 @@ class ColmapInit(Stage):
         camera_model: str = choices("PINHOLE", *[m for m in CAMERA_MODELS if m != "PINHOLE"],
                                     help="SfM camera model (distorted models are undistorted to PINHOLE)")
         mapper: str = choices(*MAPPERS, help="incremental (COLMAP) or global (GLOMAP)")
-        refine_focal_per_image: bool = True
+        refine_focal_per_image: bool = switch(True, help="bundle adjustment refines each photo's focal length")
         camera_params: List[float] = field(default_factory=list,
                                            metadata={"help": "known intrinsics [fx, fy, cx, cy] for PINHOLE (COLMAP's "
                                                              "parameters of camera_model, pixels, COLMAP's convention: "
                                                              "svflash calibrate's calibration.json matrix_colmap); "
                                                              "empty: estimated"})
-        refine_intrinsics: bool = True  # false: camera_params stay fixed in bundle adjustment
+        refine_intrinsics: bool = switch(True, help="false: camera_params stay fixed in bundle adjustment")
         min_registered: int = value_range(3, 1, None, help="fewer registered photos stop with an error")
-        use_masks: bool = True
+        use_masks: bool = switch(True, help="SfM features only inside the masks (when the capture has masks/)")
         camera_distance: float = value_range(0.0, 0.0, None, help="typical camera-to-object distance in capture "
                                              "units: scales the SfM model to them (0: SfM's own unit, warned)")
-        seed: int = 0
+        seed: int = field(default=0, metadata={"help": "random seed of SfM (pycolmap)"})
         resolution: int = value_range(128, 16, 512, help="visual hull voxels along the longest side")
         target_vertices: int = value_range(40000, 0, 10_000_000, help="about how many vertices")
         mask_subpixel: float = value_range(1.0, 0.0, 4.0, help="visual hull fallback: blur (pixels) placing the "
@@ -62,7 +62,8 @@ class ColmapInit(Stage):
         max_rejections: float = value_range(0.0, 0.0, None, below=MAX_REJECTIONS,
                                             help="visual hull fallback: fraction of the photos that see a voxel "
                                                  "allowed to put it outside their masks (init=visual_hull's)")
-        mvs: bool = True
+        mvs: bool = switch(True, help="dense MVS + Poisson where pycolmap has CUDA and a GPU (else the visual "
+                                          "hull)")
         mvs_depth: int = value_range(7, 4, 12, help="screened Poisson depth of the MVS points")
 
     outputs = ("vertices", "faces", "normals", "basis", "weights", "observations", "iteration", "info")

@@ -1,7 +1,7 @@
 """``init=mesh``: start from a user's mesh (PLY/OBJ) given in the capture's frame."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -48,7 +48,8 @@ class MeshInit(Stage):
 
     @dataclass
     class Config:
-        path: str = ""
+        path: str = field(default="", metadata={"help": "the start mesh (PLY/OBJ, relative to the capture "
+                                                            "folder); empty: the capture's mesh.ply or mesh.obj"})
         subdivisions: int = value_range(0, 0, 4, help="midpoint subdivision levels")
         target_vertices: int = value_range(0, 0, 10_000_000, help="remesh isotropically to about this many "
                                                                   "vertices (0: keep the mesh's)")

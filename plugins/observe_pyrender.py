@@ -3,7 +3,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from svflash.config import choices, value_range
+from svflash.config import choices, switch, value_range
 from svflash.registry import register
 from svflash.render.observe import VisibilityOptions, observe
 from svflash.stage import Stage
@@ -21,7 +21,8 @@ class PyrenderObserve(Stage):
         pixel_factor: float = value_range(1.0, 0.0, 50.0, help="depth tolerance in pixel footprints")
         supersample: int = value_range(2, 1, 4, help="depth map resolution / photo resolution")
         min_cos_view: float = value_range(0.0, -1.0, 1.0, help="minimum cosine between normal and view")
-        flash_shadows: bool = True  # drop samples in the shadow of the photo's own flash (a shadow ray each)
+        flash_shadows: bool = switch(True, help="drop samples in the shadow of the photo's own flash (a shadow "
+                                     "ray each)")
         edge_margin: float = value_range(0.5, 0.0, 8.0, help="drop samples within this many photo pixels of a "
                                          "silhouette or an occluding edge (0 = keep them)")
 

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
 
-from svflash.config import choices, value_range
+from svflash.config import choices, switch, value_range
 from svflash.geometry.mesh import fill_unobserved
 from svflash.reflectance import (ModelOptions, fit_basis, fit_diffuse_shape, fit_normals, fit_weights, kmeans_weights,
                                  median_brightness_colours, reflectance_rows, unit_diffuse_bases)
@@ -42,7 +42,7 @@ class BasisBrdf(Stage):
         cutoff_degrees: float = value_range(60.0, 10.0, 89.0, help="D = 0 above this half-angle")
         fresnel: str = choices("constant", "schlick", help="constant F (the paper's) or Schlick with `ior`")
         ior: float = value_range(1.5, 1.0, 5.0, help="index of refraction for fresnel=schlick")
-        seed: int = 0
+        seed: int = field(default=0, metadata={"help": "random seed of the basis initialisation"})
         tol: float = value_range(1e-9, 1e-14, 1e-2, help="solver tolerance (relative KKT residual)")
         ridge: float = value_range(1e-8, 0.0, 1e-2, help="minimum-norm tie-break for unobserved NDF bins")
 
@@ -101,8 +101,9 @@ class FreeDiffuseBrdf(Stage):
 
     @dataclass
     class Config(BasisBrdf.Config):
-        retro: bool = False  # fit the diffuse term's angular shape (Disney-like backscatter; False: Lambertian;
-        #                      on the torus_coat dev scene from the true mesh it cost 0.2 dB held out, 0.4 dB lit)
+        retro: bool = switch(False, help="fit the diffuse term's angular shape (Disney-like backscatter; false: "
+                             "Lambertian; on the torus_coat dev scene from the true mesh it cost 0.2 dB held out, "
+                             "0.4 dB lit)")
 
     outputs = BasisBrdf.outputs
 

@@ -45,6 +45,11 @@ def value_range(default, low=None, high=None, help: str = "", below=None):
     return field(default=default, metadata=metadata)
 
 
+def switch(default: bool, help: str = ""):
+    """A true/false dataclass field with its ``help`` text (shown by ``svflash plugins KIND/NAME``)."""
+    return field(default=bool(default), metadata={"help": help})
+
+
 def output_path(kind: str = "file", default: str = "", help: str = ""):
     """A path field naming an output ``kind`` ``"file"`` or ``"dir"``, checked to be writable
     before any work (``""``: not given)."""

@@ -105,3 +105,17 @@ def test_run_help_shows_the_selected_stages_keys():
     assert "geometry.depth: int = 9  (between 6 and 12)\n      octree depth (the paper: 9-10)" in ours
     assert "geometry.position_weight" not in ours  # nehab is not selected
     assert "brdf.num_basis: int = 9  (between 1 and 64)" in ours  # the default brdf=free_diffuse
+
+
+def test_every_built_in_stage_key_has_help():
+    """`svflash plugins KIND/NAME` and `svflash run --help` show every key's meaning: no field of a
+    built-in stage's config is without its help text (a trailing comment is not shown)."""
+    import dataclasses
+
+    registry.discover()
+    built_in = [info for info in registry.list_stages() if info.source.startswith("svflash")]
+    assert len(built_in) >= 10
+    missing = [f"{info.kind}/{info.name}.{item.name}" for info in built_in
+               if dataclasses.is_dataclass(getattr(info.cls, "Config", None))
+               for item in dataclasses.fields(info.cls.Config) if not item.metadata.get("help")]
+    assert not missing, missing
