@@ -16,7 +16,8 @@ convex benchmark (benchmarks/mitsuba_capture.py: a 10 cm sphere, three rough pla
 
 For each ``--inits`` start (``visual_hull``, or ``mvs``: stereo guided by the hull) and each
 geometry plugin (``--plugins``; ``nehab+photometric`` is ``geometry=nehab
-geometry.photometric=true``, ``nehab+no_photometric`` sets it false), ``svflash run`` alternates observe -> brdf -> weights -> normals -> geometry
+geometry.photometric=true``, ``nehab+no_photometric`` sets it false), ``svflash run`` alternates
+observe -> brdf -> weights -> normals -> geometry
 until the test RMSE rises or ``--iterations``. ``--true-mesh true`` adds the same stages from
 the true mesh with the geometry fixed (``init=mesh geometry=none``), the reflectance's own
 limit. Reported per run (JSON key ``<init>_<plugin>``):
@@ -49,13 +50,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import shutil
 import sys
 import tempfile
 import time
 from pathlib import Path
-
 from typing import Optional
 
 import numpy as np
@@ -74,7 +73,6 @@ def symmetric_distance(mesh_a: dict, mesh_b: dict) -> dict:
 def view_scores(result: Path, capture: Path, renders: Optional[Path] = None) -> dict:
     """Display and linear PSNR of a result on the capture's held-out and unseen-light views."""
     import torch
-
     from scoring import score_views
 
     from svflash.io.result import load_result
@@ -153,7 +151,8 @@ def run_plugin(plugin: str, capture: Path, output: Path, iterations: int, init: 
     if sfm:
         arguments = ["init=colmap", f"init.camera_distance={camera_distance}"]
         if intrinsics is not None:
-            arguments += [f"init.camera_params=[{','.join(repr(v) for v in intrinsics)}]", "init.refine_intrinsics=false"]
+            arguments += [f"init.camera_params=[{','.join(repr(v) for v in intrinsics)}]",
+                          "init.refine_intrinsics=false"]
     elif init == "mesh":
         from reflectance_scenes import true_mesh
 
@@ -329,9 +328,10 @@ def main() -> None:
                     hull = result["initial_mean_distance"]
                 results.append(result)
     if hull is None:
-        from svflash.registry import get_stage
-        from svflash.io.capture import load_capture
         import torch
+
+        from svflash.io.capture import load_capture
+        from svflash.registry import get_stage
 
         state = get_stage("init", "visual_hull")()(load_capture(capture, dtype=torch.float64), None)
         hull = symmetric_distance({"vertices": state.vertices.numpy(), "faces": state.faces.numpy()},

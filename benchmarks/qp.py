@@ -40,7 +40,8 @@ Peak memory (``peak_memory_mb``) is the growth of the process's resident-set hig
 ``malloc_trim`` has returned freed heap pages), measured in a separate untimed pass: the extra
 memory our solver touches on top of its inputs (the design tensors for ``weights``; for
 ``basis`` the larger of one 2^20-row chunk's accumulation, the chunk itself excluded, and the
-solve; the accumulators are O(n^2), so this does not grow with the number of rows). It counts every CPU allocation torch makes, but not the inputs, and pages reused
+solve; the accumulators are O(n^2), so this does not grow with the number of rows). It counts
+every CPU allocation torch makes, but not the inputs, and pages reused
 from the heap without being returned to the OS may hide part of it.
 """
 from __future__ import annotations
@@ -55,16 +56,22 @@ import time
 from typing import Dict, Tuple
 
 import numpy as np
+import torch
 
 from svflash.solvers.reference import basis_constraints as reference_basis_constraints
 from svflash.solvers.reference import proxsuite_qp as reference_qp
-import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from svflash.solvers import (NormalEquations, accumulate_normal_equations, basis_least_squares,  # noqa: E402
-                             least_squares_objective, project_simplex, ragged_simplex_least_squares,
-                             simplex_least_squares)
+from svflash.solvers import (  # noqa: E402
+    NormalEquations,
+    accumulate_normal_equations,
+    basis_least_squares,
+    least_squares_objective,
+    project_simplex,
+    ragged_simplex_least_squares,
+    simplex_least_squares,
+)
 
 FLASH_HALF_ANGLE = math.radians(5.0)
 NDF_BINS = 90
@@ -413,7 +420,8 @@ def benchmark_weights(args) -> dict:
         "residual": float(result.residual.max()),
         "converged": int(result.converged.sum()),
         "objective_stalled": int(result.objective_stalled.sum()),
-        "constraint_violation": float(max((result.solution.sum(-1) - 1).abs().max(), (-result.solution).max().clamp_min(0))),
+        "constraint_violation": float(max((result.solution.sum(-1) - 1).abs().max(),
+                                          (-result.solution).max().clamp_min(0))),
         "peak_memory_mb": peak,
         "input_memory_mb": (design.numel() + target.numel() + row_weights.numel()) * design.element_size() / 2 ** 20,
         "ragged_seconds": float(np.median(ragged_timings)),
@@ -545,7 +553,8 @@ def print_table(results: dict) -> None:
           f"{machine.get('load_average_after', float('nan')):.2f} after")
     for name, row in results.items():
         if isinstance(row, dict) and "speedup_vs" in row:
-            others = ", ".join(f"{k}: {v:.1f}x (gap {row['objective_gap_vs'][k]:.1e})" for k, v in row["speedup_vs"].items())
+            others = ", ".join(f"{k}: {v:.1f}x (gap {row['objective_gap_vs'][k]:.1e})"
+                               for k, v in row["speedup_vs"].items())
             print(f"{name}: speedup by reference -> {others}")
         if isinstance(row, dict) and "ragged_seconds" in row:
             print(f"{name}: the same problems as ragged rows (the weights stage's layout): "

@@ -127,7 +127,8 @@ def score_views(state, views: Path, renders_out: Optional[Path] = None,
             write_png(Path(renders_out) / f"{Path(capture.names[index]).stem}.png",
                       np.concatenate([photo, render], axis=1))
     pixels = max(1, totals["count"] // 3)
-    return {"views": len(capture), "pixels": pixels, "display_psnr_db": psnr_db(totals["display"], totals["count"], 1.0),
+    return {"views": len(capture), "pixels": pixels,
+            "display_psnr_db": psnr_db(totals["display"], totals["count"], 1.0),
             "linear_psnr_db": psnr_db(totals["linear"], totals["count"], peak),
             "spurious_fraction": totals["spurious"] / pixels, "spurious_visible_fraction": totals["visible"] / pixels}
 

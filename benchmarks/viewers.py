@@ -105,8 +105,10 @@ def render_glb_blender(glb: Path, intrinsics: np.ndarray, world_to_camera: np.nd
     and the light's ``position (3,)`` are in the glb's own (glTF, y-up) frame; ``intensity (3,)``
     is svflash's. Returns ``(H, W, 4)`` float32 linear RGBA (alpha: coverage) and Blender's
     output (stdout + stderr), for checking the importer's messages."""
-    assert blender_available(), f"blender is not installed; {INSTALL_HINT}"
-    assert width >= height, "the shift below is in units of the width"
+    if not blender_available():
+        raise RuntimeError(f"blender is not installed; {INSTALL_HINT}")
+    if width < height:
+        raise ValueError(f"width {width} < height {height}: the principal point's shift is in units of the width")
     to_blender = np.eye(4)
     to_blender[:3, :3] = GLTF_TO_BLENDER
     # Blender's camera looks down its -z with y up, OpenCV's down +z with y down
@@ -115,11 +117,13 @@ def render_glb_blender(glb: Path, intrinsics: np.ndarray, world_to_camera: np.nd
     peak = float(intensity.max())
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
-        params = {"glb": str(glb), "out": str(folder / "render.exr"), "shading": shading, "width": int(width), "height": int(height),
+        params = {"glb": str(glb), "out": str(folder / "render.exr"), "shading": shading,
+                  "width": int(width), "height": int(height),
                   "samples": int(samples), "threads": int(threads),
                   "lens_mm": float(intrinsics[0, 0]) * 36.0 / width,   # a 36 mm wide sensor
                   # the principal point's offset, in units of the larger side (the width), y up
-                  "shift": [(width / 2 - float(intrinsics[0, 2])) / width, (float(intrinsics[1, 2]) - height / 2) / width],
+                  "shift": [(width / 2 - float(intrinsics[0, 2])) / width,
+                            (float(intrinsics[1, 2]) - height / 2) / width],
                   "clip": [float(near), float(far)], "camera_to_world": camera_to_world.tolist(),
                   "power_watts": 4 * math.pi * peak, "colour": (intensity / peak).tolist(),
                   "light_position": (GLTF_TO_BLENDER @ np.asarray(light_position, np.float64)).tolist()}
@@ -129,7 +133,8 @@ def render_glb_blender(glb: Path, intrinsics: np.ndarray, world_to_camera: np.nd
                                     "--python", str(folder / "render.py"), "--", str(folder / "params.json")],
                                    capture_output=True, text=True, timeout=timeout, env=blender_environment())
         log = completed.stdout + completed.stderr
-        assert completed.returncode == 0, f"blender exited {completed.returncode}:\n{log[-3000:]}"
+        if completed.returncode != 0:
+            raise RuntimeError(f"blender exited {completed.returncode}:\n{log[-3000:]}")
         image = read_rgba_exr(folder / "render.exr")
     return image, log
 
@@ -173,9 +178,9 @@ def compare_view(state, capture, index: int, glb: Path, rotation: np.ndarray, si
                  shading: str = "NORMALS") -> dict:
     """Blender's and svflash's renders of photo ``index``'s view, lit by its flash, and their
     PSNRs (linear: peak = svflash's brightest pixel; display: clip, gamma 1/2.2, peak 1)."""
-    import torch
     from scipy.ndimage import binary_erosion
 
+    from svflash.render.relight import ShadowCaster
     from svflash.render.shade import flash_light, render_view
 
     intrinsics = capture.cameras.intrinsics[index].clone()
@@ -183,8 +188,9 @@ def compare_view(state, capture, index: int, glb: Path, rotation: np.ndarray, si
     height = int(round(capture.cameras.height * size / capture.cameras.width))
     world_to_camera = capture.cameras.world_to_camera[index]
     light = flash_light(capture, index)
+    caster = ShadowCaster(state.vertices, state.faces)  # Cycles renders the light's shadows
     reference, covered = render_view(state, intrinsics.to(state.dtype), world_to_camera.to(state.dtype), size, height,
-                                     light)
+                                     light, shadows=caster)
     reference, covered = reference.permute(1, 2, 0).numpy(), covered.numpy()
     distance = float(np.linalg.norm(np.linalg.inv(world_to_camera.numpy())[:3, 3]))
     camera, position = in_export_frame(rotation, world_to_camera.double().numpy(), light.position.double().numpy())

@@ -255,7 +255,8 @@ def nehab_solve(vertices, faces, target_normals, position_weight: float = DEFAUL
     return positions, info
 
 
-def nehab_positions(vertices, faces, target_normals, position_weight: float = DEFAULT_POSITION_WEIGHT, iterations: int = 2,
+def nehab_positions(vertices, faces, target_normals, position_weight: float = DEFAULT_POSITION_WEIGHT,
+                    iterations: int = 2,
                     max_displacement: float | None = None, solver: str = "direct",
                     motion: str = "free") -> np.ndarray:
     """``(P, 3)`` positions combining ``vertices`` and ``target_normals`` (see ``nehab_solve``)."""
@@ -300,7 +301,8 @@ class NehabGeometry(Stage):
                                                       "(a highlight moves with the normal, not the point)")
         photometric_compare: str = choices("model", "patch", help="model: each photo's samples over the model's "
                                            "prediction (svflash.geometry.photometric); patch: over the patch's own "
-                                           "mean (shading errors cancel; texture must line up; it lost on both geometry "
+                                           "mean (shading errors cancel; texture must line up; it lost on both "
+                                           "geometry "
                                            "benchmarks: distance ratio 1.65 against 0.33 on the bunny, 34.9 against "
                                            "1.86 on the relief sphere)")
         photometric_within_hull: bool = switch(True, help="no candidate outside the masks' visual hull (the object "
@@ -335,7 +337,13 @@ class NehabGeometry(Stage):
         """``(P, 3)`` positions moved along the geometric normals to where the photos agree with the
         model (coarse to fine), and facts for the log; the state's own vertices where that fails."""
         from svflash.geometry.mesh import mean_edge_length, unique_edges
-        from svflash.geometry.photometric import aggregate_costs, best_offsets, candidate_costs, compared_rows, smooth_offsets
+        from svflash.geometry.photometric import (
+            aggregate_costs,
+            best_offsets,
+            candidate_costs,
+            compared_rows,
+            smooth_offsets,
+        )
         from svflash.geometry.silhouette import informative_masks, restore_lost_coverage
         from svflash.reflectance import ModelOptions, reflectance_rows
 
@@ -359,7 +367,8 @@ class NehabGeometry(Stage):
                                  cfg.photometric_max_specular)                     # the same for every level
         for level in range(cfg.photometric_levels):
             reach = cfg.photometric_range * edge / 3 ** level
-            candidates = torch.linspace(-reach, reach, cfg.photometric_steps | 1, dtype=state.dtype, device=state.device)
+            candidates = torch.linspace(-reach, reach, cfg.photometric_steps | 1, dtype=state.dtype,
+                                        device=state.device)
             costs = candidate_costs(capture, compared, state.vertices + offset.unsqueeze(-1) * normals, normals,
                                     candidates, cfg.photometric_patch, spacing * self.patch_scale(level),
                                     within_hull, cfg.photometric_compare, cfg.photometric_hull_margin)

@@ -64,7 +64,8 @@ class AutoInit(Stage):
         camera_distance: float = value_range(0.0, 0.0, None, help="SfM only: typical camera-to-object distance "
                                              "in capture units, to scale the SfM model")
         camera_params: List[float] = field(default_factory=list,
-                                           metadata={"help": "SfM only: known intrinsics (init=colmap's camera_params)"})
+                                           metadata={"help": "SfM only: known intrinsics "
+                                                             "(init=colmap's camera_params)"})
         refine_intrinsics: bool = switch(True, help="SfM only: false keeps camera_params fixed")
         mask_subpixel: float = value_range(1.0, 0.0, 4.0, help="visual hull: blur (pixels) placing the masks' "
                                                                "outlines between pixels; 0: binary")

@@ -99,8 +99,8 @@ class ColmapInit(Stage):
             return None, "visual_hull (the capture has no directory for MVS)"
         import torch
 
-        from svflash.geometry.mvs import dense_mesh
         from svflash.geometry.mesh import vertex_normals
+        from svflash.geometry.mvs import dense_mesh
 
         root = Path(capture.source)
         # next to the SfM output when SfM ran (output/sfm/mvs), else a temporary folder: never

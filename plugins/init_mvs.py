@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 import time
 from dataclasses import dataclass
 
@@ -33,8 +32,17 @@ import torch.nn.functional as F
 
 from svflash.config import choices, value_range
 from svflash.geometry.mesh import vertex_normals
-from svflash.geometry.stereo import (DepthMap, MatchOptions, chromatic_axis, choose_neighbours, consistent_depths,
-                                     depth_normals, fuse_depth_maps, matching_image, sweep_depth)
+from svflash.geometry.stereo import (
+    DepthMap,
+    MatchOptions,
+    choose_neighbours,
+    chromatic_axis,
+    consistent_depths,
+    depth_normals,
+    fuse_depth_maps,
+    matching_image,
+    sweep_depth,
+)
 from svflash.geometry.visual_hull import HullGrid, VisualHullError, poisson_refine, poisson_start_mesh
 from svflash.progress import progress_bar
 from svflash.registry import register
@@ -158,7 +166,8 @@ class MvsInit(Stage):
     def match_options(self, diagonal: float) -> MatchOptions:
         cfg = self.cfg
         window = cfg.window + (1 - cfg.window % 2)
-        return MatchOptions(window=window, signal=cfg.signal, min_texture=cfg.min_texture, neighbours=cfg.neighbours, best_of=cfg.best_of, steps=cfg.steps,
+        return MatchOptions(window=window, signal=cfg.signal, min_texture=cfg.min_texture, neighbours=cfg.neighbours,
+                            best_of=cfg.best_of, steps=cfg.steps,
                             front_margin=cfg.front_margin * diagonal, max_depth=cfg.search_depth * diagonal,
                             min_ncc=cfg.min_ncc)
 
@@ -171,7 +180,7 @@ class MvsInit(Stage):
         grid, hull_vertices, hull_faces, info = VisualHullInit(hull_options).carve_surface(capture)
         diagonal = float(np.linalg.norm(hull_vertices.max(0) - hull_vertices.min(0)))
         options = self.match_options(diagonal)
-        dtype, device = torch.float32, capture.device
+        dtype = torch.float32
         photos, masks, intrinsics = _resized(capture, cfg.scale)
         intrinsics = intrinsics.to(dtype)
         world_to_camera = capture.cameras.world_to_camera.to(dtype)

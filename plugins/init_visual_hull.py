@@ -19,9 +19,17 @@ from typing import List, Optional
 import torch
 
 from svflash.config import ConfigError, choices, value_range
-from svflash.geometry.visual_hull import (MAX_REJECTIONS, REFINE_METHODS, VisualHullError, carve, hull_surface,
-                                          mask_distance_maps, poisson_refine, remove_small_components,
-                                          tolerated_voxels)
+from svflash.geometry.visual_hull import (
+    MAX_REJECTIONS,
+    REFINE_METHODS,
+    VisualHullError,
+    carve,
+    hull_surface,
+    mask_distance_maps,
+    poisson_refine,
+    remove_small_components,
+    tolerated_voxels,
+)
 from svflash.registry import register
 from svflash.stage import Stage
 from svflash.types import Capture, State

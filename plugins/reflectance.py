@@ -10,8 +10,17 @@ from torch import Tensor
 
 from svflash.config import choices, switch, value_range
 from svflash.geometry.mesh import fill_unobserved
-from svflash.reflectance import (ModelOptions, fit_basis, fit_diffuse_shape, fit_normals, fit_weights, kmeans_weights,
-                                 median_brightness_colours, reflectance_rows, unit_diffuse_bases)
+from svflash.reflectance import (
+    ModelOptions,
+    fit_basis,
+    fit_diffuse_shape,
+    fit_normals,
+    fit_weights,
+    kmeans_weights,
+    median_brightness_colours,
+    reflectance_rows,
+    unit_diffuse_bases,
+)
 from svflash.registry import register
 from svflash.stage import Stage
 from svflash.types import Capture, State
@@ -191,7 +200,8 @@ class QpWeights(Stage):
         _require_observations(self, state)
         if state.basis is None:
             from svflash.errors import UserError
-            raise UserError("weights=qp needs basis BRDFs: put brdf (e.g. brdf=basis) before weights in pipeline.stages")
+            raise UserError("weights=qp needs basis BRDFs: put brdf (e.g. brdf=basis) before weights in "
+                            "pipeline.stages")
         options = _model_of(state)
         rows = reflectance_rows(state.observations, state.shading_normals(), options, self.cfg.row_weighting,
                                 self.cfg.min_sin_half)

@@ -28,7 +28,7 @@ from typing import List, Optional
 
 from svflash.config import CommandOptions, output_path
 from svflash.errors import some_of
-from svflash.io.outputs import write_json_summary, write_text_atomic
+from svflash.io.outputs import write_json_summary
 from svflash.render import DEFAULT_SUPERSAMPLE
 
 __all__ = ["main"]
@@ -165,7 +165,7 @@ def validate_run_overrides(overrides: List[str]) -> list:
     from omegaconf import OmegaConf
     from omegaconf.errors import OmegaConfBaseException
 
-    from svflash.config import ConfigError, register_configs, stage_from_config, validate_fields, RunConfig
+    from svflash.config import ConfigError, RunConfig, register_configs, stage_from_config, validate_fields
     from svflash.registry import KINDS
 
     register_configs()
@@ -406,15 +406,16 @@ def command_run(arguments: List[str]) -> int:
             print(stage_help)
         if failures:
             os.environ.pop(SWEEP_FAILURES, None)
-    if summary_file:
-        write_json_summary(summary_file, run_summary(Path(composed[0].output), multirun))
+    messages = []
     if failures:
         import shutil
 
         messages = [path.read_text() for path in sorted(Path(failures).iterdir(), key=lambda p: int(p.stem))]
         shutil.rmtree(failures, ignore_errors=True)
-        if messages:
-            return _fail(f"{len(messages)} sweep jobs failed (the others ran): {some_of(messages, 3, '; ')}")
+    if summary_file:  # after the failures are read and their folder removed: a summary error loses neither
+        write_json_summary(summary_file, run_summary(Path(composed[0].output), multirun))
+    if messages:
+        return _fail(f"{len(messages)} sweep jobs failed (the others ran): {some_of(messages, 3, '; ')}")
     return 0
 
 
@@ -492,14 +493,14 @@ def _unmatched_lights(lights: dict, names: List[str]) -> List[str]:
 
 def command_render(arguments: List[str]) -> int:
     import torch
-    from svflash.progress import progress_bar
 
     from svflash.config import ConfigError
     from svflash.io.capture import read_flash
+    from svflash.io.colmap import read_model
     from svflash.io.images import write_exr, write_png
     from svflash.io.result import load_result
     from svflash.pipeline import resolve_device
-    from svflash.io.colmap import read_model
+    from svflash.progress import progress_bar
     from svflash.render.rasterize import Rasterizer
     from svflash.render.relight import ShadowCaster, headlight, lights_from_json, load_envmap, render_relit
     from svflash.render.shade import PointLight, render_view
@@ -585,8 +586,7 @@ def command_render(arguments: List[str]) -> int:
         write_gif(out / "turntable.gif", previews, options.fps)
         summary["gif"] = str(out / "turntable.gif")
     print(f"rendered {len(written)} views into {out}")
-    if options.json:
-        write_text_atomic(options.json, json.dumps(summary, indent=1))
+    write_json_summary(options.json, summary)
     return 0
 
 

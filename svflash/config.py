@@ -9,14 +9,14 @@ metadata (``field(default=1.0, metadata={"range": (0.1, 4.0)})``) and are checke
 """
 from __future__ import annotations
 
-from svflash.errors import UserError
-from svflash.registry import KINDS
-
 import dataclasses
 import math
 import typing
 from dataclasses import dataclass, field
-from typing import Any, List, Optional
+from typing import Any, Dict, List, Optional
+
+from svflash.errors import UserError
+from svflash.registry import KINDS
 
 __all__ = ["ConfigError", "PipelineConfig", "RunConfig", "CommandOptions", "COMMON_KEYS", "SKIP",
            "validate_fields", "register_configs", "stage_config", "choices", "value_range", "output_path"]
@@ -86,7 +86,7 @@ def validate_fields(cfg: Any, prefix: str = "") -> None:
         each = f.metadata.get("item_choices")
         unknown = [item for item in (value or []) if item not in each] if each is not None else []
         if unknown:
-            raise ConfigError(f"{key}: {unknown[0]!r} is not allowed; use some of: {', '.join(map(str, each))}")
+            raise ConfigError(f"{key}: {unknown[0]!r} is not allowed; use some of: {', '.join(map(str, each or ()))}")
         _check_type(key, value, hints.get(f.name), f.metadata)
         _check_values(key, value, f.metadata)
         kind = f.metadata.get("output")
@@ -203,8 +203,9 @@ class Disabled:
     name: str = SKIP
 
 
-def stage_config(stage_cls: type) -> type:
-    """The group-option dataclass of a stage: its ``Config`` plus ``name``."""
+def stage_config(stage_cls: Any) -> type:
+    """The group-option dataclass of a stage class (a ``svflash.stage.Stage`` subclass): its
+    ``Config`` plus ``name``."""
     base = stage_cls.Config
     if "name" in {f.name for f in dataclasses.fields(base)}:
         raise ConfigError(f"{base.__qualname__} must not define a field called 'name'")
@@ -234,11 +235,14 @@ def stage_from_config(kind: str, node) -> Optional[object]:
 
     if node is None:
         raise ConfigError(f"no {kind} stage selected; add {kind}=NAME")
-    values = OmegaConf.to_container(node, resolve=True) if not isinstance(node, dict) else dict(node)
+    container = OmegaConf.to_container(node, resolve=True) if not isinstance(node, dict) else node
+    if not isinstance(container, dict):
+        raise ConfigError(f"{kind}: expected a group of keys (name plus the stage's config), got {container!r}")
+    values: Dict[str, Any] = {str(key): value for key, value in container.items()}
     name = values.pop("name", None)
     if name == SKIP:
         return None
-    cls = registry.get_stage(kind, name)
+    cls: Any = registry.get_stage(kind, name)
     unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls.Config)})
     if unknown:
         allowed = ", ".join([f.name for f in dataclasses.fields(cls.Config)] + ["name"])

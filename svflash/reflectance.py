@@ -21,14 +21,23 @@ from typing import Optional, Tuple
 import torch
 from torch import Tensor
 
-from svflash.brdf import (DesignRows, apply_design, cutoff_index, design_rows, diffuse_factor, half_vector_angles,
-                          interpolation_indices, retro_terms)
+from svflash.brdf import (
+    DesignRows,
+    apply_design,
+    cutoff_index,
+    design_rows,
+    diffuse_factor,
+    half_vector_angles,
+    interpolation_indices,
+    retro_terms,
+)
 from svflash.brdf.cook_torrance import HalfVectorAngles, schlick_fresnel, specular_geometry_factor
 from svflash.geometry.mesh import safe_normalize
 from svflash.types import Observations
 
 __all__ = ["ModelOptions", "ReflectanceRows", "reflectance_rows", "row_weights", "median_brightness_colours",
-           "brightness_quantile_colours", "kmeans_weights", "unit_diffuse_bases", "fit_basis", "fit_weights", "fit_normals", "tangent_frames", "RadianceResidual"]
+           "brightness_quantile_colours", "kmeans_weights", "unit_diffuse_bases", "fit_basis", "fit_weights",
+           "fit_normals", "tangent_frames", "RadianceResidual"]
 
 
 @dataclass(frozen=True)
@@ -102,7 +111,8 @@ def reflectance_rows(observations: Observations, normals: Tensor, options: Model
     return ReflectanceRows(rows, target, weight, cos_light)
 
 
-def median_brightness_colours(vertex: Tensor, colour: Tensor, weight: Tensor, num_vertices: int) -> tuple[Tensor, Tensor]:
+def median_brightness_colours(vertex: Tensor, colour: Tensor, weight: Tensor,
+                              num_vertices: int) -> tuple[Tensor, Tensor]:
     """Each vertex's colour at the median brightness of its usable observations.
 
     Args:
@@ -303,7 +313,8 @@ def fit_weights(rows: ReflectanceRows, vertex: Tensor, basis: Tensor, num_vertic
         partial_simplex_quadratic_program(gram, linear, lobes, constant, initial=start)
     if use_prior:
         evidence = gram.diagonal(dim1=-2, dim2=-1)[:, :lobes].mean(-1)                 # (P,) d_p
-        scale = prior_strength * evidence[evidence > 0].median() if bool((evidence > 0).any()) else evidence.new_zeros(())
+        scale = (prior_strength * evidence[evidence > 0].median() if bool((evidence > 0).any())
+                 else evidence.new_zeros(()))
         penalty = torch.diag_embed(torch.cat([scale.expand(num_vertices, lobes),
                                               torch.zeros_like(linear[:, lobes:])], -1))
         solution = start if result is None else result.solution

@@ -14,15 +14,15 @@ both sources; other names keep working.
 """
 from __future__ import annotations
 
-from svflash.errors import UserError
-
 import contextlib
 import contextvars
 import dataclasses
 import traceback
 from dataclasses import dataclass
 from importlib import metadata
-from typing import Dict, List, Optional, Tuple
+from typing import Any, Dict, List, Optional, Tuple
+
+from svflash.errors import UserError
 
 ENTRY_POINT_GROUP = "svflash.plugins"
 KINDS = ("init", "observe", "brdf", "weights", "normals", "geometry")
@@ -82,7 +82,7 @@ def register(kind: str, name: str):
     if not name.isidentifier():
         raise RegistryError(f"stage name {name!r} must be a Python identifier (letters, digits, _)")
 
-    def decorate(cls: type) -> type:
+    def decorate(cls: Any) -> Any:
         config = getattr(cls, "Config", None)
         if config is None or not dataclasses.is_dataclass(config):
             raise RegistryError(f"stage {kind}={name} ({cls.__module__}.{cls.__qualname__}) "

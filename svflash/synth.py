@@ -161,16 +161,14 @@ def view_names(count: int) -> List[str]:
 
 def make_capture(options: SynthOptions, progress: bool = True) -> dict:
     """Write a synthetic capture to ``options.out``; returns a summary dict."""
-    from svflash.progress import progress_bar
-
+    from svflash.config import validate_fields
     from svflash.io.colmap import write_model
     from svflash.io.images import write_exr, write_png
     from svflash.io.outputs import write_text_atomic
     from svflash.io.result import save_mesh, save_result
+    from svflash.progress import progress_bar
     from svflash.render.rasterize import Rasterizer
     from svflash.render.shade import flash_light, render_view
-
-    from svflash.config import validate_fields
 
     validate_fields(options)
     out = Path(options.out)

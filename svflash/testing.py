@@ -181,7 +181,7 @@ def check_prepare(stage_cls, config, capture, state) -> None:
     calls it, returns an existing directory and writes nothing into the capture; the other
     kinds must not override ``prepare`` (the pipeline calls it for the init stage only)."""
     if stage_cls.kind != "init":
-        _require(getattr(stage_cls.prepare, "__func__", None) is Stage.prepare.__func__,
+        _require(getattr(stage_cls.prepare, "__func__", None) is getattr(Stage.prepare, "__func__", None),
                  f"a {stage_cls.kind} stage must not override prepare(): the pipeline calls it only for the init "
                  "stage", "prepare")
         return

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Optional, Sequence
+from typing import Dict, Optional, Sequence
 
 import torch
 from torch import Tensor
@@ -43,15 +43,15 @@ def _check(name: str, tensor: Optional[Tensor], shape: Sequence, *, floating=Non
         raise ShapeError(f"{name} must be a torch.Tensor, got {type(tensor).__name__}")
     if tensor.dim() != len(shape):
         raise ShapeError(f"{name} must have shape {tuple(shape)}, got {tuple(tensor.shape)}")
-    bound = {}
+    sizes: Dict[str, int] = {}
     for dim, want in zip(tensor.shape, shape):
         if isinstance(want, int) and dim != want:
             raise ShapeError(f"{name} must have shape {tuple(shape)}, got {tuple(tensor.shape)}")
         if isinstance(want, str):
-            if want in bound and bound[want] != dim:
-                raise ShapeError(f"{name}: dimension {want} is {dim} here and {bound[want]} elsewhere")
-            bound[want] = dim
-    bound = {key: (value, name) for key, value in bound.items()}
+            if want in sizes and sizes[want] != dim:
+                raise ShapeError(f"{name}: dimension {want} is {dim} here and {sizes[want]} elsewhere")
+            sizes[want] = dim
+    bound = {key: (value, name) for key, value in sizes.items()}
     if floating and not tensor.is_floating_point():
         raise ShapeError(f"{name} must be a floating-point tensor, got {tensor.dtype}")
     if integer and (tensor.is_floating_point() or tensor.dtype == torch.bool):

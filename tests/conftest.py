@@ -8,8 +8,7 @@ import pytest
 
 os.environ.setdefault("SVFLASH_GL", "osmesa")
 
-from support import (FINISHED_RUN_OVERRIDES, REPO, SHARED_DATA, make_synthetic,  # noqa: F401
-                     register_plugin_distribution)
+from support import FINISHED_RUN_OVERRIDES, REPO, SHARED_DATA, make_synthetic, register_plugin_distribution  # noqa: F401
 
 
 @pytest.fixture(scope="session")

@@ -24,8 +24,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-
 from support import FINISHED_RUN_OVERRIDES, as_png16, uniform_mosaic, write_dng
+
 from svflash.cli import main
 from svflash.io.images import read_image, write_exr, write_png
 
@@ -541,7 +541,8 @@ def _(p):
 
 @case("new keys: geometry.photometric_aggregate out of range")
 def _(p):
-    return run_args(p.clean, p.out, "geometry=nehab", "geometry.photometric=true", "geometry.photometric_aggregate=-2"), \
+    return run_args(p.clean, p.out, "geometry=nehab", "geometry.photometric=true",
+                    "geometry.photometric_aggregate=-2"), \
         ["geometry.photometric_aggregate=-2"]
 
 

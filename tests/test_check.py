@@ -11,8 +11,16 @@ import pytest
 import torch
 
 from svflash.brdf import half_vector_angles
-from svflash.check import (CheckOptions, _coverage, check_capture, command_check, fibonacci_sphere, flash_snr_db,
-                           suggest_directions, vertex_theta_h_range)
+from svflash.check import (
+    CheckOptions,
+    _coverage,
+    check_capture,
+    command_check,
+    fibonacci_sphere,
+    flash_snr_db,
+    suggest_directions,
+    vertex_theta_h_range,
+)
 from svflash.io.capture import load_capture
 from svflash.io.colmap import read_model, write_model
 from svflash.io.images import read_image, write_exr
@@ -133,7 +141,8 @@ def test_one_sided_capture_lacks_the_back_and_suggests_it(tmp_path, synthetic_ca
     stored = ply.metadata["_ply_raw"]["vertex"]["data"]
     seen = np.isfinite(arrays["min_theta_h_deg"])
     assert np.allclose(stored["min_theta_h_deg"][seen], arrays["min_theta_h_deg"][seen], atol=1e-4)
-    assert (stored["min_theta_h_deg"][~seen] == -1).all() and (stored["max_theta_h_deg"] >= stored["min_theta_h_deg"]).all()
+    assert ((stored["min_theta_h_deg"][~seen] == -1).all()
+            and (stored["max_theta_h_deg"] >= stored["min_theta_h_deg"]).all())
     assert (tmp_path / "side_out" / "coverage.png").stat().st_size > 10_000
 
 
@@ -169,6 +178,7 @@ def test_bad_key_is_one_line_exit_2(capsys):
 
 def test_bracket_photos_are_reported(tmp_path):
     from support import SHARED_DATA
+
     from svflash.synth import look_at
 
     root = tmp_path / "b"

@@ -12,10 +12,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from support import FINISHED_RUN_OVERRIDES
-from svflash.io.checkpoint import (FORMAT, FORMAT_VERSION, LEGACY_FILE, RECORD_FILE, CheckpointError, decode,
-                                   encode, read_checkpoint, write_checkpoint)
+
+from svflash.io.checkpoint import (
+    FORMAT,
+    FORMAT_VERSION,
+    LEGACY_FILE,
+    RECORD_FILE,
+    CheckpointError,
+    decode,
+    encode,
+    read_checkpoint,
+    write_checkpoint,
+)
 from svflash.types import State
 
 

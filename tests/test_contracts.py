@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from support import faulty_stage
+
 from svflash import registry
 from svflash.contracts import BRDF_MODEL_OPTIONAL, BRDF_MODEL_REQUIRED, CONTRACTS, contract_table
 from svflash.stage import STATE_FIELDS

@@ -109,13 +109,23 @@ def test_run_help_shows_the_selected_stages_keys():
 
 def test_every_built_in_stage_key_has_help():
     """`svflash plugins KIND/NAME` and `svflash run --help` show every key's meaning: no field of a
-    built-in stage's config is without its help text (a trailing comment is not shown)."""
+    built-in stage's config is without its help text (a trailing comment is not shown). The
+    stages are found in the svflash_plugins modules themselves, not the (test-mutable) registry."""
     import dataclasses
+    import importlib
+    import pkgutil
 
-    registry.discover()
-    built_in = [info for info in registry.list_stages() if info.source.startswith("svflash")]
-    assert len(built_in) >= 10
-    missing = [f"{info.kind}/{info.name}.{item.name}" for info in built_in
-               if dataclasses.is_dataclass(getattr(info.cls, "Config", None))
-               for item in dataclasses.fields(info.cls.Config) if not item.metadata.get("help")]
+    import svflash_plugins
+    from svflash.stage import Stage
+
+    stages = {}
+    for module_info in pkgutil.iter_modules(svflash_plugins.__path__):
+        module = importlib.import_module(f"svflash_plugins.{module_info.name}")
+        stages.update({value.__qualname__: value for value in vars(module).values()
+                       if isinstance(value, type) and issubclass(value, Stage) and value is not Stage
+                       and value.__module__ == module.__name__
+                       and dataclasses.is_dataclass(getattr(value, "Config", None))})
+    assert len(stages) >= 10
+    missing = [f"{name}.{item.name}" for name, cls in stages.items() for item in dataclasses.fields(cls.Config)
+               if not item.metadata.get("help")]
     assert not missing, missing

@@ -7,8 +7,14 @@ import pytest
 import torch
 
 from svflash import registry
-from svflash.reflectance import (ModelOptions, brightness_quantile_colours, fit_basis, fit_weights,
-                                 reflectance_rows, unit_diffuse_bases)
+from svflash.reflectance import (
+    ModelOptions,
+    brightness_quantile_colours,
+    fit_basis,
+    fit_weights,
+    reflectance_rows,
+    unit_diffuse_bases,
+)
 from svflash.testing import check_stage
 
 

@@ -32,7 +32,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from support import as_png16, uniform_mosaic, write_dng
 
 HERE = Path(__file__).resolve().parent

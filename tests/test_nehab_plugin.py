@@ -230,7 +230,8 @@ def test_stage_moves_vertices_keeps_fields_and_drops_observations(small_scene):
     assert (result.vertices - state.vertices).norm(dim=1).mean() < truth_error   # the true normals help
     info = result.info
     assert info["nehab_mean_displacement"] > 0 and info["nehab_max_displacement"] >= info["nehab_mean_displacement"]
-    assert info["nehab_linear_solves"] == 2 and info["nehab_edge_cosine_rms_after"] < info["nehab_edge_cosine_rms_before"]
+    assert (info["nehab_linear_solves"] == 2
+            and info["nehab_edge_cosine_rms_after"] < info["nehab_edge_cosine_rms_before"])
 
 
 def test_config_ranges_are_checked():

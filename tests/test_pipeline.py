@@ -102,7 +102,8 @@ def test_patience_counts_iterations_since_the_best():
 def test_keep_last_writes_the_last_iteration(synthetic_capture, tmp_path):
     from svflash.api import run
 
-    metrics = run(synthetic_capture, tmp_path / "out", ["pipeline.max_iterations=2", "pipeline.stop_when_test_rises=false",
+    metrics = run(synthetic_capture, tmp_path / "out", ["pipeline.max_iterations=2",
+                                                        "pipeline.stop_when_test_rises=false",
                                                         "pipeline.keep=last", "geometry=none", "brdf.num_basis=2",
                                                         "normals.iterations=3", "progress=false"])
     assert metrics["best_iteration"] == 2 and metrics["stopped"]["reason"] == "max_iterations"

@@ -15,8 +15,8 @@ BATH_TILE = REPO.parent / "shared" / "data" / "flash_planar" / "bath_tile"
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 import planar_real  # noqa: E402
-from svflash.io.planar import (grid_mesh, grid_points, load_planar, planar_observations, resample,  # noqa: E402
-                               write_planar)
+
+from svflash.io.planar import grid_mesh, grid_points, load_planar, planar_observations, resample, write_planar  # noqa: E402
 
 
 def test_grid_points_follow_the_documented_mapping():

@@ -4,7 +4,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLE = REPO / "plugins" / "svflash_example"
 
@@ -44,6 +43,7 @@ def test_example_plugin_passes_the_conformance_suite():
     sys.path.insert(0, str(EXAMPLE))
     try:
         from svflash_example import SmoothNormals
+
         from svflash.testing import check_stage
         assert set(check_stage(SmoothNormals).values()) == {"passed"}
     finally:

@@ -6,8 +6,16 @@ import torch
 
 from svflash import registry
 from svflash.geometry.mesh import safe_normalize
-from svflash.reflectance import (ModelOptions, fit_basis, fit_normals, fit_weights, kmeans_weights,
-                                 median_brightness_colours, reflectance_rows, row_weights)
+from svflash.reflectance import (
+    ModelOptions,
+    fit_basis,
+    fit_normals,
+    fit_weights,
+    kmeans_weights,
+    median_brightness_colours,
+    reflectance_rows,
+    row_weights,
+)
 from svflash.testing import check_stage
 
 
@@ -22,6 +30,7 @@ def exact(scene):
     """The scene's observations with radiance replaced by the model's exact value at each
     vertex (the rendered photos differ from it by pixel sampling at 64x64)."""
     import dataclasses
+
     from svflash.brdf import shade
 
     capture, truth = scene
@@ -118,7 +127,8 @@ def test_weight_fit_recovers_true_weights(exact):
 def test_normal_fit_recovers_true_normals_from_a_tilted_start(exact):
     truth = exact
     generator = torch.Generator().manual_seed(1)
-    tilt = safe_normalize(truth.normals + 0.08 * torch.randn(truth.normals.shape, generator=generator, dtype=torch.float64))
+    tilt = safe_normalize(truth.normals + 0.08 * torch.randn(truth.normals.shape, generator=generator,
+                                                             dtype=torch.float64))
     normals, info = fit_normals(truth.observations, tilt, truth.basis, truth.weights, ModelOptions(), iterations=40,
                                 relative_tol=1e-12)
     seen = truth.observations.counts_per_vertex() >= 5

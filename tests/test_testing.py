@@ -1,8 +1,8 @@
 """The conformance suite passes good stages and catches the faults it promises to catch."""
 import pytest
 import torch
-
 from support import faulty_stage
+
 from svflash import registry
 from svflash.testing import check_stage
 
@@ -41,7 +41,8 @@ def test_catches_dtype_changes(small_scene):
 
 def test_catches_nondeterminism(small_scene):
     def body(capture, state):
-        noise = torch.randn(state.vertices.shape, dtype=state.dtype, generator=torch.Generator().manual_seed(torch.seed()))
+        noise = torch.randn(state.vertices.shape, dtype=state.dtype,
+                            generator=torch.Generator().manual_seed(torch.seed()))
         return state.replace(normals=state.geometric_normals() + 1e-3 * noise)
     with pytest.raises(AssertionError, match="deterministic"):
         check_stage(stage(body), scene=small_scene)

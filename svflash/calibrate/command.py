@@ -17,12 +17,28 @@ from typing import List, Optional
 
 import numpy as np
 
-from svflash.calibrate.chrome_ball import (BallObservation, centre_on_board, closest_point_to_lines, detect_balls,
-                                           highlight_centroid, reflected_line, silhouette_points,
-                                           sphere_from_silhouette)
-from svflash.calibrate.intrinsics import (CalibrationError, Intrinsics, board_pose, calibrate_intrinsics,
-                                          colmap_matrix, find_corners, list_photos, parse_pattern, pixel_rays,
-                                          read_grey)
+from svflash.calibrate.chrome_ball import (
+    BallObservation,
+    centre_on_board,
+    closest_point_to_lines,
+    detect_balls,
+    highlight_centroid,
+    reflected_line,
+    silhouette_points,
+    sphere_from_silhouette,
+)
+from svflash.calibrate.intrinsics import (
+    CalibrationError,
+    Intrinsics,
+    board_pose,
+    calibrate_intrinsics,
+    colmap_matrix,
+    find_corners,
+    list_photos,
+    parse_pattern,
+    pixel_rays,
+    read_grey,
+)
 from svflash.config import CommandOptions, choices, output_path, value_range
 from svflash.io.outputs import write_json_summary, write_text_atomic
 

@@ -15,8 +15,7 @@ from typing import Sequence, Tuple
 
 import numpy as np
 
-from svflash.calibrate.intrinsics import (CalibrationError, Intrinsics, board_pose, find_corners, pixel_rays,
-                                          read_grey)
+from svflash.calibrate.intrinsics import CalibrationError, Intrinsics, board_pose, find_corners, pixel_rays, read_grey
 
 __all__ = ["white_board_samples", "falloff_table", "fit_falloff_from_photos"]
 

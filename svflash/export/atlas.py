@@ -4,7 +4,8 @@ xatlas cuts the mesh into charts and packs them into one square atlas; vertices 
 seams are duplicated. It sees the mesh centred and scaled to a bounding-box diagonal of
 ``ATLAS_DIAGONAL``: xatlas's chart growing is not scale-invariant (a 9 cm object in metres,
 40k vertices, came out as 3,800 charts of a few texels each, covering 2.5% of the texture;
-the same mesh at 10 units: 176 charts, 59%), and UVs do not depend on the scale. UVs follow glTF: (0, 0) is the top-left corner of the image, u to the
+the same mesh at 10 units: 176 charts, 59%), and UVs do not depend on the scale. UVs follow
+glTF: (0, 0) is the top-left corner of the image, u to the
 right, v down, texel (row i, column j) centred at ``((j + 0.5)/W, (i + 0.5)/H)``.
 """
 from __future__ import annotations

@@ -24,7 +24,6 @@ object's up, default +z) becomes +y (:mod:`svflash.export.frame`). Writes, under
 """
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import dataclass, field
@@ -34,7 +33,7 @@ from typing import List, Sequence
 import numpy as np
 
 from svflash.config import choices, output_path, value_range
-from svflash.io.outputs import atomic_path, write_text_atomic
+from svflash.io.outputs import atomic_path, write_json_summary, write_text_atomic
 
 __all__ = ["ExportOptions", "export_result", "command_export"]
 
@@ -314,7 +313,8 @@ def export_result(result: str | Path, out: str | Path, formats: set, resolution:
                                                                                           keepdims=True),
                   maps["vertex_tangents"], atlas.uvs, textures_gltf)
         summary["gltf"] = {"specular_color_factor": textures_gltf.specular_factor,
-                           "extensions": ["KHR_materials_specular"] if textures_gltf.specular_colour is not None else []}
+                           "extensions": (["KHR_materials_specular"] if textures_gltf.specular_colour is not None
+                                          else [])}
         files.append("model.glb")
     if "ply" in formats:
         _write_ply(out / "mesh.ply", state, fields)
@@ -331,8 +331,7 @@ def command_export(arguments: List[str]) -> int:
     options = parse_options(ExportOptions, arguments, "export")
     summary = export_result(options.result, options.out, _formats(options.format), options.resolution,
                             progress=options.progress, up=options.up)
-    if options.json:
-        write_text_atomic(options.json, json.dumps(summary, indent=1))
+    write_json_summary(options.json, summary)
     print(f"svflash export: wrote {len(summary['files'])} files to {options.out} in {summary['seconds']:.1f} s "
           f"(vertex GGX fit error mean {summary['vertex_fit_error']['mean']:.3f})")
     return 0

@@ -23,7 +23,8 @@ def up_to_y_rotation(up: Sequence[float]) -> np.ndarray:
     ``up`` ``(3,)`` to +y; about +x by 180° when ``up`` is -y."""
     vector = np.asarray(up, dtype=np.float64).reshape(-1)
     if vector.shape != (3,) or not np.all(np.isfinite(vector)) or np.linalg.norm(vector) == 0:
-        raise ConfigError(f"up={[float(v) for v in np.ravel(up)]}: give a non-zero axis [x, y, z] (the object's up in the "
+        raise ConfigError(f"up={[float(v) for v in np.ravel(up)]}: give a non-zero axis [x, y, z] "
+                          "(the object's up in the "
                           "capture's frame; default [0, 0, 1])")
     vector = vector / np.linalg.norm(vector)
     target = np.array([0.0, 1.0, 0.0])

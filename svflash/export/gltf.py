@@ -88,8 +88,21 @@ def write_glb(path: str | Path, vertices: np.ndarray, faces: np.ndarray, normals
         vertices: ``(V, 3)``; faces: ``(F, 3)``; normals: ``(V, 3)`` unit; tangents: ``(V, 4)``;
         uvs: ``(V, 2)`` glTF convention; textures: the encoded material.
     """
-    from pygltflib import (GLTF2, Asset, Attributes, Buffer, Material, Mesh, Node, NormalMaterialTexture,
-                           PbrMetallicRoughness, Primitive, Sampler, Scene, TextureInfo)
+    from pygltflib import (
+        GLTF2,
+        Asset,
+        Attributes,
+        Buffer,
+        Material,
+        Mesh,
+        Node,
+        NormalMaterialTexture,
+        PbrMetallicRoughness,
+        Primitive,
+        Sampler,
+        Scene,
+        TextureInfo,
+    )
 
     from svflash.io.images import encode_png
 

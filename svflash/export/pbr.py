@@ -26,7 +26,8 @@ incidence ``F0 = k_v`` for ``fresnel: constant`` (F = 1 in svflash: ρs absorbs 
 ``metallic`` m: the diffuse colour is ``(1 - m)·b`` (b = baseColor), scaled by ``1 - F`` (its
 ``fresnel_mix``), and ``F0 = m·b + (1 - m)·s`` with s the dielectric F0 (0.04 in core glTF;
 ``0.04·specularColorFactor·specularColorTexture`` with KHR_materials_specular, kept <= 0.08
-here). ``metallic_parameters`` chooses, per texel, the m of a 201-step grid in [0, 1] whose
+here). ``metallic_parameters`` chooses, per vertex (baked like the other fields, by interpolation
+across each face), the m of a 201-step grid in [0, 1] whose
 least-squares b (and s) best match svflash's diffuse albedo ρd and F0 at v·h = 1 (the flash next
 to the lens), both in albedo units: ``error = (|(1-s)(1-m)b - ρd|² + |F0' - F0|²) /
 (|ρd|² + |F0|²)`` with ``F0' = m·b + (1-m)·s`` (glTF's fresnel_mix takes the dielectric's F from
@@ -34,10 +35,10 @@ its diffuse; the metal has none). So a conductor-like BRDF (high, coloured F0 ov
 m = 1, b = F0; a dielectric with F0 <= 0.04 (0.08 with the extension) to m = 0, b = ρd/(1-s);
 a strong white specular over a diffuse colour to a partial m (every viewer mixes the two
 lobes linearly by m, so it reads the same everywhere). The extension is written only when it
-lowers the mean error over the texture by more than ``SPECULAR_EXTENSION_GAIN`` (coloured or
+lowers the mean error over the vertices by more than ``SPECULAR_EXTENSION_GAIN`` (coloured or
 weak dielectric F0); without it no viewer has to convert it (Blender's importer turns it into
 its own Specular/Specular Tint, lossily). The export summary reports the error per basis and
-over the texture.
+per vertex.
 
 **Specular albedo** (the EXR map): ``Σ_b w_b ∫_{θh ≤ cutoff} s_b(θh) cos θh dω_h``, the
 cosine-weighted hemispherical integral of the tabulated lobe (= ρs for an untruncated

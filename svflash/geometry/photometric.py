@@ -251,7 +251,8 @@ def _over_patch_mean(measured: Tensor, weight: Tensor, points_per: int) -> Tuple
 def best_offsets(costs: Tensor, offsets: Tensor, min_gain: float = 0.0) -> Tuple[Tensor, Tensor]:
     """Per vertex the offset of least cost (a parabola through its neighbours refines it) and
     the relative gain ``(cost(0) - cost(best)) / cost(0)`` (the parabola's minimum as
-    cost(best)); vertices whose gain is at most ``min_gain`` keep 0. ``costs`` ``(P, T)``, ``offsets`` ``(T,)`` uniform, containing 0."""
+    cost(best)); vertices whose gain is at most ``min_gain`` keep 0. ``costs`` ``(P, T)``,
+    ``offsets`` ``(T,)`` uniform, containing 0."""
     zero = int(torch.argmin(offsets.abs()))
     best_cost, best = costs.min(-1)
     steps = offsets.shape[0]
@@ -263,7 +264,8 @@ def best_offsets(costs: Tensor, offsets: Tensor, min_gain: float = 0.0) -> Tuple
     step = (offsets[-1] - offsets[0]) / max(1, steps - 1)
     shift = shift.clamp(-0.5, 0.5)
     offset = offsets[best] + shift * step
-    lowest = torch.where(inner, best_cost - 0.5 * curvature * shift.square(), best_cost).clamp_min(0.0)   # the parabola's minimum
+    # the parabola's minimum
+    lowest = torch.where(inner, best_cost - 0.5 * curvature * shift.square(), best_cost).clamp_min(0.0)
     reference = costs[:, zero]
     gain = (reference - lowest) / reference.clamp_min(1e-30)
     keep = gain > min_gain

@@ -18,7 +18,8 @@ own copy of that camera and a final global bundle adjustment (``pycolmap.bundle_
 and points; they are kept when they lower the mean reprojection error by at least
 ``min_focal_gain`` (5%), since for a small object they are weakly determined (the
 focal/depth ambiguity: on the constant-focal 40-view test scene they drifted by +-10% and
-moved the camera centres by 4% of the distance, for a 0.4% lower error). Giving each photo its own camera from the start (``single_camera=False``,
+moved the camera centres by 4% of the distance, for a 0.4% lower error). Giving each photo its
+own camera from the start (``single_camera=False``,
 ``CameraMode.PER_IMAGE``) lets the incremental mapper drift into the focal/depth ambiguity
 of a small object: on the 40-view test scene the camera centres were off by 10% of the
 camera distance (0.3% with the shared start), so it is not the default.
@@ -81,6 +82,7 @@ def sfm_images(files: Sequence[Path], out_dir: Path, colour_space: str = "srgb")
     Returns ``{name in out_dir: original file name}``.
     """
     import cv2
+
     from svflash.io.images import read_image, write_png
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -109,6 +111,7 @@ def _mask_files(mask_dir: Optional[Path], names: Dict[str, str], out_dir: Path) 
     if mask_dir is None or not Path(mask_dir).is_dir():
         return None
     import cv2
+
     from svflash.io.images import read_mask
 
     available = {p.stem: p for p in Path(mask_dir).iterdir() if p.is_file()}
@@ -417,6 +420,7 @@ def undistort_to_pinhole(model_dir: str | Path, image_dir: str | Path, out_dir: 
     """
     import cv2
     import pycolmap
+
     from svflash.io.images import IMAGE_SUFFIXES, read_image, read_mask, write_exr
 
     model_dir, image_dir, out_dir = Path(model_dir), Path(image_dir), Path(out_dir)
@@ -538,7 +542,8 @@ def ensure_poses(capture_dir: str | Path, output_dir: str | Path, min_registered
                  report: Optional[dict] = None, camera_distance: float = 0.0, **options) -> Path:
     """A capture directory ``load_capture`` can read, with poses from SfM when it has none.
 
-    If ``capture_dir`` already holds a COLMAP model it is returned unchanged. Otherwise SfM runs in ``output_dir/sfm/`` and
+    If ``capture_dir`` already holds a COLMAP model it is returned unchanged. Otherwise SfM runs in
+    ``output_dir/sfm/`` and
     ``output_dir/sfm/capture/`` is built: ``images/`` links to the *registered* photos only
     (every file of a registered bracket), ``masks/``, ``flash.yaml``, ``capture.yaml`` and
     ``mesh.ply``/``mesh.obj`` link to the capture's, and ``sparse/0`` is the new PINHOLE

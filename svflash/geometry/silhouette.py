@@ -173,6 +173,7 @@ def points_outside_masks(points: Tensor, masks: Tensor, intrinsics: Tensor, worl
     ``intrinsics`` ``(K, 3, 3)``, ``world_to_camera`` ``(K, 4, 4)``). The margin keeps the true
     surface at a silhouette, which projects onto the mask's edge, inside."""
     import torch.nn.functional as F
+
     from svflash.render.observe import project_points, sample_in_frame
 
     outside = torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)

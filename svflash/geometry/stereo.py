@@ -38,7 +38,8 @@ from torch import Tensor
 from svflash.geometry.mesh import safe_normalize
 from svflash.render.observe import project_points
 
-__all__ = ["MatchOptions", "choose_neighbours", "matching_image", "chromatic_axis", "log_chromaticity", "window_statistics", "pixel_rays_camera",
+__all__ = ["MatchOptions", "choose_neighbours", "matching_image", "chromatic_axis", "log_chromaticity",
+           "window_statistics", "pixel_rays_camera",
            "sweep_depth", "depth_normals", "consistent_depths", "fuse_depth_maps", "DepthMap"]
 
 

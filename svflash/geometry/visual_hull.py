@@ -45,7 +45,8 @@ from svflash.geometry.surface import REMESH_METHODS, remesh
 
 __all__ = ["VisualHullError", "HullGrid", "mask_distance_maps", "estimate_bounds", "carve", "allowed_rejections",
            "tolerant_field", "tolerated_voxels", "check_max_rejections", "MAX_REJECTIONS",
-           "remove_small_components", "hull_surface", "poisson_refine", "poisson_start_mesh", "signed_volume", "orient_outward",
+           "remove_small_components", "hull_surface", "poisson_refine", "poisson_start_mesh", "signed_volume",
+           "orient_outward",
            "REFINE_METHODS"]
 
 REFINE_METHODS = REMESH_METHODS
@@ -326,8 +327,8 @@ def _grid_points(origin: Tensor, voxel_size: float, index: Tensor, dims: Tuple[i
     ny, nz = dims[1], dims[2]
     i = index // (ny * nz)
     j = (index // nz) % ny
-    l = index % nz
-    return origin + voxel_size * torch.stack([i, j, l], dim=-1).to(torch.float64)
+    k = index % nz
+    return origin + voxel_size * torch.stack([i, j, k], dim=-1).to(torch.float64)
 
 
 def _grid_layout(bounds: Tensor, resolution: int) -> Tuple[Tensor, float, Tuple[int, int, int]]:

@@ -13,8 +13,6 @@ their tags (svflash.io.exif) unless ``exposures`` gives relative exposures expli
 """
 from __future__ import annotations
 
-from svflash.errors import UserError, some_of
-
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,9 +22,19 @@ import numpy as np
 import torch
 import yaml
 
+from svflash.errors import UserError, some_of
 from svflash.io.colmap import ColmapError, find_model_dir, read_model
-from svflash.io.exif import (EXPOSURE_FACTORS, PhotoTags, TagError, apply_overrides, missing_factor_message,
-                             parse_overrides, read_exposures_csv, read_tags, relative_exposures)
+from svflash.io.exif import (
+    EXPOSURE_FACTORS,
+    PhotoTags,
+    TagError,
+    apply_overrides,
+    missing_factor_message,
+    parse_overrides,
+    read_exposures_csv,
+    read_tags,
+    relative_exposures,
+)
 from svflash.io.images import IMAGE_SUFFIXES, ImageError, read_image, read_mask
 from svflash.io.radiometry import apply_response, group_brackets, merge_exposures, recover_response
 from svflash.io.raw import RAW_COLOURS, RAW_SUFFIXES, is_raw, read_raw
@@ -445,7 +453,7 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
     from svflash.progress import progress_bar
 
     plan = plan if plan is not None else plan_capture(root)
-    root, options, options_path, flash, groups = plan.root, plan.options, plan.options_path, plan.flash, plan.groups
+    root, options, flash, groups = plan.root, plan.options, plan.flash, plan.groups
     response = _response_table(plan)
     model_dir = find_model_dir(root)
     if model_dir is None:
@@ -565,7 +573,8 @@ def grey_notes(names: List[str], photos: List[torch.Tensor]) -> List[str]:
     if not grey or len(grey) == len(names):
         return []
     return [f"{some_of(grey)}: grey (a single-channel image, or three equal channels) among "
-            f"{len(names) - len(grey)} colour photos; it is used as the same value in R, G and B: re-export it in colour"]
+            f"{len(names) - len(grey)} colour photos; it is used as the same value in R, G and B: "
+            "re-export it in colour"]
 
 
 def _common_size(sizes: Dict[str, tuple]) -> tuple:

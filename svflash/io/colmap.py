@@ -1,14 +1,14 @@
 """COLMAP models (text or binary) read and written with pycolmap."""
 from __future__ import annotations
 
-from svflash.errors import UserError
-
 import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, Sequence
 
 import numpy as np
+
+from svflash.errors import UserError
 
 __all__ = ["ColmapError", "CameraPose", "read_model", "write_model", "find_model_dir", "check_binary_model"]
 

@@ -5,12 +5,12 @@ EXR through OpenEXR (linear by definition); PNG, TIFF and JPEG through OpenCV (8
 """
 from __future__ import annotations
 
-from svflash.errors import UserError
-from svflash.io.outputs import atomic_path
-
 from pathlib import Path
 
 import numpy as np
+
+from svflash.errors import UserError
+from svflash.io.outputs import atomic_path
 
 __all__ = ["ImageError", "IMAGE_SUFFIXES", "read_image", "read_raster", "write_exr", "write_png", "encode_png",
            "srgb_to_linear", "linear_to_srgb", "read_mask"]
@@ -107,7 +107,8 @@ def read_image(path: str | Path, colour_space: str = "srgb") -> np.ndarray:
     except ImageError:
         raise
     except Exception as error:
-        raise ImageError(f"{path}: cannot be read ({type(error).__name__}: {error}); check the file is complete") from error
+        raise ImageError(f"{path}: cannot be read ({type(error).__name__}: {error}); "
+                         "check the file is complete") from error
     if not np.isfinite(image).all():
         bad = int((~np.isfinite(image)).any(axis=-1).sum())
         raise ImageError(f"{path}: {bad} pixels are NaN or infinite; repair or re-export the image")

@@ -16,8 +16,6 @@
 """
 from __future__ import annotations
 
-from svflash.errors import UserError
-
 import json
 from pathlib import Path
 from typing import Optional
@@ -25,6 +23,7 @@ from typing import Optional
 import numpy as np
 import torch
 
+from svflash.errors import UserError
 from svflash.types import State
 
 __all__ = ["ResultError", "save_mesh", "load_mesh", "save_basis", "load_basis", "save_result", "load_result",

@@ -284,7 +284,8 @@ def _pack_observations(capture: Capture, vertices: Tensor, normals: Tensor, visi
         normal = normals[index]
         confidence = (sample_bilinear(capture.confidence[k][None], pixel)[:, 0] if capture.confidence is not None
                       else torch.ones_like(distance))
-        values = {"vertex": index, "photo": photo, "pixel": pixel, "radiance": sample_bilinear(capture.photos[k], pixel),
+        values = {"vertex": index, "photo": photo, "pixel": pixel,
+                  "radiance": sample_bilinear(capture.photos[k], pixel),
                   "confidence": confidence, "light": light, "view": view, "light_distance": distance,
                   "irradiance": irradiance, "cos_light": (normal * light).sum(-1), "cos_view": (normal * view).sum(-1)}
         for name, value in values.items():

@@ -29,8 +29,18 @@ from torch import Tensor
 from svflash.errors import UserError
 from svflash.geometry.mesh import face_normals, safe_normalize
 from svflash.reflectance import tangent_frames
-from svflash.render.shade import (BrdfOptions, PointLight, SurfacePoints, box_downsample, check_supersample, pixel_rays,
-                                  point_light_rays, shade_direct, supersampled_camera, visible_surface)
+from svflash.render.shade import (
+    BrdfOptions,
+    PointLight,
+    SurfacePoints,
+    box_downsample,
+    check_supersample,
+    pixel_rays,
+    point_light_rays,
+    shade_direct,
+    supersampled_camera,
+    visible_surface,
+)
 from svflash.types import State, camera_centres
 
 __all__ = ["DirectionalLight", "EnvironmentMap", "EnvmapSampler", "LightsError", "Light", "envmap_frame",
@@ -295,7 +305,12 @@ class ShadowCaster:
         origins = np.ascontiguousarray(origins - self._centre, dtype=np.float32)
         directions = np.ascontiguousarray(directions, dtype=np.float32)
         limits = np.ascontiguousarray(np.maximum(limits, 0.0), dtype=np.float32)  # embree: tfar < 0 reads as blocked
-        parts = np.array_split(np.arange(len(origins)), self.threads) if len(origins) >= 1 << 15 else [None]
+        import threading
+
+        # parallel only from the main thread: render_relit's chunk workers call this already in
+        # parallel (threads of threads would oversubscribe the cores)
+        parallel = len(origins) >= 1 << 15 and threading.current_thread() is threading.main_thread()
+        parts = np.array_split(np.arange(len(origins)), self.threads) if parallel else [None]
 
         def query(part):
             index = slice(None) if part is None else slice(part[0], part[-1] + 1)
@@ -560,11 +575,13 @@ def render_relit(state: State, intrinsics: Tensor, world_to_camera: Tensor, widt
         generator = torch.Generator().manual_seed(chunk_seed)
         return part, shade_surface(state, part, lights, brdf, samples, caster, generator, samplers, sampling)
 
+    from contextlib import closing
+
     from svflash.progress import progress_bar
 
-    for part, values in progress_bar(map_on_threads(shade_chunk, starts, seeds, workers=workers), "shading",
-                                     progress, total=len(starts)):
-        image[:, part.ys, part.xs] = values.T
+    with closing(map_on_threads(shade_chunk, starts, seeds, workers=workers)) as shaded:  # torch's threads back
+        for part, values in progress_bar(shaded, "shading", progress, total=len(starts)):   # even on an error
+            image[:, part.ys, part.xs] = values.T
     if background:
         envmaps = [light for light in lights if isinstance(light, EnvironmentMap)]
         if envmaps:

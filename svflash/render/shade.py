@@ -268,7 +268,6 @@ def render_capture_views(state: State, capture: Capture, indices: Optional[Itera
     """Yield ``(index, radiance (C, H, W), coverage (H, W))`` for photos of ``capture`` lit by their
     flash, one sample per pixel (as ``svflash synth`` renders its photos; the pipeline's RMSE)."""
     from svflash.progress import progress_bar
-
     from svflash.render.rasterize import Rasterizer
 
     indices = list(range(len(capture))) if indices is None else list(indices)

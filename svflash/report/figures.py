@@ -25,8 +25,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from svflash.report.units import (DEGREES, PER_STERADIAN, RADIANCE, RELATIVE, SECONDS, key_label,
-                                  with_unit)
+from svflash.report.units import DEGREES, PER_STERADIAN, RADIANCE, RELATIVE, SECONDS, key_label, with_unit
 
 __all__ = ["ViewPanel", "crop_box", "figure_png", "display_image", "view_error", "view_comparison_figure",
            "basis_spheres", "basis_figure", "vertex_values_image", "weight_maps_figure", "timings_figure",

@@ -285,7 +285,8 @@ def accelerated_projected_gradient(
         chunk_size = max(256, (1 << 17) // max(1, size * size))
     if chunk_size and problems > chunk_size:
         def part(value, start, stop):
-            return value[start:stop] if isinstance(value, Tensor) and value.dim() and value.shape[0] == problems else value
+            return (value[start:stop] if isinstance(value, Tensor) and value.dim() and value.shape[0] == problems
+                    else value)
         pieces = []
         for start in range(0, problems, chunk_size):
             stop = min(problems, start + chunk_size)

@@ -30,8 +30,13 @@ import torch
 from torch import Tensor
 
 from .active_set import simplex_active_set, simplex_kkt_residual
-from .fista import (QuadraticProgramResult, accelerated_projected_gradient, batched_matvec, choose_rows,
-                    quadratic_objective)
+from .fista import (
+    QuadraticProgramResult,
+    accelerated_projected_gradient,
+    batched_matvec,
+    choose_rows,
+    quadratic_objective,
+)
 from .projections import project_basis_coefficients, project_nonnegative, project_simplex
 
 __all__ = [
@@ -213,7 +218,8 @@ class NormalEquations:
               ) -> "NormalEquations":
         """Empty accumulators; ``channels=None`` means one-dimensional targets."""
         shape = () if channels is None else (channels,)
-        gram_shape = (channels, num_columns, num_columns) if per_channel_gram and channels else (num_columns, num_columns)
+        gram_shape = ((channels, num_columns, num_columns) if per_channel_gram and channels
+                      else (num_columns, num_columns))
         return NormalEquations(gram=torch.zeros(gram_shape, dtype=dtype, device=device),
                                rhs=torch.zeros(shape + (num_columns,), dtype=dtype, device=device),
                                constant=torch.zeros(shape, dtype=dtype, device=device), rows=0)
@@ -636,7 +642,8 @@ def refine_basis_active_set(gram: Tensor, linear: Tensor, x: Tensor, num_bases: 
         lobe_ratio = torch.where(lobe_blocking, slack / (-rate).clamp_min(torch.finfo(dtype).tiny), inf)
         diffuse_blocking = ~z_ & (direction[..., 0] < 0)
         diffuse_ratio = torch.where(diffuse_blocking,
-                                    current[..., 0].clamp_min(0) / (-direction[..., 0]).clamp_min(torch.finfo(dtype).tiny), inf)
+                                    current[..., 0].clamp_min(0)
+                                    / (-direction[..., 0]).clamp_min(torch.finfo(dtype).tiny), inf)
         alpha = torch.minimum(lobe_ratio.flatten(1).amin(-1), diffuse_ratio.amin(-1)).clamp(max=1.0)
         alpha = alpha * solvable.to(dtype)
         step = alpha.reshape(count, 1, 1)

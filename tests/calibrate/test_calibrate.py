@@ -6,8 +6,13 @@ import json
 import numpy as np
 import pytest
 
-from svflash.calibrate.chrome_ball import (Circle, closest_point_to_lines, highlight_centroid, reflected_line,
-                                           sphere_from_silhouette)
+from svflash.calibrate.chrome_ball import (
+    Circle,
+    closest_point_to_lines,
+    highlight_centroid,
+    reflected_line,
+    sphere_from_silhouette,
+)
 from svflash.calibrate.intrinsics import CalibrationError, Intrinsics, calibrate_intrinsics, list_photos
 from svflash.calibrate.synthetic import SceneOptions, camera_matrix, make_calibration_set
 

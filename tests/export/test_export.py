@@ -168,10 +168,14 @@ def test_gltf_validator_finds_no_errors(scene, tmp_path):
     assert validate_gltf([broken])[0]["numErrors"] > 0
 
 
-def render_svflash(state, intrinsics, world_to_camera, light):
+def render_svflash(state, intrinsics, world_to_camera, light, shadows=False):
+    """svflash's render ``(H, W, 3)`` and coverage; ``shadows``: the light's shadows too (as Cycles
+    renders them; three.js, without a shadow map, does not)."""
+    from svflash.render.relight import ShadowCaster
     from svflash.render.shade import render_view
 
-    image, covered = render_view(state, intrinsics, world_to_camera, RENDER_SIZE, RENDER_SIZE, light)
+    caster = ShadowCaster(state.vertices, state.faces) if shadows else None
+    image, covered = render_view(state, intrinsics, world_to_camera, RENDER_SIZE, RENDER_SIZE, light, shadows=caster)
     return image.permute(1, 2, 0).numpy(), covered.numpy()
 
 
@@ -180,7 +184,7 @@ def psnr(image, reference, mask):
     return 20 * math.log10(reference[mask].max() / error)
 
 
-def photo_view(scene):
+def photo_view(scene, shadows=False):
     """Photo THREEJS_VIEW's camera at RENDER_SIZE with its flash: svflash's render of the result
     and the camera and light in the exports' frame, for a viewer to render the glb."""
     from svflash.render.shade import flash_light
@@ -191,7 +195,7 @@ def photo_view(scene):
     world_to_camera = capture.cameras.world_to_camera[k]
     light = flash_light(capture, k)
     state, _ = load_result(scene["result"], dtype=torch.float64)
-    reference, covered = render_svflash(state, intrinsics, world_to_camera, light)
+    reference, covered = render_svflash(state, intrinsics, world_to_camera, light, shadows)
     camera, light_position = in_export_frame(np.array(scene["summary"]["frame"]["rotation"]), world_to_camera.numpy(),
                                              light.position.numpy())
     return {"state": state, "intrinsics": intrinsics, "world_to_camera": world_to_camera, "light": light,
@@ -234,7 +238,7 @@ def test_blender_render_matches_svflash(scene):
     of the result, and the importer prints no warning."""
     if not blender_available():
         pytest.skip("blender is not installed (Debian's package; .ci/install.sh installs it)")
-    view = photo_view(scene)
+    view = photo_view(scene, shadows=True)
     reference, covered, distance = view["reference"], view["covered"], view["distance"]
     image, log = render_glb_blender(scene["out"] / "model.glb", view["intrinsics"].numpy(), view["camera"],
                                     RENDER_SIZE, RENDER_SIZE, view["light_position"], view["light"].intensity.numpy(),

@@ -9,8 +9,16 @@ from scipy.integrate import quad
 from scipy.optimize import minimize_scalar
 
 from svflash.brdf.ndf import beckmann_ndf, ggx_ndf, make_basis, tabulate_ndf
-from svflash.export.pbr import (fit_basis, fit_lobes, fit_vertices, gltf_parameters, linear_blend_error,
-                                lobe_quadrature, specular_albedo, table_values)
+from svflash.export.pbr import (
+    fit_basis,
+    fit_lobes,
+    fit_vertices,
+    gltf_parameters,
+    linear_blend_error,
+    lobe_quadrature,
+    specular_albedo,
+    table_values,
+)
 
 CUTOFF = math.pi / 3
 

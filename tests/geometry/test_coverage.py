@@ -31,6 +31,7 @@ def pitted_box():
 @pytest.fixture(scope="module")
 def pitted_capture():
     from support import flash_capture
+
     from svflash.reflectance import unit_diffuse_bases
     from svflash.types import State
 
@@ -44,6 +45,7 @@ def test_uncovered_pixels_agree_with_rays_through_the_pixel_centres(pitted_captu
     """A box shrunk by 5 % leaves a band of each mask uncovered; embree rays through every
     pixel centre of the mask find the same pixels (to a few at the band's edges)."""
     import trimesh
+
     from svflash.render.shade import pixel_rays
 
     capture, hull, truth, faces, _ = pitted_capture

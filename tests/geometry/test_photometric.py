@@ -14,6 +14,7 @@ def textured_sphere():
     """A speckled Lambertian sphere (5 cm radius) photographed by 24 flash photos, and its state."""
     import trimesh
     from support import flash_capture
+
     from svflash.reflectance import unit_diffuse_bases
     from svflash.types import State
 

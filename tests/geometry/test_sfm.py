@@ -9,11 +9,10 @@ import numpy as np
 import pytest
 import torch
 
+import svflash_plugins.init_colmap as plugin  # registers init=colmap
 from svflash.errors import UserError
 from svflash.geometry import sfm
 from svflash.synth import orbit_cameras
-
-import svflash_plugins.init_colmap as plugin  # registers init=colmap
 
 COUNT, RESOLUTION, DISTANCE, FOV = 40, 256, 0.35, 30.0
 
@@ -23,6 +22,7 @@ def render_scene(out: Path, count: int = COUNT, seed: int = 0):
     match), rendered unlit by svflash's face-id rasterizer from ``orbit_cameras`` poses.
     Writes ``out/images/view_KKK.png`` and ``out/masks/``; returns the true cameras."""
     import trimesh
+
     from svflash.io.images import write_png
     from svflash.render.rasterize import Rasterizer
 
@@ -188,6 +188,7 @@ def test_undistort_to_pinhole(tmp_path):
     """A SIMPLE_RADIAL model becomes PINHOLE; the photo is resampled through the distortion:
     a point projected by the distorted camera lands where the pinhole camera projects it."""
     import pycolmap
+
     from svflash.io.images import read_image, write_exr
 
     width = height = 64

@@ -7,7 +7,6 @@ import pytest
 import torch
 
 from svflash.geometry import stereo
-from svflash.geometry.mesh import vertex_normals
 
 
 def dented_sphere(subdivisions: int = 5, radius: float = 0.05, depth: float = 0.012):
@@ -25,6 +24,7 @@ def dented_sphere(subdivisions: int = 5, radius: float = 0.05, depth: float = 0.
 @pytest.fixture(scope="module")
 def capture_and_truth():
     from support import flash_capture
+
     from svflash.reflectance import unit_diffuse_bases
     from svflash.types import State
 
@@ -49,7 +49,8 @@ def test_chromaticity_ignores_shading_and_its_axis_follows_the_texture():
     generator = torch.Generator().manual_seed(0)
     albedo = torch.rand(3, 20, 20, generator=generator, dtype=torch.float64) + 0.1
     shading = torch.linspace(0.2, 1.0, 20, dtype=torch.float64).view(1, 1, 20)
-    assert torch.allclose(stereo.log_chromaticity(albedo * shading, floor=0.0), stereo.log_chromaticity(albedo, floor=0.0))
+    assert torch.allclose(stereo.log_chromaticity(albedo * shading, floor=0.0),
+                          stereo.log_chromaticity(albedo, floor=0.0))
     # texture that varies only from red to blue: the axis is log(r/mean) - log(g/mean) free of green
     t = torch.linspace(0, 1, 400, dtype=torch.float64).view(20, 20)
     photo = torch.stack([0.2 + 0.6 * t, torch.full_like(t, 0.4), 0.8 - 0.6 * t])
@@ -104,7 +105,8 @@ def test_sweep_finds_the_dent_the_hull_bridges(capture_and_truth):
                                   signal="chroma", min_texture=0.02)
     neighbours = stereo.choose_neighbours(centres, torch.zeros(3, dtype=torch.float64), 4)
     axis = stereo.chromatic_axis(capture.photos, capture.masks)
-    images, usable = zip(*[stereo.matching_image(p, m, 1.0, "chroma", axis) for p, m in zip(capture.photos, capture.masks)])
+    images, usable = zip(*[stereo.matching_image(p, m, 1.0, "chroma", axis)
+                           for p, m in zip(capture.photos, capture.masks)])
     images, usable = torch.stack(images), torch.stack(usable)
     k, pose = capture.cameras.intrinsics, capture.cameras.world_to_camera
     with Rasterizer(hull_vertices, hull_faces, 128, 128, face_ids=False) as raster:
@@ -123,8 +125,8 @@ def test_sweep_finds_the_dent_the_hull_bridges(capture_and_truth):
 
 
 def test_mvs_init_is_closer_to_the_truth_than_the_hull(capture_and_truth):
-    from svflash.registry import get_stage
     from svflash.geometry.surface import hausdorff
+    from svflash.registry import get_stage
 
     capture, (vertices, faces, in_dent) = capture_and_truth
     hull = get_stage("init", "visual_hull")({"resolution": 96, "target_vertices": 8000})(capture, None)

@@ -61,7 +61,8 @@ def test_poisson_stage_conforms(small_scene):
 
 def test_run_with_poisson_logs_geometry_metrics_and_plot(tmp_path, synthetic_capture):
     out = tmp_path / "run"
-    result = subprocess.run([sys.executable, "-m", "svflash.cli", "run", f"capture={synthetic_capture}", f"output={out}",
+    result = subprocess.run([sys.executable, "-m", "svflash.cli", "run", f"capture={synthetic_capture}",
+                             f"output={out}",
                              "geometry=poisson", "geometry.depth=7", "brdf.num_basis=2", "pipeline.max_iterations=2",
                              "pipeline.stop_when_test_rises=false", "progress=false"],
                             capture_output=True, text=True, timeout=600)

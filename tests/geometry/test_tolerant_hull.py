@@ -20,7 +20,6 @@ from svflash.geometry import visual_hull as vh
 from svflash.render.rasterize import Rasterizer
 from svflash.synth import orbit_cameras, view_names
 from svflash.types import Cameras, Capture, Flash
-
 from svflash_plugins.init_auto import AutoInit, forwarded_options
 from svflash_plugins.init_colmap import ColmapInit
 from svflash_plugins.init_visual_hull import VisualHullInit, most_rejecting

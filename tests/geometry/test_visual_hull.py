@@ -9,13 +9,12 @@ import pytest
 import torch
 import trimesh
 
+import svflash_plugins.init_visual_hull as plugin  # registers init=visual_hull
 from svflash.errors import UserError
 from svflash.geometry import visual_hull as vh
 from svflash.render.rasterize import Rasterizer
 from svflash.synth import load_synth_mesh, look_at, orbit_cameras
 from svflash.types import Cameras
-
-import svflash_plugins.init_visual_hull as plugin  # registers init=visual_hull
 from svflash_plugins.init_visual_hull import VisualHullInit
 
 RADIUS = 0.05
@@ -30,7 +29,8 @@ def render_masks(vertices, faces, cameras: Cameras) -> torch.Tensor:
 
 def ring_cameras(count: int, resolution: int, height: float = 0.0, distance: float = 0.35) -> Cameras:
     """Cameras on a horizontal circle looking at the origin (no views from above)."""
-    poses = [look_at(np.array([distance * math.cos(2 * math.pi * k / count), distance * math.sin(2 * math.pi * k / count),
+    poses = [look_at(np.array([distance * math.cos(2 * math.pi * k / count),
+                               distance * math.sin(2 * math.pi * k / count),
                                height]), np.zeros(3), np.array([0.0, 0.0, 1.0])) for k in range(count)]
     focal = 0.5 * resolution / math.tan(math.radians(15.0))
     intrinsics = np.array([[focal, 0, resolution / 2], [0, focal, resolution / 2], [0, 0, 1.0]])
@@ -139,7 +139,8 @@ def test_carving_rule_and_pixel_convention(narrow_band, subpixel_sigma, corner_p
     intrinsics_b = np.array([[100.0, 0, 37.3], [0, 120.0, 28.1], [0, 0, 1]])
     intrinsics_a = np.array([[20.0, 0, 40.0], [0, 20.0, 30.0], [0, 0, 1]])
     pose_a = look_at(np.array([0.0, -5.0, 1.5]), np.array([0.0, 0.0, 1.5]), np.array([0.0, 0.0, 1.0]))
-    cameras = Cameras(torch.as_tensor(np.stack([intrinsics_a, intrinsics_b])), torch.as_tensor(np.stack([pose_a, np.eye(4)])),
+    cameras = Cameras(torch.as_tensor(np.stack([intrinsics_a, intrinsics_b])),
+                      torch.as_tensor(np.stack([pose_a, np.eye(4)])),
                       width, height)
     masks = torch.zeros(2, height, width, dtype=torch.bool)
     masks[0] = True

@@ -7,14 +7,20 @@ from datetime import datetime, timedelta
 
 import numpy as np
 import pytest
-
 from support import SHARED_DATA
+
 from svflash.io.capture import load_capture, plan_capture
 from svflash.io.colmap import read_model, write_model
 from svflash.io.exif import read_tags
 from svflash.io.images import read_raster
-from svflash.io.radiometry import (apply_response, group_brackets, merge_exposures, name_sequence, recover_response,
-                                   srgb_response)
+from svflash.io.radiometry import (
+    apply_response,
+    group_brackets,
+    merge_exposures,
+    name_sequence,
+    recover_response,
+    srgb_response,
+)
 
 BRACKET = [SHARED_DATA / "hdr_brackets" / f"IMG_260{i}.jpg" for i in range(3)]
 

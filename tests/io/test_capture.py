@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import torch
 import yaml
-
 from support import make_synthetic
+
 from svflash.io.capture import CaptureError, load_capture
 from svflash.io.colmap import read_model, write_model
-from svflash.io.images import read_image, srgb_to_linear, linear_to_srgb, write_exr, write_png
+from svflash.io.images import linear_to_srgb, read_image, srgb_to_linear, write_exr, write_png
 
 
 def copy_capture(source: Path, target: Path) -> Path:
@@ -123,7 +123,8 @@ def test_bad_input_names_the_file_and_the_fix(tmp_path, synthetic_capture, how, 
 def test_bad_capture_through_the_cli_is_one_line(tmp_path, synthetic_capture, capsys):
 
     capture = break_capture(synthetic_capture, tmp_path, "mask_size")
-    import subprocess, sys
+    import subprocess
+    import sys
     result = subprocess.run([sys.executable, "-m", "svflash.cli", "run", f"capture={capture}",
                              f"output={tmp_path / 'out'}"], capture_output=True, text=True, timeout=300)
     assert result.returncode == 2

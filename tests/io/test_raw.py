@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-
 from support import BLACK, SHARED_DATA, WHITE, uniform_mosaic, write_dng
+
 from svflash.io.capture import CaptureError, load_capture, plan_capture
 from svflash.io.colmap import read_model, write_model
 from svflash.io.exif import read_tags

@@ -17,7 +17,8 @@ def torus_capture(count=12, resolution=160, shape="torus"):
     vertices = vertices * 0.05
     cameras = orbit_cameras(count, 0.3, resolution, 35.0, seed=5)
     k = len(cameras)
-    capture = Capture(names=[f"v{i}" for i in range(k)], photos=torch.rand(k, 3, resolution, resolution, dtype=torch.float64),
+    capture = Capture(names=[f"v{i}" for i in range(k)],
+                      photos=torch.rand(k, 3, resolution, resolution, dtype=torch.float64),
                       masks=torch.ones(k, resolution, resolution, dtype=torch.bool), cameras=cameras,
                       flash=Flash(torch.tensor([[0.02, 0.0, 0.0]]).double().expand(k, 3).clone(),
                                   torch.ones(k, 3, dtype=torch.float64)),

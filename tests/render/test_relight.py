@@ -9,10 +9,21 @@ import torch
 
 from svflash.brdf import evaluate_brdf, make_basis
 from svflash.geometry.mesh import safe_normalize
-from svflash.render.relight import (DirectionalLight, EnvironmentMap, build_sampler, envmap_frame, envmap_pdf,
-                                    estimate_envmap, lookup_envmap, pixel_directions, render_relit, sample_envmap,
-                                    shade_surface, ShadowCaster)
 from svflash.render.rasterize import Rasterizer
+from svflash.render.relight import (
+    DirectionalLight,
+    EnvironmentMap,
+    ShadowCaster,
+    build_sampler,
+    envmap_frame,
+    envmap_pdf,
+    estimate_envmap,
+    lookup_envmap,
+    pixel_directions,
+    render_relit,
+    sample_envmap,
+    shade_surface,
+)
 from svflash.render.shade import BrdfOptions, PointLight, render_view, visible_surface
 from svflash.synth import look_at
 from svflash.types import State

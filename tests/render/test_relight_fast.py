@@ -8,15 +8,25 @@ import math
 import numpy as np
 import pytest
 import torch
+from test_relight import F64, box_on_plane, camera, diffuse_basis, segment_hits_box
 
 from svflash.brdf import make_basis, shade
 from svflash.geometry.mesh import face_normals
-from svflash.render.relight import (EnvironmentMap, ShadowCaster, build_sampler, cosine_hemisphere, envmap_frame,
-                                    envmap_pdf, estimate_envmap, lookup_envmap, render_relit, sample_envmap,
-                                    sample_uniforms)
+from svflash.render.relight import (
+    EnvironmentMap,
+    ShadowCaster,
+    build_sampler,
+    cosine_hemisphere,
+    envmap_frame,
+    envmap_pdf,
+    estimate_envmap,
+    lookup_envmap,
+    render_relit,
+    sample_envmap,
+    sample_uniforms,
+)
 from svflash.render.shade import BrdfOptions, PointLight, render_view, visible_surface
 from svflash.types import State
-from test_relight import F64, box_on_plane, camera, diffuse_basis, segment_hits_box
 
 LIGHT = (0.8, 0.3, 1.5)  # the point light whose shadow the box throws on the plane
 VIEW = dict(centre=(0.0, -0.5, 4.0), resolution=40, fov_deg=50.0, up=(0, 1.0, 0))

@@ -60,8 +60,10 @@ def test_render_matches_ray_cast_reference(small_scene):
 def test_render_reproduces_synthetic_photos_through_the_cli(tmp_path, synthetic_capture):
     # svflash synth renders one sample per pixel, so the render that reproduces it does too
     out = tmp_path / "render"
-    result = subprocess.run([sys.executable, "-m", "svflash.cli", "render", f"result={synthetic_capture / 'ground_truth'}",
-                             f"cameras={synthetic_capture / 'sparse' / '0'}", f"out={out}", f"json={tmp_path / 's.json'}",
+    result = subprocess.run([sys.executable, "-m", "svflash.cli", "render",
+                             f"result={synthetic_capture / 'ground_truth'}",
+                             f"cameras={synthetic_capture / 'sparse' / '0'}", f"out={out}",
+                             f"json={tmp_path / 's.json'}",
                              "supersample=1"],
                             capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
@@ -81,7 +83,8 @@ def test_render_with_lights_json_uses_the_given_light(tmp_path, synthetic_captur
     lights = tmp_path / "lights.json"
     lights.write_text(json.dumps({"view_000.exr": {"position": [0.0, 0.0, 10.0], "intensity": [1e-9, 1e-9, 1e-9]}}))
     out = tmp_path / "render"
-    result = subprocess.run([sys.executable, "-m", "svflash.cli", "render", f"result={synthetic_capture / 'ground_truth'}",
+    result = subprocess.run([sys.executable, "-m", "svflash.cli", "render",
+                             f"result={synthetic_capture / 'ground_truth'}",
                              f"cameras={synthetic_capture / 'sparse' / '0'}", f"out={out}", f"lights={lights}"],
                             capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]

@@ -137,6 +137,7 @@ def timings_example():
 
 def test_timings_legend_covers_no_bar_and_the_axes_say_seconds():
     from report_helpers import axis_problems, legend_overlaps
+
     from svflash.report.figures import timings_figure
 
     figure = timings_figure(*timings_example())
@@ -149,6 +150,7 @@ def test_timings_legend_covers_no_bar_and_the_axes_say_seconds():
 @pytest.mark.parametrize("count", [2, 5])
 def test_lobe_plots_have_readable_text_and_units(count):
     from report_helpers import axis_problems, small_texts
+
     from svflash.report.figures import DPI, basis_figure
     from svflash.report.html import PAGE_WIDTH_PX
 
@@ -163,9 +165,17 @@ def test_lobe_plots_have_readable_text_and_units(count):
 
 def test_every_figure_labels_its_numeric_axes_with_units():
     from report_helpers import axis_problems, legend_overlaps, small_texts
+
     from svflash.plots import iterations_figure
-    from svflash.report.figures import (DPI, ViewPanel, sweep_figure, timings_figure, view_comparison_figure,
-                                        view_error, weight_maps_figure)
+    from svflash.report.figures import (
+        DPI,
+        ViewPanel,
+        sweep_figure,
+        timings_figure,
+        view_comparison_figure,
+        view_error,
+        weight_maps_figure,
+    )
     from svflash.report.html import PAGE_WIDTH_PX
 
     generator = np.random.default_rng(1)

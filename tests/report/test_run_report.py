@@ -10,8 +10,8 @@ import subprocess
 from pathlib import Path
 
 import pytest
-
 from report_helpers import PageParser, decode_png
+
 from svflash.cli import main
 from svflash.report.run_report import SECTION_IDS
 
@@ -44,6 +44,7 @@ def report(finished_run, tmp_path_factory):
 def figure_problems(figure, dpi: float) -> list:
     """Axes without a label or unit, text under 10 pt on the page, legends over bars."""
     from report_helpers import axis_problems, legend_overlaps, small_texts
+
     from svflash.report.html import PAGE_WIDTH_PX
 
     small = [f"text {text!r} at {size:.1f} pt" for text, size in small_texts(figure, dpi, PAGE_WIDTH_PX)]

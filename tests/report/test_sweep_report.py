@@ -9,8 +9,8 @@ from pathlib import Path
 
 import pytest
 import yaml
-
 from report_helpers import decode_png
+
 from svflash.cli import main
 from svflash.report.sweep import build_sweep_report, plot_series, read_sweep
 
@@ -125,6 +125,7 @@ def test_not_a_sweep_and_nothing_varying_fail_with_the_fix(tmp_path, capsys):
 
 def test_page_and_markdown_columns_carry_units_the_csv_keeps_its_keys(numeric_sweep, tmp_path):
     from report_helpers import PageParser, axis_problems, unitless_columns
+
     from svflash.report.figures import sweep_figure
 
     summary = tmp_path / "sweep.json"

@@ -6,17 +6,30 @@ import pytest
 import scipy.optimize
 import torch
 
-from svflash.solvers import (NormalEquations, accelerated_projected_gradient, accumulate_normal_equations,
-                             basis_least_squares, least_squares_objective, nonnegative_least_squares,
-                             polish_simplex_face, project_basis_coefficients, project_simplex,
-                             quadratic_objective, ragged_normal_equations, ragged_simplex_least_squares,
-                             refine_basis_active_set, simplex_active_set, simplex_kkt_residual,
-                             simplex_least_squares, simplex_quadratic_program, weighted_normal_equations)
+from svflash.solvers import (
+    NormalEquations,
+    accelerated_projected_gradient,
+    accumulate_normal_equations,
+    basis_least_squares,
+    least_squares_objective,
+    nonnegative_least_squares,
+    polish_simplex_face,
+    project_basis_coefficients,
+    project_simplex,
+    quadratic_objective,
+    ragged_normal_equations,
+    ragged_simplex_least_squares,
+    refine_basis_active_set,
+    simplex_active_set,
+    simplex_kkt_residual,
+    simplex_least_squares,
+    simplex_quadratic_program,
+    weighted_normal_equations,
+)
 
 proxsuite = pytest.importorskip("proxsuite")
 
 from svflash.solvers.reference import basis_reference, simplex_reference  # noqa: E402
-
 
 # ---------------------------------------------------------------- references
 
@@ -82,7 +95,8 @@ def test_fista_alone_without_polish_matches_proxsuite():
     """The projected-gradient core by itself (no active-set polish), Jacobi and plain metric."""
     design, target, weights = random_simplex_problems(40, 40, 6, seed=2)
     for metric in ("jacobi", None):
-        result = simplex_least_squares(design, target, weights, method="fista", polish=False, metric=metric, max_iter=20000)
+        result = simplex_least_squares(design, target, weights, method="fista", polish=False, metric=metric,
+                                       max_iter=20000)
         check_simplex_feasible(result.solution)
         check_against_reference(design, target, weights, result)
         assert torch.all(result.converged)
@@ -357,7 +371,8 @@ def test_simplex_active_set_warm_start_chunks_and_float32():
         start = torch.distributions.Dirichlet(torch.ones(9, dtype=torch.float64)).sample((60,))
     warm = simplex_active_set(gram, linear, initial=start)
     assert torch.all(warm.converged)
-    gap = quadratic_objective(gram, linear, warm.solution, constant) - quadratic_objective(gram, linear, cold.solution, constant)
+    gap = (quadratic_objective(gram, linear, warm.solution, constant)
+           - quadratic_objective(gram, linear, cold.solution, constant))
     assert float(gap.abs().max()) <= 1e-12 * float(constant.abs().max())
     design, target, weights = random_simplex_problems(60, 30, 9, seed=37)   # well conditioned
     gram, linear, _ = weighted_normal_equations(design, target, weights)
@@ -458,7 +473,8 @@ def test_nonnegative_fista_alone():
     for p in range(20):
         reference, _ = scipy.optimize.nnls((design[p] * root[p, :, None]).numpy(),
                                            ((target[p] - 0.2 * target.mean()) * root[p]).numpy())
-        theirs = 0.5 * np.sum(weights[p].numpy() * ((design[p].numpy() @ reference) - (target[p] - 0.2 * target.mean()).numpy()) ** 2)
+        theirs = 0.5 * np.sum(weights[p].numpy()
+                              * ((design[p].numpy() @ reference) - (target[p] - 0.2 * target.mean()).numpy()) ** 2)
         assert (float(result.objective[p]) - theirs) / theirs < 1e-6
 
 
@@ -489,7 +505,8 @@ def test_accumulate_normal_equations_matches_dense(min_group_rows):
     dense = dense_rows(indices.numpy(), values.numpy(), columns)
     w = weights.numpy()
     np.testing.assert_allclose(equations.gram.numpy(), (dense * w[:, None]).T @ dense, rtol=1e-12, atol=1e-10)
-    np.testing.assert_allclose(equations.rhs.numpy(), ((dense * w[:, None]).T @ targets.numpy()).T, rtol=1e-12, atol=1e-10)
+    np.testing.assert_allclose(equations.rhs.numpy(), ((dense * w[:, None]).T @ targets.numpy()).T,
+                               rtol=1e-12, atol=1e-10)
     np.testing.assert_allclose(equations.constant.numpy(), 0.5 * (w[:, None] * targets.numpy() ** 2).sum(0), rtol=1e-12)
     assert equations.rows == rows
     # Streaming: two calls into the same accumulators equal one call.

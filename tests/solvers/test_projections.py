@@ -4,8 +4,13 @@ import pytest
 import scipy.sparse as sparse
 import torch
 
-from svflash.solvers import (isotonic_nonincreasing, project_basis_coefficients, project_monotone_nonnegative,
-                             project_nonnegative, project_simplex)
+from svflash.solvers import (
+    isotonic_nonincreasing,
+    project_basis_coefficients,
+    project_monotone_nonnegative,
+    project_nonnegative,
+    project_simplex,
+)
 
 osqp = pytest.importorskip("osqp")
 

@@ -1,5 +1,6 @@
-from svflash.testing import check_stage
 from svflash_example import SmoothNormals
+
+from svflash.testing import check_stage
 
 
 def test_smooth_normals_conforms():
