@@ -21,10 +21,15 @@ def compose(overrides: Sequence[str] = ()):
 
 
 def run(capture: str | Path, output: str | Path, overrides: Optional[List[str]] = None) -> dict:
-    """Run the pipeline on ``capture`` into ``output``; returns the metrics dict."""
+    """Run the pipeline on ``capture`` into ``output``; returns the metrics dict. With ``json=FILE``
+    among the overrides, writes the same summary as ``svflash run json=FILE``."""
+    from svflash.io.outputs import write_json_summary
     from svflash.pipeline import run_pipeline
     from svflash.progress import kept_setting
+    from svflash.report.sweep import run_summary
 
     cfg = compose([f"capture={capture}", f"output={output}", *(overrides or [])])
     with kept_setting():  # progress=false holds for this run only
-        return run_pipeline(cfg, Path(output))
+        metrics = run_pipeline(cfg, Path(output))
+    write_json_summary(cfg.json, run_summary(Path(output), multirun=False))
+    return metrics

@@ -318,20 +318,6 @@ def _say_interrupted() -> None:
     raise SystemExit(_interrupted("run")) from None
 
 
-def run_summary(output: Path, multirun: bool) -> dict:
-    """What ``svflash run json=FILE`` writes: the output folder and the kept iteration's metrics
-    (``svflash.report.sweep.final_metrics``) of a single run, or each job's of a sweep."""
-    from svflash.report.sweep import final_metrics, read_sweep
-
-    if multirun:
-        return {"output": str(output.resolve()), "jobs": [
-            {"directory": str(job.directory.resolve()), "overrides": job.overrides, "status": job.status,
-             **job.metrics} for job in read_sweep(output)]}
-    metrics = json.loads((output / "metrics.json").read_text())
-    return {"output": str(output.resolve()), "capture": metrics.get("capture"), "stopped": metrics.get("stopped"),
-            **final_metrics(metrics)}
-
-
 def _run_help(overrides: List[str]) -> str:
     """What ``svflash run --help`` adds to Hydra's help: every key of the run config and of the
     stage each group selects (after ``overrides``) with its type, default, allowed values and
@@ -366,6 +352,7 @@ def command_run(arguments: List[str]) -> int:
 
     from svflash.config import register_configs
     from svflash.pipeline import check_run
+    from svflash.report.sweep import run_summary
 
     arguments = [hydra_override(a) for a in arguments]
     flags, overrides = _split_run_arguments(arguments)

@@ -97,3 +97,18 @@ def test_json_summaries_are_written_and_progress_is_per_command(synthetic_captur
     assert json.loads((tmp_path / "synth.json").read_text())["photos"] == 2
     assert main(["check", f"capture={synthetic_capture}"]) == 0
     assert "%|" in capsys.readouterr().err  # the bars are on by default
+
+
+def test_api_run_writes_the_json_summary_too(synthetic_capture, finished_run, tmp_path):
+    """`svflash.api.run(..., ["json=FILE"])` writes what `svflash run json=FILE` writes (it used to
+    accept json= and write nothing). On a finished run, so nothing is recomputed."""
+    from support import FINISHED_RUN_OVERRIDES
+
+    from svflash.api import run
+
+    arguments = [f"capture={synthetic_capture}", f"output={finished_run}", *FINISHED_RUN_OVERRIDES]
+    run(synthetic_capture, finished_run, FINISHED_RUN_OVERRIDES + [f"json={tmp_path / 'api.json'}"])
+    assert main(["run", *arguments, f"json={tmp_path / 'cli.json'}"]) == 0
+    from_api, from_cli = (json.loads((tmp_path / name).read_text()) for name in ("api.json", "cli.json"))
+    assert from_api == from_cli
+    assert from_api["output"] == str(finished_run.resolve()) and "test_rmse" in json.dumps(from_api)

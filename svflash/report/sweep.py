@@ -22,8 +22,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 from svflash.report.run_report import ReportError, final_record
 
-__all__ = ["Job", "METRIC_COLUMNS", "read_job", "final_metrics", "read_sweep", "varying_keys", "choose_key",
-           "is_numeric", "sweep_table", "column_labels", "table_csv", "table_markdown", "plot_series",
+__all__ = ["Job", "METRIC_COLUMNS", "read_job", "final_metrics", "read_sweep", "run_summary", "varying_keys",
+           "choose_key", "is_numeric", "sweep_table", "column_labels", "table_csv", "table_markdown", "plot_series",
            "build_sweep_report"]
 
 HIDDEN_KEYS = ("capture", "output", "json")  # the same for every job (Hydra leaves them out of job names too)
@@ -226,3 +226,17 @@ def build_sweep_report(sweep_dir: str | Path, key: str = "") -> dict:
     return {"jobs": jobs, "columns": columns, "labels": labels, "rows": rows, "key": key, "numeric": numeric,
             "csv": table_csv(columns, rows), "markdown": table_markdown(labels, rows), "png": png,
             "html": html_page(f"svflash sweep: {sweep_dir.name}", sections, summary)}
+
+
+def run_summary(output: Path, multirun: bool) -> dict:
+    """What ``svflash run json=FILE`` writes: the output folder and the kept iteration's metrics
+    (``svflash.report.sweep.final_metrics``) of a single run, or each job's of a sweep."""
+    import json
+
+    if multirun:
+        return {"output": str(output.resolve()), "jobs": [
+            {"directory": str(job.directory.resolve()), "overrides": job.overrides, "status": job.status,
+             **job.metrics} for job in read_sweep(output)]}
+    metrics = json.loads((output / "metrics.json").read_text())
+    return {"output": str(output.resolve()), "capture": metrics.get("capture"), "stopped": metrics.get("stopped"),
+            **final_metrics(metrics)}
