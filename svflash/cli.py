@@ -409,7 +409,7 @@ def command_run(arguments: List[str]) -> int:
 # -------------------------------------------------------------------------- render
 
 @dataclass
-class RenderOptions:
+class RenderOptions(CommandOptions):
     result: str = "???"
     cameras: str = ""
     out: str = output_path("dir", "???")
@@ -436,8 +436,6 @@ class RenderOptions:
     dtype: str = "float32"
     png: bool = True
     exposure: float = dataclasses.field(default=1.0, metadata={"range": (0.0, None)})
-    json: str = output_path("file")
-    progress: bool = True  # svflash.config.COMMON_KEYS; parse_options applies it
 
 
 def _read_lights(path: str, dtype, device) -> tuple[dict, list]:

@@ -19,7 +19,8 @@ from svflash.errors import UserError
 from svflash.registry import KINDS
 
 __all__ = ["ConfigError", "PipelineConfig", "RunConfig", "CommandOptions", "COMMON_KEYS", "SKIP",
-           "validate_fields", "register_configs", "stage_config", "choices", "value_range", "output_path"]
+           "validate_fields", "register_configs", "stage_config", "choices", "value_range", "output_path", "switch",
+           "allowed_range"]
 
 SKIP = "none"
 OPTIONAL_KINDS = ("brdf", "weights", "normals", "geometry")
@@ -97,7 +98,7 @@ def validate_fields(cfg: Any, prefix: str = "") -> None:
                 raise ConfigError(problem)
 
 
-def _allowed_range(metadata) -> str:
+def allowed_range(metadata) -> str:
     """The field's ``range`` / ``below`` in words (``">= 0.0 and < 0.5"``), or "" without bounds."""
     low, high = metadata.get("range") or (None, None)
     below = metadata.get("below")
@@ -144,7 +145,7 @@ def _check_type(key: str, value, hint, metadata=None) -> None:
     if hint in (int, float, str, bool) and not isinstance(value, hint):
         if hint is float and isinstance(value, int) and not isinstance(value, bool):
             return
-        allowed = _allowed_range(metadata or {})
+        allowed = allowed_range(metadata or {})
         raise ConfigError(f"{key}={value!r} must be of type {hint.__name__}" + (f", {allowed}" if allowed else ""))
 
 

@@ -57,14 +57,14 @@ def _default(item: dataclasses.Field):
 
 def _allowed(metadata) -> str:
     """The values a field's metadata allows, in words ("" when any value of its type will do)."""
-    from svflash.config import _allowed_range
+    from svflash.config import allowed_range
 
     parts = []
     if metadata.get("choices") is not None:
         parts.append("one of " + "|".join(_shown(value) for value in metadata["choices"]))
     if metadata.get("item_choices") is not None:
         parts.append("items from " + ", ".join(map(str, metadata["item_choices"])))
-    bounds = _allowed_range(metadata)
+    bounds = allowed_range(metadata)
     if bounds:
         parts.append(bounds)
     if metadata.get("positive"):

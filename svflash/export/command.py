@@ -32,7 +32,7 @@ from typing import List, Sequence
 
 import numpy as np
 
-from svflash.config import choices, output_path, value_range
+from svflash.config import CommandOptions, choices, output_path, value_range
 from svflash.io.outputs import atomic_path, write_json_summary, write_text_atomic
 
 __all__ = ["ExportOptions", "export_result", "command_export"]
@@ -41,7 +41,7 @@ DILATION_TEXELS = 4
 
 
 @dataclass
-class ExportOptions:
+class ExportOptions(CommandOptions):
     result: str = "???"
     out: str = output_path("dir", "???")
     format: str = choices("all", "exr", "gltf", "ply", help="what to write")
@@ -49,8 +49,6 @@ class ExportOptions:
     up: List[float] = field(default_factory=lambda: [0.0, 0.0, 1.0],
                             metadata={"length": 3, "help": "the object's up in the capture's frame; it becomes the "
                                                            "exports' +y"})
-    json: str = output_path("file")
-    progress: bool = True
 
 
 def _formats(name: str) -> set:
@@ -77,7 +75,7 @@ def _vertex_fields(state, options: dict, progress: bool) -> dict:
     }
     fields["gltf"] = gltf_parameters(fields["diffuse_albedo"], colour, alpha, options.get("fresnel", "constant"),
                                      options.get("ior", 1.5))
-    fields["material"] = _material(fields["diffuse_albedo"], colour, alpha, options)
+    fields["material"] = _material(fields["diffuse_albedo"], fields["gltf"])
     return {"fields": fields, "fits": fits, "basis": basis, "cutoff": cutoff, "basis_specular_albedo": basis_albedo}
 
 
@@ -170,19 +168,18 @@ def _bake(atlas, fields: dict, resolution: int) -> dict:
     return maps
 
 
-def _material(diffuse: np.ndarray, colour: np.ndarray, alpha: np.ndarray, options: dict) -> dict:
-    """glTF metallic-roughness values of svflash's (``(..., 3)``, ``(..., 3)``, ``(...)``):
-    ``gltf_parameters`` then ``metallic_parameters``, with KHR_materials_specular's free
-    dielectric F0 only where it lowers the mean error by more than ``SPECULAR_EXTENSION_GAIN``.
+def _material(diffuse: np.ndarray, gltf: dict) -> dict:
+    """glTF metallic-roughness values of svflash's diffuse ``(..., 3)`` and ``gltf`` (``gltf_parameters``'
+    f0 ``(..., 3)`` and roughness ``(...)``): ``metallic_parameters``, with KHR_materials_specular's
+    free dielectric F0 only where it lowers the mean error by more than ``SPECULAR_EXTENSION_GAIN``.
     Returns base_colour, metallic, roughness, dielectric_f0 (or None), error and
     error_without_extension (the arrays' shapes ``(..., 3)`` / ``(...)``)."""
-    from svflash.export.pbr import SPECULAR_EXTENSION_GAIN, gltf_parameters, metallic_parameters
+    from svflash.export.pbr import SPECULAR_EXTENSION_GAIN, metallic_parameters
 
-    values = gltf_parameters(diffuse, colour, alpha, options.get("fresnel", "constant"), options.get("ior", 1.5))
-    core = metallic_parameters(diffuse, values["f0"], free_dielectric=False)
-    extended = metallic_parameters(diffuse, values["f0"], free_dielectric=True)
+    core = metallic_parameters(diffuse, gltf["f0"], free_dielectric=False)
+    extended = metallic_parameters(diffuse, gltf["f0"], free_dielectric=True)
     chosen = extended if core["error"].mean() - extended["error"].mean() > SPECULAR_EXTENSION_GAIN else core
-    return {"base_colour": chosen["base_colour"], "metallic": chosen["metallic"], "roughness": values["roughness"],
+    return {"base_colour": chosen["base_colour"], "metallic": chosen["metallic"], "roughness": gltf["roughness"],
             "dielectric_f0": chosen["dielectric_f0"] if chosen is extended else None, "error": chosen["error"],
             "error_without_extension": core["error"]}
 
@@ -201,11 +198,14 @@ def _gltf_textures(maps: dict, extension: bool):
 
 def _basis_materials(fitted: dict, options: dict) -> list:
     """Per basis, its own BRDF mapped to glTF (``_material``) and the mapping's error."""
+    from svflash.export.pbr import gltf_parameters
+
     basis = fitted["basis"]
     diffuse = basis[:, :, 0]
     colour = np.stack([fit.colour for fit in fitted["fits"]])
     alpha = np.array([fit.alpha for fit in fitted["fits"]])
-    material = _material(diffuse, colour, alpha, options)
+    gltf = gltf_parameters(diffuse, colour, alpha, options.get("fresnel", "constant"), options.get("ior", 1.5))
+    material = _material(diffuse, gltf)
     return [{"base_colour": material["base_colour"][b].tolist(), "metallic": float(material["metallic"][b]),
              "roughness": float(material["roughness"][b]),
              "dielectric_f0": None if material["dielectric_f0"] is None else material["dielectric_f0"][b].tolist(),

@@ -289,3 +289,24 @@ def test_an_error_in_a_chunk_reaches_the_caller_and_torch_threads_come_back():
     with pytest.raises(RuntimeError, match="chunk 3"):
         list(map_on_threads(fail_on_three, range(10), workers=2))
     assert torch.get_num_threads() == threads
+
+
+def test_map_on_threads_runs_the_calls_at_once_with_torch_on_one_thread():
+    """Two calls meet at a two-party barrier, which only works if they run at the same time (run
+    one after the other, the first would wait out the timeout); each sees torch on one thread,
+    the caller's thread count comes back afterwards, and the results keep their order."""
+    import threading
+
+    from svflash.render.relight import map_on_threads
+
+    barrier = threading.Barrier(2, timeout=10)
+    before = torch.get_num_threads()
+
+    def call(value):
+        barrier.wait()
+        return value, torch.get_num_threads()
+
+    results = list(map_on_threads(call, [3, 7], workers=2))
+    assert [value for value, _ in results] == [3, 7]
+    assert all(threads == 1 for _, threads in results)
+    assert torch.get_num_threads() == before
