@@ -89,6 +89,8 @@ def view_scores(result: Path, capture: Path, renders: Optional[Path] = None) -> 
 
 
 def camera_centres(model_dir: Path) -> dict:
+    """``{photo name: (3,) camera centre}`` of a COLMAP model (``CameraPose.centre``, i.e.
+    ``svflash.types.camera_centres`` of its pose)."""
     from svflash.io.colmap import read_model
 
     return {name: pose.centre for name, pose in read_model(model_dir).items()}
@@ -96,7 +98,7 @@ def camera_centres(model_dir: Path) -> dict:
 
 def sfm_alignment(sfm_model: Path, true_model: Path) -> dict:
     """The similarity taking SfM's frame onto the true one, from the shared photos' camera centres."""
-    from svflash.geometry.sfm import similarity_transform
+    from svflash.geometry.similarity import similarity_transform
 
     recovered, truth = camera_centres(sfm_model), camera_centres(true_model)
     names = sorted(set(recovered) & set(truth))

@@ -137,13 +137,6 @@ def normal_view_quadrature(count: int = QUADRATURE_POINTS) -> Tuple[np.ndarray, 
     return theta, 2.0 * math.pi * np.sin(theta) * (math.pi * t / count)
 
 
-def _model_options(options: dict) -> dict:
-    """svflash's ``brdf_model`` dict -> the keyword options of ``svflash.brdf.design_rows``."""
-    return {"cutoff": math.radians(float(options.get("cutoff_degrees", 60.0))),
-            "fresnel": str(options.get("fresnel", "constant")), "ior": float(options.get("ior", 1.5)),
-            "retro": tuple(float(v) for v in options.get("retro", (0.0, 0.0)))}
-
-
 def basis_albedos(basis: torch.Tensor, options: dict, count: int = QUADRATURE_POINTS
                   ) -> Tuple[np.ndarray, np.ndarray]:
     """Directional albedos at normal view of each basis's diffuse part and specular part.
@@ -156,13 +149,13 @@ def basis_albedos(basis: torch.Tensor, options: dict, count: int = QUADRATURE_PO
     Returns:
         ``diffuse`` ``(B, C)`` and ``specular`` ``(B, C)``: ``∫ f_part(i, n) cos θi dωi``.
     """
-    from svflash.brdf import apply_design, design_rows
+    from svflash.brdf import BrdfModel, apply_design, design_rows
 
     basis = torch.as_tensor(basis, dtype=torch.float64)
     theta, weight = normal_view_quadrature(count)
     light = torch.as_tensor(np.stack([np.sin(theta), np.zeros_like(theta), np.cos(theta)], -1))
     up = torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64).expand_as(light)
-    rows = design_rows(light, up, up, num_bins=basis.shape[-1] - 1, **_model_options(options))
+    rows = design_rows(light, up, up, num_bins=basis.shape[-1] - 1, **BrdfModel.from_dict(options).brdf_kwargs())
     factor = torch.as_tensor(weight * np.cos(theta))[:, None, None]          # (N, 1, 1)
     diffuse_only, specular_only = basis.clone(), basis.clone()
     diffuse_only[..., 1:] = 0.0
@@ -407,6 +400,7 @@ def report(capture, result, threshold: float = 0.9, truth: Optional[dict] = None
         truth: :func:`load_ground_truth` of the capture (to share it between results).
         simulated: one :func:`mitsuba_truth` per material, or None (no Mitsuba albedo columns).
     """
+    from svflash.brdf import BrdfModel
     from svflash.io.result import load_result
 
     truth = load_ground_truth(Path(capture)) if truth is None else truth
@@ -429,7 +423,7 @@ def report(capture, result, threshold: float = 0.9, truth: Optional[dict] = None
         rows.append({"material": m, "name": material_name(material), **material_row(
             fitted, selected, distance, parameters, mitsuba)})
     return {"capture": str(capture), "result": str(result), "truth_mesh": truth["mesh"],
-            "model": "free_diffuse" if int(options.get("diffuse_bases", 0)) else "basis",
+            "model": "free_diffuse" if BrdfModel.of(state).diffuse_bases else "basis",
             "num_basis": int(state.basis.shape[0]), "vertices": int(state.num_vertices), "threshold": threshold,
             "unassigned": int((label < 0).sum()), "materials": rows}
 

@@ -36,7 +36,7 @@ Fit
     radiance f cos θi, the quantity every rendering and photo sees), ``cos`` (r = cos θi),
     ``cos_sin`` (r = cos θi · sin θh, the paper's weights of its weight/normal solves) or
     ``none``. On the 100 MERL materials the four differ by < 1 dB in the headline
-    (cos2 33.90, cos 33.84, cos_sin 33.75, none 32.98 dB, seed 0); cos2 is the default
+    (cos2 34.01, cos 33.95, cos_sin 33.86, none 33.09 dB, seed 0); cos2 is the default
     because it is the radiance-space fit and scored best.
 
 Renderings (identical geometry and light samples for reference and fit)
@@ -44,13 +44,15 @@ Renderings (identical geometry and light samples for reference and fit)
     R/2, n = (x, y, sqrt(1 - x² - y²)), view o = +z at every pixel), radiance
     ``Σ_k f(i_k, o) L_k (n·i_k)`` under four lightings, each its own image:
 
-    * ``env``: ../shared/data/envmaps/studio.exr (lat-long; row r, column c of H x W is the
-      direction at polar angle θ = π (r + 0.5) / H from +y and azimuth φ = 2π (c + 0.5) / W - π,
-      ω = (sin θ sin φ, cos θ, sin θ cos φ), so the map's centre column lies behind the
-      camera at +z). ``--env-samples`` K = 256 directions drawn once (seeded) from the
-      map's pixels with probability ∝ luminance x sin θ, each carrying radiance
-      L · ΔΩ / (K · p), ΔΩ the pixel's solid angle; the same K directions for every pixel,
-      material and BRDF (a fixed quadrature of the map, not a noisy per-pixel estimate).
+    * ``env``: ../shared/data/envmaps/studio.exr (lat-long; the point at u across the columns
+      and v down the rows of the map, both in [0, 1], is the direction at polar angle θ = π v
+      from +y and azimuth φ = 2π u - π, ω = (sin θ sin φ, cos θ, sin θ cos φ), so the map's
+      centre column lies behind the camera at +z: the mirror image of svflash's own
+      (Blender's) convention, hence the map's frame ``ENVMAP_FRAME``). ``--env-samples``
+      K = 256 directions drawn once (seeded) by ``svflash.render.envmap.sample_envmap`` (a
+      pixel with probability ∝ luminance x sin θ, a uniform point inside it), each carrying
+      radiance L / (K · p(ω)), p the solid-angle density; the same K directions for every
+      pixel, material and BRDF (a fixed quadrature of the map, not a noisy per-pixel estimate).
     * ``dir0``, ``dir30``, ``dir60``: one white directional light of unit irradiance at 0°,
       30°, 60° from the view direction (rotated about +y), so that θd = 0°, 15°, 30°
       (and every θh) count, not only the fitted 5° slice.
@@ -71,10 +73,10 @@ Tone mapping and score (protocol ``srgb_p99``, the headline)
     (the IOR imposed on ρs) under which the fit cannot absorb F(5°) ≈ F0 = 0.04.
 
 Measured (seed 0, defaults; about 2.5 min for MERL on one core)
-    MERL, 100 materials: headline 33.90 dB constant F / 33.53 dB fixed IOR (medians 34.55 /
-    34.01); directional lights only 36.10 / 36.10; env only 27.31 / 25.85; linear_max
-    44.38 / 43.98; F imposed on the constant-F fit 22.70. RGL, 51 materials: 28.08 / 27.79
-    (directional 29.29 / 29.29, env 24.47 / 23.28). The env score is converged in the
+    MERL, 100 materials: headline 34.01 dB constant F / 33.63 dB fixed IOR (medians 34.68 /
+    34.07); directional lights only 36.10 / 36.10; env only 27.76 / 26.25; linear_max
+    44.69 / 44.36; F imposed on the constant-F fit 22.79. RGL, 51 materials: 28.19 / 27.90
+    (directional 29.29 / 29.29, env 24.90 / 23.73). The env score is converged in the
     quadrature (K = 1024 or 4096 directions move it by < 0.5 dB): it is low because the map's
     lamps and floor light the sphere at θd up to ~60-90°, which a θd = 5° slice does not
     observe. A fixed IOR does not collapse here: the fit absorbs Schlick's F(5°) ≈ 0.04
@@ -110,12 +112,17 @@ from torch import Tensor
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from svflash.brdf import cutoff_index, design_rows, evaluate_brdf  # noqa: E402
-from svflash.io.images import linear_to_srgb, read_image  # noqa: E402
+from svflash.io.images import linear_to_srgb  # noqa: E402
+from svflash.render.envmap import EnvironmentMap, build_sampler, load_envmap, sample_envmap  # noqa: E402
 from svflash.solvers import accumulate_normal_equations, basis_least_squares  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 SETS = {"merl": DATA / "brdf" / "merl_nbrdf.zip", "rgl": DATA / "brdf" / "rgl_isotropic_nbrdf.zip"}
 ENVMAP = DATA / "envmaps" / "studio.exr"
+# Rows e1, e2, up of the map's frame (svflash.render.envmap.EnvironmentMap): row 0 looks along +y,
+# column 0 along -z and the quarter column along -x (the benchmark's convention, module
+# docstring). svflash's envmap_frame would give e2 = e1 × up = +x, the mirror image.
+ENVMAP_FRAME = ((0.0, 0.0, -1.0), (-1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
 
 NUM_BINS = 90
 CUTOFF = math.radians(60.0)
@@ -320,7 +327,7 @@ def row_weights(samples: Slice, weighting: str) -> Optional[Tensor]:
     raise ValueError(f"unknown weighting {weighting!r}")
 
 
-def fit_basis(samples: Slice, targets: Tensor, fresnel: str, *, weighting: str = "cos",
+def fit_merl_basis(samples: Slice, targets: Tensor, fresnel: str, *, weighting: str = "cos",
               num_bins: int = NUM_BINS, cutoff: float = CUTOFF, ior: float = IOR,
               max_iter: int = 20000) -> Tensor:
     """One basis BRDF fitted to BRDF values ``targets (N, 3)`` at the slice's samples.
@@ -379,30 +386,21 @@ def sphere_normals(resolution: int, dtype: torch.dtype = torch.float32) -> Tuple
     return normal[inside].to(dtype), torch.nonzero(inside).reshape(-1)
 
 
-def read_envmap(path: Path) -> np.ndarray:
-    """``(H, W, 3)`` float32 linear RGB of a lat-long EXR, negative values clipped to 0."""
-    return np.clip(read_image(path), 0.0, None)
+def read_envmap(path: Path) -> EnvironmentMap:
+    """A lat-long EXR (negative values clipped to 0) as float64, in the benchmark's frame."""
+    radiance = load_envmap(path, dtype=torch.float64).radiance
+    return EnvironmentMap(radiance, torch.tensor(ENVMAP_FRAME, dtype=torch.float64))
 
 
-def envmap_directions(envmap: np.ndarray, count: int, seed: int) -> Tuple[np.ndarray, np.ndarray]:
+def envmap_directions(env: EnvironmentMap, count: int, seed: int) -> Tuple[Tensor, Tensor]:
     """``count`` directions ``(K, 3)`` importance-sampled from a lat-long map, radiance ``(K, 3)``.
 
-    Pixel probability p ∝ luminance · sin θ; each sample carries ``L ΔΩ / (K p)``.
+    ``svflash.render.envmap.sample_envmap`` with seeded uniforms: pixel probability ∝
+    luminance · sin θ, a uniform point inside the pixel; each sample carries ``L / (K p(ω))``.
     """
-    height, width, _ = envmap.shape
-    theta = (np.arange(height) + 0.5) / height * math.pi
-    phi = (np.arange(width) + 0.5) / width * 2.0 * math.pi - math.pi
-    solid_angle = (math.pi / height) * (2.0 * math.pi / width) * np.sin(theta)  # (H,)
-    luminance = envmap @ np.array([0.2126, 0.7152, 0.0722])
-    density = (luminance * solid_angle[:, None]).reshape(-1)
-    probability = density / density.sum()
-    rng = np.random.default_rng(seed)
-    index = rng.choice(probability.size, size=count, p=probability)
-    row, column = np.divmod(index, width)
-    t, f = theta[row], phi[column]
-    directions = np.stack([np.sin(t) * np.sin(f), np.cos(t), np.sin(t) * np.cos(f)], axis=-1)
-    radiance = envmap[row, column] * (solid_angle[row] / (count * probability[index]))[:, None]
-    return directions, radiance
+    uniforms = torch.rand(count, 2, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+    directions, density, radiance = sample_envmap(env, build_sampler(env), uniforms)
+    return directions, radiance / (count * density.unsqueeze(-1))
 
 
 def make_scene(name: str, normals: Tensor, directions: Tensor, radiance: Tensor, resolution: int) -> Scene:
@@ -515,7 +513,7 @@ def run(set_name: str = "merl", materials: Optional[int] = None, seed: int = 0, 
         neural = load_neural_brdf(zip_path, name)
         clean = neural(samples.theta_h, samples.theta_d, samples.phi_d).to(torch.float64)
         targets = add_noise(clean, noise, generator)
-        bases = {key: fit_basis(samples, targets, mode, weighting=weighting) for key, mode in VARIANTS}
+        bases = {key: fit_merl_basis(samples, targets, mode, weighting=weighting) for key, mode in VARIANTS}
         fits = {key: model_on_vectors(bases[key], mode) for key, mode in VARIANTS}
         if imposed:
             # diagnostic: the constant-F coefficients with Schlick's F imposed afterwards (not refitted)

@@ -55,10 +55,9 @@ def fit(state, observations, num_basis: int, iterations: int):
 
 def predict(state, observations):
     """``(N, 3)`` predicted linear values of ``observations`` with the fitted SVBRDF."""
-    from svflash.brdf import shade
-    from svflash.reflectance import ModelOptions
+    from svflash.brdf import BrdfModel, shade
 
-    options = ModelOptions(num_bins=state.basis.shape[2] - 1, **state.brdf_model)
+    options = BrdfModel.of(state)
     vertex = observations.vertex
     return shade(state.basis, state.weights[vertex], observations.light, observations.view,
                  state.shading_normals()[vertex], observations.irradiance, **options.brdf_kwargs())

@@ -138,8 +138,10 @@ def main() -> None:
 def benchmark(args, scratch: Path) -> None:
     """Time the cases (module docstring), print the table and write ``args.json``."""
     from svflash.io.result import load_result
-    from svflash.render.relight import ShadowCaster, load_envmap, render_relit
+    from svflash.render.envmap import load_envmap
+    from svflash.render.relight import render_relit
     from svflash.render.shade import PointLight, render_view
+    from svflash.render.shadows import ShadowCaster
     from svflash.render.turntable import turntable_views
 
     result = Path(args.result) if args.result else example_result(scratch)
@@ -167,7 +169,8 @@ def benchmark(args, scratch: Path) -> None:
     }
     if args.baseline:
         old = baseline_module(args.baseline, scratch)
-        old_env = old.load_envmap(envmap, dtype=state.dtype)
+        # relight.py held load_envmap until the split into envmap.py; later revisions load with today's
+        old_env = getattr(old, "load_envmap", load_envmap)(envmap, dtype=state.dtype)
         cases[f"envmap_at_{args.baseline}"] = lambda: old.render_relit(state, *view, [old_env], args.samples, True,
                                                                        sampling="envmap", **common)
     report = {}

@@ -81,6 +81,8 @@ def _watertight_file_mesh(path: Path) -> Tuple[np.ndarray, np.ndarray]:
     """A mesh file with duplicate vertices merged and holes closed (pymeshlab), faces outward."""
     import pymeshlab
 
+    from svflash.geometry.mesh import orient_outward
+
     meshes = pymeshlab.MeshSet()
     meshes.load_new_mesh(str(path))
     meshes.meshing_remove_duplicate_vertices()
@@ -88,9 +90,7 @@ def _watertight_file_mesh(path: Path) -> Tuple[np.ndarray, np.ndarray]:
     meshes.meshing_close_holes(maxholesize=100000, selfintersection=False)
     mesh = meshes.current_mesh()
     vertices, faces = np.asarray(mesh.vertex_matrix(), np.float64), np.asarray(mesh.face_matrix(), np.int64)
-    corners = vertices[faces]
-    volume = np.einsum("ij,ij->i", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])).sum() / 6.0
-    return vertices, (faces[:, ::-1].copy() if volume < 0 else faces)
+    return vertices, orient_outward(vertices, faces)
 
 
 def _ridged_torus(subdivisions: int = 5) -> Tuple[np.ndarray, np.ndarray]:

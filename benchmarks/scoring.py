@@ -80,7 +80,7 @@ def render_views(state, views: Path, supersample: int = SUPERSAMPLE):
     """
     from svflash.io.capture import load_capture
     from svflash.render.rasterize import Rasterizer
-    from svflash.render.relight import ShadowCaster
+    from svflash.render.shadows import ShadowCaster
 
     views = Path(views)
     capture = load_capture(views, dtype=state.dtype)
@@ -140,8 +140,9 @@ def lambertian_state(capture_dir: Path, resolution: int = 128, target_vertices: 
     three bases are unit diffuse reflectors of one channel each, weighted by the albedo."""
     from scipy.spatial import cKDTree
 
+    from svflash.brdf import BrdfModel
     from svflash.io.capture import load_capture
-    from svflash.reflectance import ModelOptions, median_brightness_colours, reflectance_rows
+    from svflash.reflectance import median_brightness_colours, reflectance_rows
     from svflash.registry import get_stage
 
     capture = load_capture(capture_dir, dtype=dtype)
@@ -149,7 +150,7 @@ def lambertian_state(capture_dir: Path, resolution: int = 128, target_vertices: 
                                                                                                            None)
     state = get_stage("observe", "pyrender")()(capture, state)
     observations = state.observations
-    rows = reflectance_rows(observations, state.geometric_normals(), ModelOptions(), "uniform")
+    rows = reflectance_rows(observations, state.geometric_normals(), BrdfModel(), "uniform")
     colours, seen = median_brightness_colours(observations.vertex, rows.target, rows.weight, state.num_vertices)
     albedo = math.pi * colours
     if (~seen).any() and seen.any():

@@ -180,8 +180,8 @@ def compare_view(state, capture, index: int, glb: Path, rotation: np.ndarray, si
     PSNRs (linear: peak = svflash's brightest pixel; display: clip, gamma 1/2.2, peak 1)."""
     from scipy.ndimage import binary_erosion
 
-    from svflash.render.relight import ShadowCaster
     from svflash.render.shade import flash_light, render_view
+    from svflash.render.shadows import ShadowCaster
 
     intrinsics = capture.cameras.intrinsics[index].clone()
     intrinsics[:2] *= size / capture.cameras.width
@@ -214,7 +214,7 @@ def main(argv=None) -> dict:
 
     import torch
 
-    from svflash.export.command import export_result
+    from svflash.export.writer import export_result
     from svflash.io.capture import load_capture
     from svflash.io.images import write_png
     from svflash.io.result import load_result

@@ -336,6 +336,7 @@ class NehabGeometry(Stage):
     def photometric_anchor(self, capture: Capture, state: State) -> tuple[torch.Tensor, dict]:
         """``(P, 3)`` positions moved along the geometric normals to where the photos agree with the
         model (coarse to fine), and facts for the log; the state's own vertices where that fails."""
+        from svflash.brdf import BrdfModel
         from svflash.geometry.mesh import mean_edge_length, unique_edges
         from svflash.geometry.photometric import (
             aggregate_costs,
@@ -345,13 +346,13 @@ class NehabGeometry(Stage):
             smooth_offsets,
         )
         from svflash.geometry.silhouette import informative_masks, restore_lost_coverage
-        from svflash.reflectance import ModelOptions, reflectance_rows
+        from svflash.reflectance import reflectance_rows
 
         cfg = self.cfg
         if state.observations is None or state.basis is None or state.weights is None or cfg.photometric_range <= 0:
             return state.vertices, {"photometric_moved": 0}
         normals = state.geometric_normals()
-        options = ModelOptions(num_bins=state.basis.shape[2] - 1, **state.brdf_model)
+        options = BrdfModel.of(state)
         rows = reflectance_rows(state.observations, state.shading_normals(), options)
         focal = float(capture.cameras.intrinsics[:, 0, 0].mean())
         depth = float((capture.cameras.centres.mean(0) - state.vertices.mean(0)).norm())

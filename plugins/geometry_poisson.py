@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from svflash.brdf import BrdfModel
 from svflash.config import choices, switch, value_range
 from svflash.geometry.mesh import safe_normalize
 from svflash.geometry.surface import closest_point_transfer, remesh, screened_poisson, trim_low_density
@@ -68,7 +69,7 @@ class PoissonGeometry(Stage):
         new_weights = None
         if "weights" in carried:
             new_weights = tensor(carried["weights"]).clamp_min(0)
-            lobes = new_weights.shape[1] - state.brdf_model.get("diffuse_bases", 0)   # on the simplex
+            lobes = new_weights.shape[1] - BrdfModel.of(state).diffuse_bases   # on the simplex
             new_weights[:, :lobes] /= new_weights[:, :lobes].sum(-1, keepdim=True).clamp_min(1e-12)
         info = {"poisson_vertices": int(count), "vertices": int(len(vertices)), "faces": int(len(faces)),
                 "trimmed_vertices": int(trimmed), **silhouette}

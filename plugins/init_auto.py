@@ -23,6 +23,7 @@ from svflash.geometry.visual_hull import MAX_REJECTIONS
 from svflash.registry import get_stage, register
 from svflash.stage import Stage
 from svflash.types import Capture, State
+from svflash_plugins.mesh_options import mesh_path_option, subdivisions_option
 
 __all__ = ["AutoInit", "choose_init"]
 
@@ -55,9 +56,9 @@ class AutoInit(Stage):
 
     @dataclass
     class Config:
-        path: str = field(default="", metadata={"help": "init=mesh: the start mesh (relative to the capture "
-                                                            "folder); empty: the capture's mesh.ply or mesh.obj"})
-        subdivisions: int = value_range(0, 0, 4, help="init=mesh: midpoint subdivision levels")
+        path: str = mesh_path_option("init=mesh: the start mesh (relative to the capture folder); empty: the "
+                                     "capture's mesh.ply or mesh.obj")
+        subdivisions: int = subdivisions_option("init=mesh: midpoint subdivision levels")
         target_vertices: int = value_range(40000, 0, 10_000_000, help="about how many vertices for a hull or "
                                                                       "MVS start (a given mesh is kept as is)")
         resolution: int = value_range(128, 16, 512, help="visual hull voxels along the longest side")
@@ -88,7 +89,7 @@ class AutoInit(Stage):
 
     def __call__(self, capture: Capture, state=None) -> State:
         root = Path(capture.source) if capture.source else Path.cwd()
-        from svflash.geometry.sfm import sfm_report
+        from svflash.geometry.poses import sfm_report
 
         choice = "mesh" if self.cfg.path else choose_init(root, sfm_report(root) is not None)
         stage = get_stage("init", choice)

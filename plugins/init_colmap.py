@@ -1,7 +1,7 @@
 """``init=colmap``: poses by structure from motion (pycolmap), then a starting mesh.
 
 The capture loader needs poses, so SfM runs *before* loading: ``ColmapInit.prepare``
-(``svflash.geometry.sfm.ensure_poses``) turns a capture without ``sparse/`` into
+(``svflash.geometry.poses.ensure_poses``) turns a capture without ``sparse/`` into
 ``output/sfm/capture/`` (links to the registered photos, masks, flash.yaml, capture.yaml and
 the new PINHOLE model) and the pipeline loads that. The stage itself then builds the
 starting mesh. METHOD.md's recipe is dense MVS + screened Poisson depth 7 + subdivision
@@ -21,7 +21,9 @@ from typing import List
 
 from svflash.config import choices, switch, value_range
 from svflash.errors import UserError
-from svflash.geometry.sfm import CAMERA_MODELS, MAPPERS, cuda_mvs_available, ensure_poses, sfm_report
+from svflash.geometry.cuda_probe import cuda_mvs_available
+from svflash.geometry.poses import ensure_poses, sfm_report
+from svflash.geometry.sfm import CAMERA_MODELS, MAPPERS
 from svflash.geometry.visual_hull import MAX_REJECTIONS
 from svflash.registry import register
 from svflash.stage import Stage

@@ -1,7 +1,7 @@
 """``init=mesh``: start from a user's mesh (PLY/OBJ) given in the capture's frame."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +12,7 @@ from svflash.io.result import ResultError, load_mesh
 from svflash.registry import register
 from svflash.stage import Stage
 from svflash.types import Capture, State
+from svflash_plugins.mesh_options import mesh_path_option, subdivisions_option
 
 DEFAULT_NAMES = ("mesh.ply", "mesh.obj")
 
@@ -48,9 +49,8 @@ class MeshInit(Stage):
 
     @dataclass
     class Config:
-        path: str = field(default="", metadata={"help": "the start mesh (PLY/OBJ, relative to the capture "
-                                                            "folder); empty: the capture's mesh.ply or mesh.obj"})
-        subdivisions: int = value_range(0, 0, 4, help="midpoint subdivision levels")
+        path: str = mesh_path_option()
+        subdivisions: int = subdivisions_option()
         target_vertices: int = value_range(0, 0, 10_000_000, help="remesh isotropically to about this many "
                                                                   "vertices (0: keep the mesh's)")
 

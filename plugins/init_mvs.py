@@ -32,6 +32,7 @@ import torch.nn.functional as F
 
 from svflash.config import choices, value_range
 from svflash.geometry.mesh import vertex_normals
+from svflash.geometry.start_mesh import poisson_refine, poisson_start_mesh
 from svflash.geometry.stereo import (
     DepthMap,
     MatchOptions,
@@ -43,7 +44,7 @@ from svflash.geometry.stereo import (
     matching_image,
     sweep_depth,
 )
-from svflash.geometry.visual_hull import HullGrid, VisualHullError, poisson_refine, poisson_start_mesh
+from svflash.geometry.visual_hull import HullGrid, VisualHullError
 from svflash.progress import progress_bar
 from svflash.registry import register
 from svflash.stage import Stage

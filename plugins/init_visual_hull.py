@@ -19,14 +19,13 @@ from typing import List, Optional
 import torch
 
 from svflash.config import ConfigError, choices, value_range
+from svflash.geometry.start_mesh import REFINE_METHODS, poisson_refine
 from svflash.geometry.visual_hull import (
     MAX_REJECTIONS,
-    REFINE_METHODS,
     VisualHullError,
     carve,
     hull_surface,
     mask_distance_maps,
-    poisson_refine,
     remove_small_components,
     tolerated_voxels,
 )

@@ -8,10 +8,10 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from svflash.brdf import BrdfModel
 from svflash.config import choices, switch, value_range
 from svflash.geometry.mesh import fill_unobserved
 from svflash.reflectance import (
-    ModelOptions,
     fit_basis,
     fit_diffuse_shape,
     fit_normals,
@@ -57,8 +57,9 @@ class BasisBrdf(Stage):
 
     outputs = ("basis", "weights", "brdf_model", "info")
 
-    def model(self) -> ModelOptions:
-        return ModelOptions(self.cfg.num_bins, self.cfg.cutoff_degrees, self.cfg.fresnel, self.cfg.ior)
+    def model(self) -> BrdfModel:
+        return BrdfModel(num_bins=self.cfg.num_bins, cutoff_degrees=self.cfg.cutoff_degrees, fresnel=self.cfg.fresnel,
+                         ior=self.cfg.ior)
 
     def __call__(self, capture: Capture, state: State) -> State:
         _require_observations(self, state)
@@ -79,9 +80,8 @@ class BasisBrdf(Stage):
         summary = result.summary()
         info.update(basis_iterations=summary["max_iterations"], basis_residual=summary["max_residual"],
                     basis_converged=summary["converged"] == summary["problems"])
-        model = {"cutoff_degrees": self.cfg.cutoff_degrees, "fresnel": self.cfg.fresnel, "ior": self.cfg.ior}
-        return state.replace(basis=basis.to(state.dtype), weights=weights.to(state.dtype), brdf_model=model,
-                             info=info)
+        return state.replace(basis=basis.to(state.dtype), weights=weights.to(state.dtype),
+                             brdf_model=self.model().as_dict(), info=info)
 
 
 PROXIMAL = 0.01   # trust region of the lobe refits (svflash.reflectance.fit_basis)
@@ -116,9 +116,8 @@ class FreeDiffuseBrdf(Stage):
 
     outputs = BasisBrdf.outputs
 
-    def model(self, retro=(0.0, 0.0)) -> ModelOptions:
-        return ModelOptions(self.cfg.num_bins, self.cfg.cutoff_degrees, self.cfg.fresnel, self.cfg.ior,
-                            diffuse_bases=3, retro=tuple(retro))
+    def model(self, retro=(0.0, 0.0), diffuse_bases: int = 3) -> BrdfModel:
+        return dataclasses.replace(BasisBrdf.model(self), diffuse_bases=diffuse_bases, retro=tuple(retro))
 
     def __call__(self, capture: Capture, state: State) -> State:
         _require_observations(self, state)
@@ -126,8 +125,8 @@ class FreeDiffuseBrdf(Stage):
         channels = observations.radiance.shape[1]
         size = self.cfg.num_basis + channels
         reuse = state.weights is not None and state.weights.shape[1] == size and state.basis is not None and \
-            state.basis.shape[2] == self.cfg.num_bins + 1 and state.brdf_model.get("diffuse_bases", 0) == channels
-        retro = tuple(state.brdf_model.get("retro", (0.0, 0.0))) if reuse else (0.0, 0.0)
+            state.basis.shape[2] == self.cfg.num_bins + 1 and BrdfModel.of(state).diffuse_bases == channels
+        retro = BrdfModel.of(state).retro if reuse else (0.0, 0.0)
         if not reuse:
             coupled = BasisBrdf(BasisBrdf.Config(**{f.name: getattr(self.cfg, f.name)
                                                     for f in dataclasses.fields(BasisBrdf.Config)}))
@@ -154,10 +153,8 @@ class FreeDiffuseBrdf(Stage):
                                       weights.to(state.dtype), self.model(), self.cfg.row_weighting,
                                       self.cfg.min_sin_half)
             info.update(retro_a=retro[0], retro_b=retro[1])
-        brdf_model = {"cutoff_degrees": self.cfg.cutoff_degrees, "fresnel": self.cfg.fresnel, "ior": self.cfg.ior,
-                      "diffuse_bases": channels, "retro": [float(v) for v in retro]}
-        return state.replace(basis=basis.to(state.dtype), weights=weights.to(state.dtype), brdf_model=brdf_model,
-                             info=info)
+        return state.replace(basis=basis.to(state.dtype), weights=weights.to(state.dtype),
+                             brdf_model=self.model(retro, channels).as_dict(), info=info)
 
 
 def fill_weights(result, state: State) -> Tensor:
@@ -190,7 +187,7 @@ class QpWeights(Stage):
 
     outputs = ("weights", "info")
 
-    def albedo_groups(self, state: State, options: ModelOptions):
+    def albedo_groups(self, state: State, options: BrdfModel):
         """The prior's groups for a model with diffuse bases (clusters of the current albedo), else None."""
         if not options.diffuse_bases or state.weights is None or self.cfg.prior_strength <= 0:
             return None
@@ -202,7 +199,7 @@ class QpWeights(Stage):
             from svflash.errors import UserError
             raise UserError("weights=qp needs basis BRDFs: put brdf (e.g. brdf=basis) before weights in "
                             "pipeline.stages")
-        options = _model_of(state)
+        options = BrdfModel.of(state)
         rows = reflectance_rows(state.observations, state.shading_normals(), options, self.cfg.row_weighting,
                                 self.cfg.min_sin_half)
         weights, result = fit_weights(rows, state.observations.vertex, state.basis, state.num_vertices,
@@ -227,11 +224,6 @@ def albedo_clusters(albedo: Tensor, count: int, seed: int = 0) -> Tensor:
     return kmeans_weights(albedo, known, count, seed).argmax(-1)
 
 
-def _model_of(state: State) -> ModelOptions:
-    """The model options the state's basis was fitted with."""
-    return ModelOptions(num_bins=state.basis.shape[2] - 1, **state.brdf_model)
-
-
 @register("normals", "lsq")
 class LsqNormals(Stage):
     """Per-vertex shading normals by weighted least squares from the geometric normal."""
@@ -250,6 +242,6 @@ class LsqNormals(Stage):
             from svflash.errors import UserError
             raise UserError("normals=lsq needs basis BRDFs and weights: put brdf and weights before normals")
         normals, facts = fit_normals(state.observations, state.geometric_normals(), state.basis, state.weights,
-                                     _model_of(state), self.cfg.row_weighting, self.cfg.min_sin_half,
+                                     BrdfModel.of(state), self.cfg.row_weighting, self.cfg.min_sin_half,
                                      self.cfg.min_observations, self.cfg.max_angle_degrees, self.cfg.iterations)
         return state.replace(normals=normals.to(state.dtype), info=facts)

@@ -13,11 +13,11 @@ __all__ = ["compose", "run"]
 
 def compose(overrides: Sequence[str] = ()):
     """The run config for ``overrides`` (checked like the CLI: errors name the key)."""
-    from svflash.cli import _compose, validate_run_overrides
+    from svflash.config import compose_run, validate_run_overrides
 
     overrides = list(overrides)
     validate_run_overrides(overrides)
-    return _compose(overrides)
+    return compose_run(overrides)
 
 
 def run(capture: str | Path, output: str | Path, overrides: Optional[List[str]] = None) -> dict:

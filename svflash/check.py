@@ -1,5 +1,5 @@
-"""``svflash check capture=DIR [json=FILE] [mesh=FILE] [out=DIR] ...``: what a capture holds and
-what it lacks, before a reconstruction.
+"""What a capture holds and what it lacks, before a reconstruction (``svflash check capture=DIR``;
+the command: ``svflash.commands.check``).
 
 Reported: the photos (files, size), which have no pose in the COLMAP model, each photo's
 exposure (tags, overrides, relative exposure, flash EV), the bracket groups, the fraction of
@@ -36,7 +36,7 @@ import numpy as np
 
 from svflash.config import CommandOptions, output_path
 
-__all__ = ["CheckOptions", "command_check", "check_capture", "vertex_theta_h_range",
+__all__ = ["CheckOptions", "check_capture", "vertex_theta_h_range",
            "suggest_directions", "flash_snr_db", "fibonacci_sphere"]
 
 
@@ -296,6 +296,7 @@ def check_capture(options: CheckOptions) -> tuple[dict, Optional[dict]]:
     import torch
 
     from svflash.errors import UserError
+    from svflash.geometry.auto_masks import suspicious_masks
     from svflash.io.capture import CaptureError, load_capture, plan_capture
     from svflash.io.colmap import ColmapError, find_model_dir, read_model
     from svflash.io.outputs import check_output_path
@@ -347,6 +348,10 @@ def check_capture(options: CheckOptions) -> tuple[dict, Optional[dict]]:
         except UserError as error:
             report["errors"].append(str(error))
     report["warnings"] += plan.notes
+    try:
+        report["warnings"] += suspicious_masks(root)  # masks that look wrong (svflash masks flags the same)
+    except UserError as error:
+        report["errors"].append(str(error))
     if capture is not None:
         report["size"] = [capture.cameras.width, capture.cameras.height]
         report["saturated_fraction"] = _saturated_fractions(capture)
@@ -367,52 +372,6 @@ def check_capture(options: CheckOptions) -> tuple[dict, Optional[dict]]:
                                   if key not in ("min_theta_h_deg", "max_theta_h_deg", "lacking", "normals")}
             report["coverage"].update(mesh=str(mesh_path), ply=str(out / "coverage.ply"), png=str(out / "coverage.png"))
     return report, coverage
-
-
-def _print_report(report: dict) -> None:
-    lines = [f"capture {report['capture']}: {report['photos']} photos from {report['files']} files"
-             + (f", {report['size'][0]}x{report['size'][1]}" if "size" in report else "")]
-    if report["possible_brackets"]:
-        lines.append("  possible brackets (not merged): " + ", ".join(
-            f"{k} ({len(v)} files)" for k, v in list(report["possible_brackets"].items())[:5]))
-    if report["brackets"]:
-        lines.append(f"  brackets: {len(report['brackets'])} " +
-                     ", ".join(f"{k} ({len(v)} files)" for k, v in list(report["brackets"].items())[:5]))
-    exposures = [e["relative_exposure"] for e in report["exposures"].values()]
-    if exposures:
-        lines.append(f"  relative exposure: {min(exposures):.4g} .. {max(exposures):.4g}")
-    if "saturated_fraction" in report:
-        worst = sorted(report["saturated_fraction"].items(), key=lambda item: -item[1])[:3]
-        lines.append("  saturated (in mask), worst: " + ", ".join(f"{n} {v:.2%}" for n, v in worst))
-    for pair in report.get("flash_snr", []):
-        lines.append(f"  flash SNR {pair.get('photo', '?')} / {pair['no_flash']}: " +
-                     (f"{pair['snr_db']:.1f} dB" if "snr_db" in pair else pair["error"]))
-    coverage = report.get("coverage")
-    if coverage:
-        lines.append(f"  specular coverage: {coverage['lacking_fraction']:.1%} of {coverage['vertices']} vertices "
-                     f"have no sample with θh <= {coverage['threshold_deg']:g}° ({coverage['unobserved']} unobserved)"
-                     f"; maps: {coverage['ply']}, {coverage['png']}")
-        for s in coverage["suggested_directions"]:
-            lines.append("    add photos from direction [" + ", ".join(f"{v:+.2f}" for v in s["direction"]) +
-                         "] (camera at [" + ", ".join(f"{v:.3f}" for v in s["camera_position"]) +
-                         f"]) would cover {s['covers']:.0%} of the lacking vertices"
-                         + (f" ({s['covers_unobserved']:.0%} of the unobserved)" if coverage["unobserved"] else ""))
-    for warning in report["warnings"]:
-        lines.append(f"  warning: {warning}")
-    for error in report["errors"]:
-        lines.append(f"  error: {error}")
-    print("\n".join(lines))
-
-
-def command_check(arguments: List[str]) -> int:
-    from svflash.cli import parse_options
-    from svflash.io.outputs import write_json_summary
-
-    options = parse_options(CheckOptions, arguments, "check")
-    report, _ = check_capture(options)
-    _print_report(report)
-    write_json_summary(options.json, report)
-    return 1 if report["errors"] else 0
 
 
 def _finite(value: float) -> Optional[float]:

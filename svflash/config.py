@@ -6,6 +6,10 @@ node is the stage's ``Config`` dataclass plus a ``name`` key, so plugins need no
 unknown keys and wrong types are refused by OmegaConf. Ranges and choices come from field
 metadata (``field(default=1.0, metadata={"range": (0.1, 4.0)})``) and are checked by
 ``validate_fields``. ``none`` is the option that skips a kind.
+
+Also here: ``parse_options`` (a command's ``key=value`` arguments into its options dataclass)
+and the run config's composition and checks (``compose_run``, ``validate_run_overrides``),
+which the commands (``svflash.commands``) and the library (``svflash.api``) share.
 """
 from __future__ import annotations
 
@@ -13,6 +17,7 @@ import dataclasses
 import math
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Dict, List, Optional
 
 from svflash.errors import UserError
@@ -20,7 +25,8 @@ from svflash.registry import KINDS
 
 __all__ = ["ConfigError", "PipelineConfig", "RunConfig", "CommandOptions", "COMMON_KEYS", "SKIP",
            "validate_fields", "register_configs", "stage_config", "choices", "value_range", "output_path", "switch",
-           "allowed_range"]
+           "allowed_range", "parse_options", "omegaconf_message", "compose_run", "sweep_variants",
+           "validate_run_overrides", "hydra_override"]
 
 SKIP = "none"
 OPTIONAL_KINDS = ("brdf", "weights", "normals", "geometry")
@@ -157,7 +163,7 @@ COMMON_KEYS = ("progress", "json")  # what every command takes, with the same me
 @dataclass
 class CommandOptions:
     """The options every command takes (``COMMON_KEYS``): the base of the commands' option
-    dataclasses. ``progress`` switches every progress bar on or off (``svflash.cli.parse_options``
+    dataclasses. ``progress`` switches every progress bar on or off (``parse_options``
     applies it); ``json`` names a file the command writes its summary to (``""``: none)."""
     progress: bool = field(default=True, metadata={"help": PROGRESS_HELP})
     json: str = output_path("file", help=JSON_HELP)
@@ -251,4 +257,182 @@ def stage_from_config(kind: str, node) -> Optional[object]:
     config = cls.Config(**values)
     validate_fields(config, kind)
     return cls(config)
+
+
+# ------------------------------------------------------------------ option parsing
+
+def parse_options(schema: type, arguments: List[str], command: str):
+    """Parse ``key=value`` arguments into a ``schema`` dataclass, strictly. A schema with
+    ``progress`` (``svflash.config.CommandOptions``: every command's) has it applied here:
+    ``progress=false`` switches every progress bar off for the command."""
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    from svflash.progress import set_enabled
+
+    keys = [f.name for f in dataclasses.fields(schema)]
+    shown = ", ".join([k for k in keys if k not in COMMON_KEYS] + [k for k in COMMON_KEYS if k in keys])
+    for argument in arguments:
+        if "=" not in argument:
+            raise ConfigError(f"`svflash {command}` takes key=value arguments, got {argument!r}; keys: {shown}")
+        key = argument.split("=", 1)[0].lstrip("+")
+        if key.split(".")[0] not in keys:
+            raise ConfigError(f"unknown key {key!r} for `svflash {command}`; allowed keys: {shown}")
+    base = OmegaConf.structured(schema)
+    try:
+        merged = OmegaConf.merge(base, OmegaConf.from_dotlist([a.lstrip("+") for a in arguments]))
+        missing = [k for k in keys if OmegaConf.is_missing(merged, k)]
+        if missing:
+            raise ConfigError(f"`svflash {command}` needs {', '.join(f'{k}=...' for k in missing)}")
+        options: Any = OmegaConf.to_object(merged)
+    except OmegaConfBaseException as error:
+        raise ConfigError(omegaconf_message(error)) from None
+    validate_fields(options)
+    if "progress" in keys:
+        set_enabled(options.progress)
+    return options
+
+
+def omegaconf_message(error) -> str:
+    key = getattr(error, "full_key", None)
+    text = str(error).splitlines()[0]
+    return f"{key}: {text}" if key else text
+
+
+# ------------------------------------------------------- composing the run config
+
+def _allowed_keys(cfg, dotted: str) -> str:
+    from omegaconf import OmegaConf
+
+    parent = ".".join(dotted.split(".")[:-1])
+    node = OmegaConf.select(cfg, parent) if parent else cfg
+    if node is None or not OmegaConf.is_dict(node):
+        return ""
+    return ", ".join(str(k) for k in node.keys())
+
+
+def compose_run(overrides: List[str], with_hydra: bool = False):
+    """The run config for ``overrides`` (with its ``hydra`` node when ``with_hydra``)."""
+    from hydra import compose, initialize_config_module
+    from hydra.core.global_hydra import GlobalHydra
+
+    GlobalHydra.instance().clear()
+    with initialize_config_module(config_module="svflash_configs", version_base=None):
+        return compose(config_name="config", overrides=overrides, return_hydra_config=with_hydra)
+
+
+def sweep_variants(overrides: List[str]) -> List[List[str]]:
+    """Override lists that together try every value of every sweep once."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parsed = OverridesParser.create().parse_overrides(overrides)
+    first: List[str] = []
+    sweeps = []
+    for override in parsed:
+        if override.is_sweep_override():
+            values = [str(v) for v in override.sweep_string_iterator()]
+            first.append(f"{override.get_key_element()}={values[0]}")
+            sweeps.append((len(first) - 1, override.get_key_element(), values))
+        else:
+            first.append(str(override.input_line))
+    variants = [first]
+    for position, key, values in sweeps:
+        for value in values[1:]:
+            variant = list(first)
+            variant[position] = f"{key}={value}"
+            variants.append(variant)
+    return variants
+
+
+def validate_run_overrides(overrides: List[str]) -> list:
+    """Compose and check the run config for every sweep value, before any work; the composed
+    configs, one per variant (the first is the single run's)."""
+    from hydra.errors import HydraException
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+
+    register_configs()
+    plain = [o for o in overrides if not o.lstrip("+~").startswith("hydra")]
+    try:
+        variants = sweep_variants(plain)
+    except HydraException as error:
+        raise ConfigError(f"cannot parse the overrides: {error}") from None
+    composed = []
+    for variant in variants:
+        try:
+            cfg = compose_run(variant)
+        except (HydraException, OmegaConfBaseException) as error:
+            raise ConfigError(_explain_compose_error(error, variant)) from None
+        for key in ("capture", "output"):
+            if OmegaConf.is_missing(cfg, key):
+                raise ConfigError(f"{key}=DIR is required (e.g. `svflash run capture=CAPTURE_DIR output=OUT_DIR`)")
+        if not Path(cfg.capture).is_dir():
+            raise ConfigError(f"capture={cfg.capture}: no such directory")
+        root: Any = OmegaConf.to_container(cfg, resolve=True)
+        groups = {kind: root.pop(kind) for kind in KINDS}
+        try:
+            options = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(RunConfig), root))
+        except OmegaConfBaseException as error:
+            raise ConfigError(_explain_compose_error(error, variant)) from None
+        validate_fields(options)
+        for kind in KINDS:
+            stage_from_config(kind, groups[kind])
+        composed.append(cfg)
+    return composed
+
+
+def _explain_compose_error(error, overrides: List[str]) -> str:
+    """One line naming the key or group and what is allowed there."""
+    import re
+
+    from omegaconf.errors import ConfigAttributeError, ConfigKeyError
+
+    unknown_key = (ConfigKeyError, ConfigAttributeError)
+    text = str(error)
+    cause = error
+    while cause.__cause__ is not None and not isinstance(cause, unknown_key):
+        cause = cause.__cause__
+    missing_option = re.search(r"Could not find '([^'/]+)/([^']+)'", text)
+    if missing_option:
+        group, option = missing_option.groups()
+        from svflash import registry
+        available = ([SKIP] if group not in ("init", "observe") else []) + \
+            [info.name for info in registry.list_stages(group)]
+        return f"{group}={option}: no such option; available for {group}: {', '.join(available)}" + \
+            registry.failure_hint()
+    key = getattr(cause, "full_key", None)
+    if isinstance(cause, unknown_key) and key:
+        return _unknown_key_message(key, overrides)
+    message = str(cause).splitlines()[0] if str(cause) else text.splitlines()[0]
+    return f"{key}: {message}" if key else " ".join(text.split())
+
+
+def _unknown_key_message(key: str, overrides: List[str]) -> str:
+    kept = [o for o in overrides if o.lstrip("+~").split("=")[0] != key]
+    try:
+        allowed = _allowed_keys(compose_run(kept), key)
+    except Exception:
+        allowed = ""
+    hint = f"; allowed keys there: {allowed}" if allowed else ""
+    return f"unknown config key {key!r}{hint}"
+
+
+def hydra_override(argument: str) -> str:
+    """``key=value`` in Hydra's override grammar: a value it cannot read unquoted (a path with
+    a space or a non-ASCII letter) is quoted, so `run` takes the paths `render` and `check` take."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    if argument.startswith("-") or "=" not in argument:
+        return argument
+    parser = OverridesParser.create()
+    key, value = argument.split("=", 1)
+    for candidate in [argument] + [f"{key}={quote}{value}{quote}" for quote in ("'", '"') if quote not in value]:
+        try:
+            parser.parse_override(candidate)
+            return candidate
+        except HydraException:
+            continue
+    return argument
 

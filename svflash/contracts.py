@@ -13,22 +13,21 @@ say so with a ``UserError``.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Callable, Dict, List, Optional, Tuple
 
 import torch
 from torch import Tensor
 
+from svflash.brdf.options import FRESNEL_MODES, OPTIONAL_KEYS, REQUIRED_KEYS, model_problem
 from svflash.types import Capture, State
 
 __all__ = ["Rule", "Contract", "CONTRACTS", "STATE_RULES", "BRDF_MODEL_REQUIRED", "BRDF_MODEL_OPTIONAL",
            "FRESNEL_MODES", "contract_problems", "contract_table", "describe_contract", "kind_rules",
            "tolerance"]
 
-BRDF_MODEL_REQUIRED = ("fresnel", "ior", "cutoff_degrees")  # what rendering reads (BrdfOptions)
-BRDF_MODEL_OPTIONAL = ("diffuse_bases", "retro")           # ModelOptions' other fields (brdf=free_diffuse)
-FRESNEL_MODES = ("constant", "schlick")                     # svflash.brdf.cook_torrance
+BRDF_MODEL_REQUIRED = REQUIRED_KEYS  # what rendering reads (svflash.brdf.BrdfModel)
+BRDF_MODEL_OPTIONAL = OPTIONAL_KEYS  # BrdfModel's other fields (brdf=free_diffuse)
 
 
 @dataclass(frozen=True)
@@ -175,32 +174,9 @@ def basis_with_weights(before, after: State, capture) -> Optional[str]:
 
 
 def brdf_model_valid(before, after: State, capture) -> Optional[str]:
-    """Keys among ``BRDF_MODEL_REQUIRED + BRDF_MODEL_OPTIONAL`` (``svflash.reflectance.ModelOptions``
-    takes them as keywords); known values."""
-    model = after.brdf_model
-    if not isinstance(model, dict):
-        return f"must be a dict, got {type(model).__name__}"
-    unknown = sorted(set(model) - set(BRDF_MODEL_REQUIRED) - set(BRDF_MODEL_OPTIONAL))
-    if unknown:
-        return (f"has unknown keys {unknown}; allowed: {', '.join(BRDF_MODEL_REQUIRED + BRDF_MODEL_OPTIONAL)} "
-                "(ModelOptions' fields, without num_bins)")
-    if "fresnel" in model and model["fresnel"] not in FRESNEL_MODES:
-        return f"fresnel={model['fresnel']!r}; use one of {', '.join(FRESNEL_MODES)}"
-    for key in ("ior", "cutoff_degrees"):
-        if key in model and not _is_number(model[key]):
-            return f"{key}={model[key]!r} must be a finite number"
-    count = model.get("diffuse_bases", 0)
-    bases = after.basis.shape[0] if after.basis is not None else None
-    if not isinstance(count, int) or isinstance(count, bool) or count < 0 or (bases is not None and count >= bases):
-        return f"diffuse_bases={count!r} must be an int from 0 to the number of bases - 1 ({bases})"
-    retro = model.get("retro", (0.0, 0.0))
-    if not isinstance(retro, (list, tuple)) or len(retro) != 2 or not all(_is_number(v) for v in retro):
-        return f"retro={retro!r} must be two numbers (a, b)"
-    return None
-
-
-def _is_number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    """Keys among ``BRDF_MODEL_REQUIRED + BRDF_MODEL_OPTIONAL`` (``svflash.brdf.BrdfModel.from_dict``
+    takes them); known values (``svflash.brdf.options.model_problem``)."""
+    return model_problem(after.brdf_model, after.basis.shape[0] if after.basis is not None else None)
 
 
 def observations_valid(before, after: State, capture: Capture) -> Optional[str]:

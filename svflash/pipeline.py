@@ -14,6 +14,7 @@ import json
 import logging
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, Optional
@@ -425,11 +426,6 @@ def run_pipeline(cfg, output: Path, start: Optional[RunStart] = None) -> dict:
     Returns:
         the metrics dict also written to ``output/metrics.json``.
     """
-    from omegaconf import OmegaConf
-
-    from svflash.io.capture import load_capture
-    from svflash.io.outputs import write_text_atomic
-    from svflash.io.result import save_mesh, save_result
     from svflash.progress import set_enabled
 
     output = Path(output)
@@ -438,116 +434,194 @@ def run_pipeline(cfg, output: Path, start: Optional[RunStart] = None) -> dict:
     device = resolve_device(cfg.device)
     dtype = getattr(torch, cfg.dtype)
     start = start if start is not None else check_run(cfg, output)
-    stages = start.stages
     for message in start.warnings:
         log.warning("%s", message)
     started = time.perf_counter()
     if start.finished is not None:
         log.info("%s", finished_message(output))
         return start.finished
-    aside = None
-    if not start.resume:
-        aside = _set_aside_outputs(output)
-        write_text_atomic(output / "config.yaml", OmegaConf.to_yaml(stored_config(cfg)))
-        write_text_atomic(output / FINGERPRINT_FILE, json.dumps(start.fingerprint, indent=1))
-    try:
-        capture_dir = type(stages["init"]).prepare(cfg.capture, output, stages["init"].cfg, cfg.progress)
-        if start.capture is not None and Path(capture_dir) == Path(start.plan.root):
-            capture = start.capture
-        else:
-            capture = load_capture(capture_dir, dtype=dtype, device=device, progress=cfg.progress)
-        capture = capture.with_split(split_photos(len(capture), cfg.pipeline.test_fraction,
-                                                  cfg.pipeline.split_seed))
-    except BaseException:
-        _restore_outputs(output, aside)
-        raise
+    aside = None if start.resume else _start_afresh(cfg, output, start)
+    with _restored_on_failure(output, aside):
+        capture = _run_capture(cfg, output, start, device, dtype)
     train_capture = capture.subset(capture.train)
     log.info("capture %s: %d photos (%d train, %d test), %dx%d, on %s/%s", cfg.capture, len(capture),
              int(capture.train.sum()), int(capture.test.sum()), capture.cameras.width, capture.cameras.height,
              device, cfg.dtype)
-
-    resumed = start.resumed
-    if resumed is not None:
-        state, metrics, best = resumed
-        log.info("resuming from %s after iteration %d", output / CHECKPOINT_DIR, state.iteration)
-    else:
-        metrics = {"capture": stored_config(cfg)["capture"],  # absolute, as config.yaml's
-                   "photos": {"train": [n for n, t in zip(capture.names, capture.train) if t],
-                              "test": [n for n, t in zip(capture.names, capture.train) if not t]},
-                   "init": {}, "iterations": [], "stopped": None}
-        best = None
-        tick = time.perf_counter()
-        try:
-            state = stages["init"](train_capture, None)
-        except BaseException:
-            _restore_outputs(output, aside)
-            raise
-        metrics["init"] = {"seconds": time.perf_counter() - tick, **_summarise_info(state.info)}
-        save_mesh(output / "init_mesh.ply", state.vertices, state.faces)
-        log.info("init=%s: %d vertices, %d faces (%.1f s)", stages["init"].name, state.num_vertices,
-                 len(state.faces), metrics["init"]["seconds"])
+    state, metrics, best = _first_state(cfg, output, start, capture, train_capture, aside)
     if aside is not None:
         _remove(aside)  # the new run has its first mesh: the earlier outputs go (pipeline.resume=false)
     earlier_seconds = float(metrics.get("seconds_total") or 0.0)  # the invocations before this one
 
+    def seconds_total() -> float:
+        return earlier_seconds + time.perf_counter() - started
+
+    state, best, stopped = _iterate(cfg, output, start.stages, capture, train_capture, state, metrics, best,
+                                    seconds_total)
+    return _finish(cfg, output, start, capture, state, metrics, best, stopped, seconds_total)
+
+
+def _write_run_record(cfg, output: Path, start: RunStart) -> None:
+    """``config.yaml`` (the resolved config, ``stored_config``) and ``fingerprint.json``."""
+    from omegaconf import OmegaConf
+
+    from svflash.io.outputs import write_text_atomic
+
+    write_text_atomic(output / "config.yaml", OmegaConf.to_yaml(stored_config(cfg)))
+    write_text_atomic(output / FINGERPRINT_FILE, json.dumps(start.fingerprint, indent=1))
+
+
+def _start_afresh(cfg, output: Path, start: RunStart) -> Optional[Path]:
+    """A fresh start: an earlier run's outputs set aside (``_set_aside_outputs``; returns where
+    they wait, None when there were none), then the new run's ``config.yaml`` and fingerprint."""
+    aside = _set_aside_outputs(output)
+    _write_run_record(cfg, output, start)
+    return aside
+
+
+@contextmanager
+def _restored_on_failure(output: Path, aside: Optional[Path]):
+    """The earlier run's outputs come back (``_restore_outputs``) if the block fails, before the
+    new run has its first mesh."""
+    try:
+        yield
+    except BaseException:
+        _restore_outputs(output, aside)
+        raise
+
+
+def _run_capture(cfg, output: Path, start: RunStart, device, dtype) -> Capture:
+    """The capture the init stage's ``prepare`` names (the checked one when it is the same
+    folder, else loaded, e.g. after SfM), split into train and test photos."""
+    from svflash.io.capture import load_capture
+
+    init = start.stages["init"]
+    capture_dir = type(init).prepare(cfg.capture, output, init.cfg, cfg.progress)
+    if start.capture is not None and Path(capture_dir) == Path(start.plan.root):
+        capture = start.capture
+    else:
+        capture = load_capture(capture_dir, dtype=dtype, device=device, progress=cfg.progress)
+    return capture.with_split(split_photos(len(capture), cfg.pipeline.test_fraction, cfg.pipeline.split_seed))
+
+
+def _first_state(cfg, output: Path, start: RunStart, capture: Capture, train_capture: Capture,
+                 aside: Optional[Path]) -> tuple[State, dict, Optional[State]]:
+    """``(state, metrics, best)`` to iterate from: the checkpoint's when resuming, else the init
+    stage's mesh (written as ``init_mesh.ply``) with fresh metrics."""
+    from svflash.io.result import save_mesh
+
+    if start.resumed is not None:
+        state, metrics, best = start.resumed
+        log.info("resuming from %s after iteration %d", output / CHECKPOINT_DIR, state.iteration)
+        return state, metrics, best
+    metrics = {"capture": stored_config(cfg)["capture"],  # absolute, as config.yaml's
+               "photos": {"train": [n for n, t in zip(capture.names, capture.train) if t],
+                          "test": [n for n, t in zip(capture.names, capture.train) if not t]},
+               "init": {}, "iterations": [], "stopped": None}
+    init = start.stages["init"]
+    tick = time.perf_counter()
+    with _restored_on_failure(output, aside):
+        state = init(train_capture, None)
+    metrics["init"] = {"seconds": time.perf_counter() - tick, **_summarise_info(state.info)}
+    save_mesh(output / "init_mesh.ply", state.vertices, state.faces)
+    log.info("init=%s: %d vertices, %d faces (%.1f s)", init.name, state.num_vertices, len(state.faces),
+             metrics["init"]["seconds"])
+    return state, metrics, None
+
+
+def _iterate(cfg, output: Path, stages: dict, capture: Capture, train_capture: Capture, state: State,
+             metrics: dict, best: Optional[State], seconds_total) -> tuple[State, Optional[State], Optional[dict]]:
+    """The alternation until the stop rule or ``pipeline.max_iterations``: each iteration's record
+    appended to ``metrics``, then a checkpoint. Returns the last state, the best one and why it
+    stopped (None: it has not, or at the limit)."""
     best_test = min((it["test_rmse"] for it in metrics["iterations"] if it.get("test_rmse") is not None),
                     default=math.inf)
     stopped = metrics.get("stopped")
     while stopped is None and state.iteration < cfg.pipeline.max_iterations:
-        record = {"iteration": state.iteration + 1, "seconds": {}, "stages": {}}
-        previous_mesh = (state.vertices, state.faces)
-        for kind in cfg.pipeline.stages:
-            stage = stages[kind]
-            if stage is None:
-                continue
-            if kind == "geometry" and state.normals is not None:
-                record["normal_angle_deg"] = mean_normal_angle(state)
-            tick = time.perf_counter()
-            state = stage(train_capture, state.replace(info={}))
-            seconds = time.perf_counter() - tick
-            facts = _summarise_info(state.info)
-            record["seconds"][kind] = seconds
-            record["stages"][kind] = {"name": stage.name, **facts}
-            log.info("iteration %d %s=%s: %.2f s %s", record["iteration"], kind, stage.name, seconds,
-                     " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in facts.items()))
-        state = state.replace(iteration=state.iteration + 1)
-        if "normal_angle_deg" not in record and state.normals is not None:
-            record["normal_angle_deg"] = mean_normal_angle(state)
-        record.update(mesh_change(previous_mesh, state))
-        tick = time.perf_counter()
-        record.update(_photometric(state, capture, cfg.progress))
-        record["seconds"]["evaluate"] = time.perf_counter() - tick
+        state, record = _iteration(cfg, stages, capture, train_capture, state)
         metrics["iterations"].append(record)
-        test_rmse = record.get("test_rmse")
-        if test_rmse is not None:
-            log.info("iteration %d: train RMSE %.5g, test RMSE %.5g (test PSNR %.2f dB)", record["iteration"],
-                     record["train_rmse"] if record["train_rmse"] is not None else math.nan, test_rmse,
-                     record["test_psnr_db"] if record["test_psnr_db"] is not None else math.nan)
-        if test_rmse is None or test_rmse <= best_test or best is None:
-            best, best_test = state, (test_rmse if test_rmse is not None else best_test)
-        elif cfg.pipeline.stop_when_test_rises:
-            if patience_spent(record["iteration"], best.iteration, cfg.pipeline.patience):
-                stopped = {"reason": "test RMSE rose", "iteration": record["iteration"],
-                           "best_iteration": best.iteration}
-                log.info("test RMSE rose at iteration %d; keeping iteration %d", record["iteration"], best.iteration)
-            else:
-                log.info("test RMSE rose at iteration %d (best: iteration %d); going on (pipeline.patience=%d)",
-                         record["iteration"], best.iteration, cfg.pipeline.patience)
+        best, best_test, stopped = _stop_rule(cfg, record, state, best, best_test)
         metrics["stopped"] = stopped
-        metrics["seconds_total"] = earlier_seconds + time.perf_counter() - started
+        metrics["seconds_total"] = seconds_total()
         _checkpoint(output, state, metrics, best)
+    return state, best, stopped
+
+
+def _iteration(cfg, stages: dict, capture: Capture, train_capture: Capture, state: State) -> tuple[State, dict]:
+    """One iteration: the stages of ``pipeline.stages`` in order on the training photos, then
+    what it is measured by (normal angle, mesh change, train/test photometric error)."""
+    record: dict = {"iteration": state.iteration + 1, "seconds": {}, "stages": {}}
+    previous_mesh = (state.vertices, state.faces)
+    for kind in cfg.pipeline.stages:
+        stage = stages[kind]
+        if stage is None:
+            continue
+        if kind == "geometry" and state.normals is not None:
+            record["normal_angle_deg"] = mean_normal_angle(state)
+        state = _run_stage(kind, stage, train_capture, state, record)
+    state = state.replace(iteration=state.iteration + 1)
+    if "normal_angle_deg" not in record and state.normals is not None:
+        record["normal_angle_deg"] = mean_normal_angle(state)
+    record.update(mesh_change(previous_mesh, state))
+    tick = time.perf_counter()
+    record.update(_photometric(state, capture, cfg.progress))
+    record["seconds"]["evaluate"] = time.perf_counter() - tick
+    return state, record
+
+
+def _run_stage(kind: str, stage, capture: Capture, state: State, record: dict) -> State:
+    """``stage`` on ``state`` (its ``info`` emptied first); its seconds and facts go into ``record``
+    and the log."""
+    tick = time.perf_counter()
+    state = stage(capture, state.replace(info={}))
+    seconds = time.perf_counter() - tick
+    facts = _summarise_info(state.info)
+    record["seconds"][kind] = seconds
+    record["stages"][kind] = {"name": stage.name, **facts}
+    log.info("iteration %d %s=%s: %.2f s %s", record["iteration"], kind, stage.name, seconds,
+             " ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in facts.items()))
+    return state
+
+
+def _stop_rule(cfg, record: dict, state: State, best: Optional[State],
+               best_test: float) -> tuple[Optional[State], float, Optional[dict]]:
+    """After an iteration: ``(best, best_test, stopped)``, the best state so far and its test
+    RMSE, and why the run stops (None: it goes on) when the test RMSE rose for
+    ``pipeline.patience`` iterations (with ``pipeline.stop_when_test_rises``)."""
+    test_rmse = record.get("test_rmse")
+    if test_rmse is not None:
+        log.info("iteration %d: train RMSE %.5g, test RMSE %.5g (test PSNR %.2f dB)", record["iteration"],
+                 record["train_rmse"] if record["train_rmse"] is not None else math.nan, test_rmse,
+                 record["test_psnr_db"] if record["test_psnr_db"] is not None else math.nan)
+    if test_rmse is None or test_rmse <= best_test or best is None:
+        return state, (test_rmse if test_rmse is not None else best_test), None
+    if not cfg.pipeline.stop_when_test_rises:
+        return best, best_test, None
+    if patience_spent(record["iteration"], best.iteration, cfg.pipeline.patience):
+        log.info("test RMSE rose at iteration %d; keeping iteration %d", record["iteration"], best.iteration)
+        return best, best_test, {"reason": "test RMSE rose", "iteration": record["iteration"],
+                                 "best_iteration": best.iteration}
+    log.info("test RMSE rose at iteration %d (best: iteration %d); going on (pipeline.patience=%d)",
+             record["iteration"], best.iteration, cfg.pipeline.patience)
+    return best, best_test, None
+
+
+def _finish(cfg, output: Path, start: RunStart, capture: Capture, state: State, metrics: dict,
+            best: Optional[State], stopped: Optional[dict], seconds_total) -> dict:
+    """Write the result (the best or the last state, ``pipeline.keep``), the plot, the config and
+    fingerprint, and ``metrics.json`` last (it marks the run finished); returns the metrics."""
+    from svflash.io.outputs import write_text_atomic
+    from svflash.io.result import save_result
+    from svflash.plots import plot_iterations
+
     if stopped is None:
         metrics["stopped"] = {"reason": "max_iterations", "iteration": state.iteration,
                               "best_iteration": (best or state).iteration}
     final = state if cfg.pipeline.keep == "last" or best is None else best
     metrics["best_iteration"] = final.iteration
-    metrics["seconds_total"] = earlier_seconds + time.perf_counter() - started
+    metrics["seconds_total"] = seconds_total()
     save_result(output, final)
-    from svflash.plots import plot_iterations
     plot_iterations(metrics, output / "iterations.png", capture.units)
-    # the config that made this result (a resume may have raised pipeline.max_iterations)
-    write_text_atomic(output / "config.yaml", OmegaConf.to_yaml(stored_config(cfg)))
-    write_text_atomic(output / FINGERPRINT_FILE, json.dumps(start.fingerprint, indent=1))
+    _write_run_record(cfg, output, start)  # the config that made this result (a resume may have raised max_iterations)
     write_text_atomic(output / "metrics.json", json.dumps(json_ready(metrics), indent=1))  # last: marks it finished
     log.info("wrote %s (mesh.ply%s, metrics.json, config.yaml) in %.1f s", output,
              ", basis.json" if final.basis is not None else "", metrics["seconds_total"])

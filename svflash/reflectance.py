@@ -14,6 +14,7 @@ view o) and the shading normal n:
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Optional, Tuple
@@ -22,6 +23,7 @@ import torch
 from torch import Tensor
 
 from svflash.brdf import (
+    BrdfModel,
     DesignRows,
     apply_design,
     cutoff_index,
@@ -35,35 +37,9 @@ from svflash.brdf.cook_torrance import HalfVectorAngles, schlick_fresnel, specul
 from svflash.geometry.mesh import safe_normalize
 from svflash.types import Observations
 
-__all__ = ["ModelOptions", "ReflectanceRows", "reflectance_rows", "row_weights", "median_brightness_colours",
+__all__ = ["ReflectanceRows", "reflectance_rows", "row_weights", "median_brightness_colours",
            "brightness_quantile_colours", "kmeans_weights", "unit_diffuse_bases", "fit_basis", "fit_weights",
            "fit_normals", "tangent_frames", "RadianceResidual"]
-
-
-@dataclass(frozen=True)
-class ModelOptions:
-    """The BRDF model's options shared by the stages (an ablation may change them).
-
-    ``diffuse_bases``: how many trailing bases are fixed unit diffuse reflectors, one per
-    colour channel (``unit_diffuse_bases``), whose weights are then the vertex's diffuse
-    albedo (>= 0) while the other bases' weights lie on the simplex (``brdf=free_diffuse``);
-    0 for the paper's coupled bases, whose weights all lie on the simplex.
-    ``retro``: ``(a, b)`` of the diffuse term's angular shape (``svflash.brdf.diffuse_factor``;
-    ``(0, 0)``, Lambertian, in the paper's model).
-    """
-    num_bins: int = 90
-    cutoff_degrees: float = 60.0
-    fresnel: str = "constant"
-    ior: float = 1.5
-    diffuse_bases: int = 0
-    retro: Tuple[float, float] = (0.0, 0.0)
-
-    @property
-    def cutoff(self) -> float:
-        return math.radians(self.cutoff_degrees)
-
-    def brdf_kwargs(self) -> dict:
-        return {"cutoff": self.cutoff, "fresnel": self.fresnel, "ior": self.ior, "retro": tuple(self.retro)}
 
 
 @dataclass(frozen=True)
@@ -97,7 +73,7 @@ def row_weights(cos_light: Tensor, theta_h: Tensor, confidence: Tensor, scheme: 
     raise ValueError(f"row weighting {scheme!r} is not one of cos_sin, cos, uniform")
 
 
-def reflectance_rows(observations: Observations, normals: Tensor, options: ModelOptions,
+def reflectance_rows(observations: Observations, normals: Tensor, options: BrdfModel,
                      scheme: str = "cos_sin", min_sin_half: float = 0.0) -> ReflectanceRows:
     """Design rows, targets and weights of every observation for shading ``normals`` ``(P, 3)``."""
     normal = normals[observations.vertex]
@@ -207,7 +183,7 @@ def _basis_columns(design: DesignRows, weights_of_rows: Tensor, num_bins: int,
     return columns.reshape(count, -1), values.reshape(count, -1)
 
 
-def fit_basis(rows: ReflectanceRows, vertex: Tensor, weights: Tensor, options: ModelOptions,
+def fit_basis(rows: ReflectanceRows, vertex: Tensor, weights: Tensor, options: BrdfModel,
               initial: Optional[Tensor] = None, tol: float = 1e-9, max_iter: int = 20000, ridge: float = 1e-8,
               fixed: Optional[Tensor] = None, fitted_diffuse: bool = True, proximal: float = 0.0):
     """Step 2: the basis BRDFs ``(B, C, M + 1)`` given per-vertex ``weights`` ``(P, B)``.
@@ -336,14 +312,13 @@ def fit_weights(rows: ReflectanceRows, vertex: Tensor, basis: Tensor, num_vertic
 
 
 def fit_diffuse_shape(observations: Observations, normals: Tensor, basis: Tensor, weights: Tensor,
-                      options: ModelOptions, scheme: str = "cos_sin", min_sin_half: float = 0.0) -> Tuple[float, float]:
+                      options: BrdfModel, scheme: str = "cos_sin", min_sin_half: float = 0.0) -> Tuple[float, float]:
     """``(a, b)`` of the diffuse term's angular shape (``svflash.brdf.diffuse_factor``) that best
     fits the observations with the basis and weights fixed: a weighted linear least squares in
     the two unknowns, since the diffuse part of an observation is ``d (1 + a s1 + b s2)`` with
     ``d`` its Lambertian value, ``s1 = F_L + F_V`` and ``s2 = F_L F_V``. The result keeps the
     factor positive at every angle (it is scaled back toward 0 if needed)."""
-    lambertian = ModelOptions(options.num_bins, options.cutoff_degrees, options.fresnel, options.ior,
-                              options.diffuse_bases)
+    lambertian = dataclasses.replace(options, retro=(0.0, 0.0))
     rows = reflectance_rows(observations, normals, lambertian, scheme, min_sin_half)
     values = apply_design(rows.design, basis) * weights[observations.vertex].unsqueeze(-1)   # (N, B, C)
     diffuse = (rows.design.diffuse.unsqueeze(-1) * weights[observations.vertex] @ basis[:, :, 0])   # (N, C)
@@ -388,7 +363,7 @@ def blended_tables(basis: Tensor, weights: Tensor) -> Tensor:
 
 
 def evaluate_blended(tables: Tensor, vertex: Tensor, light: Tensor, view: Tensor, normal: Tensor,
-                     options: ModelOptions) -> Tensor:
+                     options: BrdfModel) -> Tensor:
     """``(N, C)`` BRDF values of rows whose vertex has the blended table ``tables[vertex]``
     (the same value as ``evaluate_brdf`` with the vertex's weights, without the B factor)."""
     rows = design_rows(light, view, normal, num_bins=tables.shape[-1] - 1, **options.brdf_kwargs())
@@ -413,12 +388,12 @@ class RadianceResidual:
     """
 
     def __init__(self, tables: Tensor, vertex: Tensor, light: Tensor, view: Tensor, measured: Tensor,
-                 root_weight: Tensor, options: ModelOptions):
+                 root_weight: Tensor, options: BrdfModel):
         """``tables`` ``(P, C, M + 1)``; ``vertex`` ``(N,)``; ``light``, ``view`` ``(N, 3)`` unit;
         ``measured`` ``(N, C)`` radiance over irradiance; ``root_weight`` ``(N, 1)``."""
         count, channels, width = tables.shape
         self.vertex, self.measured, self.root_weight = vertex, measured, root_weight
-        self.num_bins, self.cutoff = width - 1, math.radians(options.cutoff_degrees)
+        self.num_bins, self.cutoff = width - 1, options.cutoff
         self.light, self.view = light.T.contiguous(), view.T.contiguous()
         self.half = safe_normalize(light + view).T.contiguous()
         self.cos_diff = (view.T * self.half).sum(0).clamp_min(1e-7)
@@ -454,7 +429,7 @@ class RadianceResidual:
         return (value * cos_light.clamp_min(0.0).unsqueeze(-1) - self.measured) * self.root_weight
 
 
-def fit_normals(observations: Observations, start: Tensor, basis: Tensor, weights: Tensor, options: ModelOptions,
+def fit_normals(observations: Observations, start: Tensor, basis: Tensor, weights: Tensor, options: BrdfModel,
                 scheme: str = "cos_sin", min_sin_half: float = 0.0, min_observations: int = 5,
                 max_angle_degrees: float = 75.0, iterations: int = 20,
                 relative_tol: float = 1e-6, step: float = 1e-3) -> tuple[Tensor, dict]:

@@ -132,6 +132,17 @@ def discover(force: bool = False) -> None:
             except Exception as error:  # a broken plugin must not break the others
                 _failures.append(PluginFailure(entry_point.name, dist, f"{type(error).__name__}: {error}",
                                                traceback.format_exc()))
+                continue
+        _claim_runtime_stages(entry_point.module, f"{dist} ({entry_point.value})")
+
+
+def _claim_runtime_stages(module: str, source: str) -> None:
+    """Stages that ``module`` registered when it was imported directly, before its entry point
+    was loaded (a script or another stage importing it), belong to the entry point's
+    distribution: loading it again registers nothing, so their source is corrected here."""
+    for key, info in _stages.items():
+        if info.source.startswith("runtime (") and info.cls.__module__ == module:
+            _stages[key] = dataclasses.replace(info, source=source)
 
 
 def reset() -> None:

@@ -346,8 +346,11 @@ class State:
         weights: ``(P, B)`` optional blending weights (on the simplex).
         observations: optional packed observations of the current mesh.
         iteration: how many alternation iterations produced this state.
-        brdf_model: the options ``basis`` was fitted with (``fresnel``, ``ior``,
-            ``cutoff_degrees``); empty means the defaults (constant F, 60 degrees).
+        brdf_model: the options ``basis`` was fitted with, as the brdf stage recorded them
+            (``fresnel``, ``ior``, ``cutoff_degrees``, optionally ``diffuse_bases``, ``retro``;
+            ``svflash.brdf.BrdfModel.as_dict``): a plain dict, kept as it is by ``basis.json``
+            and checkpoints; ``BrdfModel.of(state)`` reads it (checked). Empty means the
+            defaults (constant F, 60 degrees).
         info: facts of the last stage that ran (counts, flags) for logs and metrics; the
             pipeline empties it before each stage.
     """

@@ -15,12 +15,12 @@ from svflash.check import (
     CheckOptions,
     _coverage,
     check_capture,
-    command_check,
     fibonacci_sphere,
     flash_snr_db,
     suggest_directions,
     vertex_theta_h_range,
 )
+from svflash.commands.check import command_check
 from svflash.io.capture import load_capture
 from svflash.io.colmap import read_model, write_model
 from svflash.io.images import read_image, write_exr

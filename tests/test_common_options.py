@@ -6,17 +6,19 @@ import json
 
 import pytest
 
-from svflash.cli import main, parse_options
+from svflash.cli import main
+from svflash.config import parse_options
 from svflash.progress import is_enabled, set_enabled
 
 
 def schemas():
     """command -> (options dataclass, the arguments it needs besides progress and json)."""
-    from svflash.calibrate.command import CalibrateOptions
     from svflash.check import CheckOptions
-    from svflash.cli import PluginsOptions, RenderOptions
-    from svflash.export.command import ExportOptions
-    from svflash.report.command import ReportOptions, SweepReportOptions
+    from svflash.commands.calibrate import CalibrateOptions
+    from svflash.commands.export import ExportOptions
+    from svflash.commands.plugins import PluginsOptions
+    from svflash.commands.render import RenderOptions
+    from svflash.commands.report import ReportOptions, SweepReportOptions
     from svflash.synth import SynthOptions
 
     return {"render": (RenderOptions, ["result=r", "turntable=1", "out={tmp}/render"]),
@@ -48,7 +50,7 @@ def test_every_commands_options_take_progress_and_json(command, tmp_path):
 
 
 def test_run_takes_them_too_and_its_fingerprint_ignores_json(synthetic_capture, tmp_path):
-    from svflash.cli import validate_run_overrides
+    from svflash.config import validate_run_overrides
     from svflash.io.capture import plan_capture
     from svflash.pipeline import fingerprint_difference, run_fingerprint
 

@@ -222,10 +222,10 @@ def test_the_contract_is_enforced_under_python_O(tmp_path, small_scene):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scene.pt"]  # nothing left in the temporary folder
 
 
-def test_brdf_model_keys_are_model_options_fields():
-    from svflash.reflectance import ModelOptions
+def test_brdf_model_keys_are_brdf_model_fields():
+    from svflash.brdf import BrdfModel
 
-    fields = {f.name for f in dataclasses.fields(ModelOptions)} - {"num_bins"}
+    fields = {f.name for f in dataclasses.fields(BrdfModel)} - {"num_bins"}
     assert set(BRDF_MODEL_REQUIRED) | set(BRDF_MODEL_OPTIONAL) == fields
 
 

@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from svflash import registry
+from svflash.brdf import BrdfModel
 from svflash.reflectance import (
-    ModelOptions,
     brightness_quantile_colours,
     fit_basis,
     fit_weights,
@@ -71,7 +71,7 @@ def test_brightness_quantile_colour_matches_a_loop():
 def test_weights_recover_true_albedo_and_lobe_weights(scene):
     _, truth = scene
     textured = textured_truth(truth)
-    rows = reflectance_rows(textured.observations, textured.normals, ModelOptions(diffuse_bases=3))
+    rows = reflectance_rows(textured.observations, textured.normals, BrdfModel(diffuse_bases=3))
     weights, result = fit_weights(rows, textured.observations.vertex, textured.basis, textured.num_vertices,
                                   diffuse_bases=3)
     seen = textured.observations.counts_per_vertex() >= 6
@@ -86,9 +86,9 @@ def test_weights_recover_true_albedo_and_lobe_weights(scene):
 def test_lobe_fit_with_fixed_albedo_recovers_the_lobes(scene):
     _, truth = scene
     textured = textured_truth(truth)
-    rows = reflectance_rows(textured.observations, textured.normals, ModelOptions(diffuse_bases=3))
+    rows = reflectance_rows(textured.observations, textured.normals, BrdfModel(diffuse_bases=3))
     fixed = textured.basis[2:]
-    basis, result = fit_basis(rows, textured.observations.vertex, textured.weights, ModelOptions(), tol=1e-12,
+    basis, result = fit_basis(rows, textured.observations.vertex, textured.weights, BrdfModel(), tol=1e-12,
                               ridge=0.0, fixed=fixed, fitted_diffuse=False)
     assert basis.shape == textured.basis.shape
     assert torch.equal(basis[2:], fixed)                      # the albedo bases are kept
@@ -104,14 +104,14 @@ def test_fixed_bases_fit_equals_a_fit_of_the_residual_target(scene):
     """Subtracting the fixed bases' part of each observation is what ``fixed`` does."""
     _, truth = scene
     textured = textured_truth(truth)
-    rows = reflectance_rows(textured.observations, textured.normals, ModelOptions(diffuse_bases=3))
+    rows = reflectance_rows(textured.observations, textured.normals, BrdfModel(diffuse_bases=3))
     vertex = textured.observations.vertex
     from svflash.brdf import apply_design
     known = torch.einsum("nfc,nf->nc", apply_design(rows.design, textured.basis[2:]), textured.weights[vertex, 2:])
     residual_rows = dataclasses.replace(rows, target=rows.target - known)
-    expected, _ = fit_basis(residual_rows, vertex, textured.weights[:, :2], ModelOptions(), tol=1e-12, ridge=1e-8,
+    expected, _ = fit_basis(residual_rows, vertex, textured.weights[:, :2], BrdfModel(), tol=1e-12, ridge=1e-8,
                             fitted_diffuse=False)
-    ours, _ = fit_basis(rows, vertex, textured.weights, ModelOptions(), tol=1e-12, ridge=1e-8,
+    ours, _ = fit_basis(rows, vertex, textured.weights, BrdfModel(), tol=1e-12, ridge=1e-8,
                         fixed=textured.basis[2:], fitted_diffuse=False)
     assert torch.allclose(ours[:2], expected, rtol=1e-6, atol=1e-9)
 
@@ -121,7 +121,7 @@ def test_group_prior_goes_from_the_data_to_the_group_mean(scene):
     group the group's mean lobe weights; the albedo is never pulled."""
     _, truth = scene
     textured = textured_truth(truth)
-    rows = reflectance_rows(textured.observations, textured.normals, ModelOptions(diffuse_bases=3))
+    rows = reflectance_rows(textured.observations, textured.normals, BrdfModel(diffuse_bases=3))
     vertex, count = textured.observations.vertex, textured.num_vertices
     seen = textured.observations.counts_per_vertex() >= 6
     groups = (torch.arange(count) % 2).long()
@@ -164,7 +164,6 @@ def test_weights_stage_on_a_free_diffuse_state_conforms(scene):
 
 def test_free_diffuse_result_round_trips_and_renders_the_same(scene, tmp_path):
     from svflash.io.result import load_result, save_result
-    from svflash.render.shade import BrdfOptions
 
     _, truth = scene
     textured = textured_truth(truth).replace(observations=None)
@@ -172,7 +171,7 @@ def test_free_diffuse_result_round_trips_and_renders_the_same(scene, tmp_path):
     loaded, options = load_result(tmp_path, dtype=torch.float64)
     assert options["diffuse_bases"] == 3 and loaded.brdf_model["diffuse_bases"] == 3
     assert torch.allclose(loaded.weights, textured.weights, atol=1e-6)
-    assert BrdfOptions.of(loaded.brdf_model) == BrdfOptions()
+    assert BrdfModel.of(loaded).brdf_kwargs() == BrdfModel().brdf_kwargs()   # renders as the paper's model
 
 
 def test_poisson_carries_albedo_without_normalising_it(scene):

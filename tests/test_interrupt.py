@@ -75,9 +75,9 @@ def test_every_command_reports_a_ctrl_c_inside_a_c_call_as_an_interrupt(monkeypa
     def failing(arguments):
         raise RuntimeError("a bug, not an interrupt")
 
-    monkeypatch.setitem(cli.HANDLERS, "plugins", interrupted_in_c)
+    monkeypatch.setattr(cli, "handler", lambda command: interrupted_in_c)
     assert cli.main(["plugins"]) == 130
     assert capsys.readouterr().err.strip() == "svflash: interrupted"
-    monkeypatch.setitem(cli.HANDLERS, "plugins", failing)
+    monkeypatch.setattr(cli, "handler", lambda command: failing)
     with pytest.raises(RuntimeError, match="a bug"):
         cli.main(["plugins"])

@@ -87,7 +87,7 @@ def test_fit_recovers_a_known_basis(fresnel):
     model = mf.model_on_vectors(truth, fresnel)
     samples = mf.slice_samples(90, 36)
     targets = model(samples.light, samples.view, samples.normal)
-    basis = mf.fit_basis(samples, targets, fresnel, weighting="cos")
+    basis = mf.fit_merl_basis(samples, targets, fresnel, weighting="cos")
     assert basis.shape == (1, 3, 91)
     torch.testing.assert_close(basis[..., 0], truth[..., 0], rtol=1e-6, atol=1e-8)
     torch.testing.assert_close(basis, truth, rtol=1e-4, atol=1e-5 * float(truth.max()))

@@ -5,9 +5,9 @@ import pytest
 import torch
 
 from svflash import registry
+from svflash.brdf import BrdfModel
 from svflash.geometry.mesh import safe_normalize
 from svflash.reflectance import (
-    ModelOptions,
     fit_basis,
     fit_normals,
     fit_weights,
@@ -84,7 +84,7 @@ def test_kmeans_separates_distinct_colours():
 
 def test_basis_fit_reproduces_exact_observations_given_true_weights(exact):
     truth = exact
-    options = ModelOptions()
+    options = BrdfModel()
     rows = reflectance_rows(truth.observations, truth.normals, options)
     vertex = truth.observations.vertex
     assert weighted_relative_residual(rows, truth.basis, truth.weights, vertex) < 1e-12
@@ -100,7 +100,7 @@ def test_basis_fit_reproduces_exact_observations_given_true_weights(exact):
 
 def test_ridge_fills_unobserved_bins_without_moving_the_fit(exact):
     truth = exact
-    options = ModelOptions()
+    options = BrdfModel()
     rows = reflectance_rows(truth.observations, truth.normals, options)
     vertex = truth.observations.vertex
     tied, _ = fit_basis(rows, vertex, truth.weights, options, tol=1e-12, ridge=1e-8)
@@ -115,7 +115,7 @@ def test_ridge_fills_unobserved_bins_without_moving_the_fit(exact):
 
 def test_weight_fit_recovers_true_weights(exact):
     truth = exact
-    rows = reflectance_rows(truth.observations, truth.normals, ModelOptions())
+    rows = reflectance_rows(truth.observations, truth.normals, BrdfModel())
     weights, result = fit_weights(rows, truth.observations.vertex, truth.basis, truth.num_vertices)
     seen = truth.observations.counts_per_vertex() >= 3
     assert torch.allclose(weights.sum(1), torch.ones_like(weights[:, 0]), atol=1e-12)
@@ -129,7 +129,7 @@ def test_normal_fit_recovers_true_normals_from_a_tilted_start(exact):
     generator = torch.Generator().manual_seed(1)
     tilt = safe_normalize(truth.normals + 0.08 * torch.randn(truth.normals.shape, generator=generator,
                                                              dtype=torch.float64))
-    normals, info = fit_normals(truth.observations, tilt, truth.basis, truth.weights, ModelOptions(), iterations=40,
+    normals, info = fit_normals(truth.observations, tilt, truth.basis, truth.weights, BrdfModel(), iterations=40,
                                 relative_tol=1e-12)
     seen = truth.observations.counts_per_vertex() >= 5
     assert seen.sum() > 100
@@ -152,7 +152,7 @@ def test_real_weight_problems_match_proxsuite(scene, method):
     """Weights QP on observations of a rendered capture (pixel sampling noise included)."""
     from svflash.solvers import reference as references
     capture, truth = scene
-    rows = reflectance_rows(truth.observations, truth.normals, ModelOptions())
+    rows = reflectance_rows(truth.observations, truth.normals, BrdfModel())
     vertex = truth.observations.vertex
     weights, result = fit_weights(rows, vertex, truth.basis, truth.num_vertices, method=method)
     assert bool(result.converged.all())
@@ -176,7 +176,7 @@ def test_real_basis_problem_matches_proxsuite(scene):
     """Basis QP (2 bases x 91 coefficients per channel) on a rendered capture's observations."""
     from svflash.solvers import reference as references
     capture, truth = scene
-    options = ModelOptions()
+    options = BrdfModel()
     rows = reflectance_rows(truth.observations, truth.normals, options)
     vertex = truth.observations.vertex
     from svflash.brdf import cutoff_index
@@ -208,7 +208,7 @@ def test_radiance_residual_equals_the_blended_brdf_evaluation(exact):
                                                               dtype=torch.float64))
     root_weight = torch.rand(obs.vertex.shape[0], 1, generator=generator, dtype=torch.float64)
     measured = obs.radiance / obs.irradiance
-    for options in (ModelOptions(), ModelOptions(fresnel="schlick", ior=1.7, cutoff_degrees=45.0)):
+    for options in (BrdfModel(), BrdfModel(fresnel="schlick", ior=1.7, cutoff_degrees=45.0)):
         tables = blended_tables(truth.basis, truth.weights)
         normal = normals[obs.vertex]
         value = evaluate_blended(tables, obs.vertex, obs.light, obs.view, normal, options)

@@ -97,3 +97,13 @@ def test_discovery_is_lazy():
             "print(any(m.startswith('svflash_plugins') for m in sys.modules), 'torch' in sys.modules)")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert result.stdout.split() == ["False", "False"], result.stdout + result.stderr
+
+
+def test_a_stage_module_imported_before_discovery_keeps_its_distribution():
+    """A script (or another stage) that imports a built-in stage module directly registers it
+    outside any entry point; discovery then attributes it to its distribution, not `runtime`."""
+    code = ("import svflash_plugins.init_mesh; from svflash import registry; "
+            "print({(s.kind, s.name): s.distribution for s in registry.list_stages()}[('init', 'mesh')])")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "svflash"

@@ -31,8 +31,11 @@ from .ndf import (
     node_angles,
     tabulate_ndf,
 )
+from .options import BrdfModel, BrdfModelError
 
 __all__ = [
+    "BrdfModel",
+    "BrdfModelError",
     "DEFAULT_CUTOFF",
     "DEFAULT_NUM_BINS",
     "DesignRows",

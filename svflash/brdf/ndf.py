@@ -187,14 +187,7 @@ def beckmann_ndf(theta_h: Tensor, roughness) -> Tensor:
     """Beckmann NDF, ``D = exp(-tan²θh / α²) / (π α² cos⁴θh)``.
 
     Normalised so that ∫ D(θh) cos θh dω = 1 over the hemisphere. Zero at and beyond
-    θh = π/2 (where the formula's limit is 0).
-
-    Args:
-        theta_h: ``(...)`` half-angles in radians.
-        roughness: α > 0, a float or a tensor broadcastable against theta_h.
-
-    Returns:
-        ``(...)`` NDF values (broadcast shape).
+    θh = π/2 (where the formula's limit is 0). Arguments and shapes as :func:`ggx_ndf`'s.
     """
     alpha = torch.as_tensor(roughness, dtype=theta_h.dtype, device=theta_h.device)
     alpha2 = alpha * alpha

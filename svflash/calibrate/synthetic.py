@@ -91,8 +91,10 @@ def _sphere_hits(origin: np.ndarray, directions: np.ndarray, centre: np.ndarray,
 
 def shade_rays(camera_rays: np.ndarray, board_to_camera: np.ndarray, options: SceneOptions) -> np.ndarray:
     """``(N,)`` linear values seen along unit camera-frame rays ``(N, 3)``."""
+    from svflash.types import camera_centres
+
     rotation, translation = board_to_camera[:3, :3], board_to_camera[:3, 3]
-    eye = -rotation.T @ translation
+    eye = camera_centres(board_to_camera)               # board frame
     rays = camera_rays @ rotation                       # board frame
     flash = rotation.T @ (np.asarray(options.flash_position) - translation)
     image = np.zeros(len(rays))

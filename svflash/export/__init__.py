@@ -6,5 +6,5 @@
 - :mod:`~svflash.export.pbr`: GGX fits of the tabulated basis NDFs, per-vertex blends and the
   mapping to glTF's metallic-roughness + KHR_materials_specular (and their errors).
 - :mod:`~svflash.export.gltf`: the .glb writer (pygltflib).
-- :mod:`~svflash.export.command`: ``svflash export`` and :func:`export_result`.
+- :mod:`~svflash.export.writer`: :func:`export_result`, what ``svflash export`` (``svflash.commands.export``) writes.
 """

@@ -56,7 +56,7 @@ import torch
 from svflash.brdf.ndf import evaluate_ndf, ggx_ndf
 
 __all__ = ["GgxFit", "QUADRATURE_POINTS", "DIELECTRIC_F0", "MAX_DIELECTRIC_F0", "SPECULAR_EXTENSION_GAIN",
-           "lobe_quadrature", "table_values", "fit_lobes", "fit_basis", "fit_vertices", "linear_blend_error",
+           "lobe_quadrature", "table_values", "fit_lobes", "ggx_fits_of_basis", "fit_vertices", "linear_blend_error",
            "specular_albedo", "gltf_parameters", "metallic_parameters"]
 
 QUADRATURE_POINTS = 512
@@ -155,7 +155,7 @@ def fit_lobes(lobes: np.ndarray, theta: np.ndarray, weights: np.ndarray, grid_si
     return np.where(empty, 1.0, alpha), np.where(empty[:, None], 0.0, colour), np.where(empty, 0.0, error)
 
 
-def fit_basis(basis: np.ndarray, cutoff: float) -> List[GgxFit]:
+def ggx_fits_of_basis(basis: np.ndarray, cutoff: float) -> List[GgxFit]:
     """GGX fit of every basis of ``basis (B, C, M+1)`` (module docstring)."""
     theta, weights = lobe_quadrature(basis.shape[-1] - 1, cutoff)
     lobes = table_values(np.asarray(basis[..., 1:], np.float64), theta, cutoff)  # (B, C, Q)

@@ -1,6 +1,10 @@
-"""Mesh math on torch tensors: face and vertex normals, edge lengths."""
+"""Mesh math: face and vertex normals, edge lengths, neighbour means on torch tensors; the
+signed volume, outward orientation and largest connected piece of numpy triangle meshes."""
 from __future__ import annotations
 
+from typing import Tuple, overload
+
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -23,13 +27,36 @@ def face_normals(vertices: Tensor, faces: Tensor, unit: bool = True) -> Tensor:
     return safe_normalize(cross) if unit else cross
 
 
-def vertex_normals(vertices: Tensor, faces: Tensor) -> Tensor:
-    """``(P, 3)`` area-weighted unit vertex normals."""
+@overload
+def vertex_normals(vertices: Tensor, faces: Tensor, eps: float = 1e-12) -> Tensor: ...
+
+
+@overload
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray, eps: float = 1e-12) -> np.ndarray: ...
+
+
+def vertex_normals(vertices, faces, eps: float = 1e-12):
+    """``(P, 3)`` area-weighted unit vertex normals: at each vertex the sum of its faces' cross
+    products (twice the face's area along its normal), divided by its length, or by ``eps``
+    where shorter (so a vertex in no face gets zero).
+
+    Tensors give a tensor (any device); numpy arrays give a numpy array computed with numpy,
+    which matches the tensor result only to the last bit or two (``np.cross`` and
+    ``np.linalg.norm`` round differently from torch). A numpy caller that needs the tensor
+    result exactly passes tensors (``torch.as_tensor``) and converts back.
+    """
+    if isinstance(vertices, np.ndarray):
+        corners = vertices[faces]
+        cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        normals = np.zeros_like(vertices)
+        for corner in range(3):
+            np.add.at(normals, faces[:, corner], cross)
+        return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), eps)
     weighted = face_normals(vertices, faces, unit=False)
     summed = torch.zeros_like(vertices)
     for corner in range(3):
         summed.index_add_(0, faces[:, corner], weighted)
-    return safe_normalize(summed)
+    return safe_normalize(summed, eps)
 
 
 def mean_edge_length(vertices: Tensor, faces: Tensor) -> float:
@@ -74,3 +101,37 @@ def fill_unobserved(values: Tensor, known: Tensor, faces: Tensor, max_rings: int
         values[reached] = means[reached]
         known = known | reached
     return values
+
+
+# ----------------------------------------------------------------------------------------------
+# numpy triangle meshes
+
+def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Volume enclosed by a closed triangle mesh (positive when the faces point outward)."""
+    corners = np.asarray(vertices, np.float64)[np.asarray(faces)]
+    return float(np.einsum("ij,ij->i", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])).sum() / 6.0)
+
+
+def orient_outward(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``faces`` with their winding flipped if the mesh's signed volume is negative."""
+    faces = np.asarray(faces)
+    return faces[:, ::-1].copy() if signed_volume(vertices, faces) < 0 else faces
+
+
+def largest_piece(vertices: np.ndarray, faces: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """The connected piece with the most faces (Poisson can leave small islands)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(vertices),) * 2)
+    count, labels = connected_components(graph, directed=False)
+    if count <= 1:
+        return vertices, faces
+    face_labels = labels[faces[:, 0]]
+    keep = face_labels == np.bincount(face_labels).argmax()
+    faces = faces[keep]
+    used = np.unique(faces)
+    remap = -np.ones(len(vertices), np.int64)
+    remap[used] = np.arange(len(used))
+    return vertices[used], remap[faces]

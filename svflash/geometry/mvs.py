@@ -2,7 +2,7 @@
 
 METHOD.md's recipe: dense MVS, screened Poisson at depth 7, then subdivision to the working
 resolution. pycolmap's ``patch_match_stereo`` exists only in CUDA builds and needs a GPU
-(``svflash.geometry.sfm.cuda_mvs_available`` probes for both in a subprocess, since the CUDA
+(``svflash.geometry.cuda_probe.cuda_mvs_available`` probes for both in a subprocess, since the CUDA
 build aborts the process on a machine without a GPU). The steps:
 
 1. the capture's photos as 8-bit images COLMAP reads (``sfm_images``), the model's image
@@ -109,7 +109,7 @@ def mesh_from_points(points: np.ndarray, normals: np.ndarray, depth: int = 7, ta
                      screening: float = 4.0, threads: int = 1) -> Tuple[np.ndarray, np.ndarray]:
     """Screened Poisson (``depth``) of oriented points, largest piece, outward, remeshed to
     about ``target_vertices`` (METHOD.md's start mesh). float64 vertices, int64 faces."""
-    from svflash.geometry.visual_hull import poisson_start_mesh
+    from svflash.geometry.start_mesh import poisson_start_mesh
 
     vertices, faces = poisson_start_mesh(points, normals, depth, target_vertices, screening=screening,
                                          threads=threads)

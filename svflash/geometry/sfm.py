@@ -2,13 +2,12 @@
 
 ``run_sfm`` runs SIFT extraction, exhaustive matching and incremental (or GLOMAP global)
 mapping, keeps the largest reconstruction and writes it as a text COLMAP model to
-``work_dir/sparse/0`` with the photos' own file names. ``undistort_to_pinhole`` turns a
-model with lens distortion (SIMPLE_RADIAL, ...) into PINHOLE cameras and resamples the
-original photos (linear EXR kept linear). ``ensure_poses`` makes a capture without
-``sparse/`` loadable by ``svflash.io.capture.load_capture``: it runs SfM and returns a
-directory of symlinks to the registered photos, the masks, ``flash.yaml`` and
-``capture.yaml`` plus the new model. ``cuda_mvs_available`` probes (in a subprocess: the
-CUDA build aborts the process without a GPU) whether dense MVS could run.
+``work_dir/sparse/0`` with the photos' own file names. What works on such a model sits
+beside this module: ``svflash.geometry.undistort`` (``undistort_to_pinhole``: PINHOLE copies
+of a distorted model and its photos), ``svflash.geometry.similarity`` (Umeyama alignment,
+scaling to capture units), ``svflash.geometry.poses`` (``ensure_poses``: a capture without
+``sparse/`` made loadable by ``svflash.io.capture.load_capture``) and
+``svflash.geometry.cuda_probe`` (whether dense MVS could run).
 
 Per-image focal length (autofocus changes it): mapping starts from one shared camera
 (``single_camera=True``, ``CameraMode.SINGLE``; its focal is refined by the mapper's bundle
@@ -34,23 +33,21 @@ error is not the focal length's.
 """
 from __future__ import annotations
 
-import json
 import logging
 import os
 import shutil
-import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence
 
 import numpy as np
 
-from svflash.errors import UserError, some_of
+from svflash.errors import UserError
 
-__all__ = ["SfMError", "CAMERA_MODELS", "CAMERA_PARAMETERS", "MAPPERS", "parse_camera_params",
-           "check_principal_point", "run_sfm", "undistort_to_pinhole", "ensure_poses",
-           "cuda_mvs_available", "sfm_images", "split_cameras",
+__all__ = ["SfMError", "CAMERA_MODELS", "CAMERA_PARAMETERS", "MAPPERS", "MIN_RECOMMENDED", "parse_camera_params",
+           "check_principal_point", "intrinsics_source", "run_sfm", "sfm_images", "split_cameras",
            "refine_focal_lengths"]
 
 log = logging.getLogger(__name__)
@@ -187,7 +184,7 @@ def run_sfm(image_dir: str | Path, work_dir: str | Path, mask_dir: str | Path | 
         mask_dir: optional svflash masks (same stem as the photos, nonzero = object); SIFT
             keeps only features inside them.
         camera_model: COLMAP model of the cameras (PINHOLE for undistorted/synthetic photos,
-            SIMPLE_RADIAL for real photos, then ``undistort_to_pinhole``).
+            SIMPLE_RADIAL for real photos, then ``svflash.geometry.undistort.undistort_to_pinhole``).
         single_camera / refine_focal_per_image: see the module docstring.
         mapper: ``incremental`` (COLMAP) or ``global`` (GLOMAP, ``pycolmap.global_mapping``).
         image_names: only these files of ``image_dir`` (default: all photos).
@@ -259,97 +256,123 @@ def run_sfm(image_dir: str | Path, work_dir: str | Path, mask_dir: str | Path | 
     previous_level = pycolmap.logging.minloglevel if quiet else None
     if quiet:
         pycolmap.logging.minloglevel = 2  # errors only
+    job = _MappingJob(database=database, sfm_dir=sfm_dir, work_dir=work_dir, names=names, camera_mode=camera_mode,
+                      reader=reader, extraction=extraction, camera_model=camera_model, mapper=mapper,
+                      num_threads=num_threads, seed=seed, progress=progress,
+                      refine_focal_per_image=refine_focal_per_image and refine_intrinsics,
+                      min_focal_gain=min_focal_gain, refine_intrinsics=refine_intrinsics)
     try:
-        return _run(pycolmap, database, sfm_dir, names, camera_mode, reader, extraction, num_threads, work_dir,
-                    mapper, camera_model, seed, seconds, progress, refine_focal_per_image and refine_intrinsics,
-                    min_focal_gain, refine_intrinsics)
+        return _run(pycolmap, job, seconds)
     finally:
         if quiet:
             pycolmap.logging.minloglevel = previous_level
 
 
-def _run(pycolmap, database, sfm_dir, names, camera_mode, reader, extraction, num_threads, work_dir, mapper,
-         camera_model, seed, seconds, progress, refine_focal_per_image, min_focal_gain,
-         refine_intrinsics=True) -> dict:
+@dataclass(frozen=True)
+class _MappingJob:
+    """What ``run_sfm`` hands to ``_run``: the converted photos and the database, pycolmap's
+    reader and extraction options, and the mapping settings (as ``run_sfm`` documents them)."""
+    database: Path
+    sfm_dir: Path
+    work_dir: Path
+    names: Dict[str, str]            # photo name in sfm_dir -> the original file name
+    camera_mode: Any                 # pycolmap.CameraMode
+    reader: Any                      # pycolmap.ImageReaderOptions
+    extraction: Any                  # pycolmap.FeatureExtractionOptions
+    camera_model: str
+    mapper: str
+    num_threads: int
+    seed: int
+    progress: bool
+    refine_focal_per_image: bool
+    min_focal_gain: float
+    refine_intrinsics: bool = True
+
+
+def _run(pycolmap, job: _MappingJob, seconds: Dict[str, float]) -> dict:
+    """Features, matches and mapping for ``job``; adds each step's seconds to ``seconds``."""
     start = time.perf_counter()
-    pycolmap.extract_features(database, sfm_dir, image_names=sorted(names), camera_mode=camera_mode,
-                              reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+    pycolmap.extract_features(job.database, job.sfm_dir, image_names=sorted(job.names),
+                              camera_mode=job.camera_mode, reader_options=job.reader,
+                              extraction_options=job.extraction, device=pycolmap.Device.cpu)
     seconds["extract"] = time.perf_counter() - start
     matching = pycolmap.FeatureMatchingOptions()
     matching.use_gpu = False
-    matching.num_threads = int(num_threads)
+    matching.num_threads = int(job.num_threads)
     start = time.perf_counter()
-    pycolmap.match_exhaustive(database, matching_options=matching, device=pycolmap.Device.cpu)
+    pycolmap.match_exhaustive(job.database, matching_options=matching, device=pycolmap.Device.cpu)
     seconds["match"] = time.perf_counter() - start
 
-    models_dir = work_dir / "models"
+    models_dir = job.work_dir / "models"
     if models_dir.exists():
         shutil.rmtree(models_dir)
     models_dir.mkdir(parents=True)
     start = time.perf_counter()
-    if mapper == "incremental":
+    if job.mapper == "incremental":
         options = pycolmap.IncrementalPipelineOptions()
-        options.ba_refine_focal_length = bool(refine_intrinsics)
+        options.ba_refine_focal_length = bool(job.refine_intrinsics)
         options.ba_refine_principal_point = False
-        options.ba_refine_extra_params = bool(refine_intrinsics) and camera_model not in ("PINHOLE", "SIMPLE_PINHOLE")
+        options.ba_refine_extra_params = bool(job.refine_intrinsics) and \
+            job.camera_model not in ("PINHOLE", "SIMPLE_PINHOLE")
         # a camera's first registration (absolute pose) refines its focal too, unless told not to
-        options.mapper.abs_pose_refine_focal_length = bool(refine_intrinsics)
-        options.mapper.abs_pose_refine_extra_params = bool(refine_intrinsics)
+        options.mapper.abs_pose_refine_focal_length = bool(job.refine_intrinsics)
+        options.mapper.abs_pose_refine_extra_params = bool(job.refine_intrinsics)
         options.min_model_size = 3
-        options.num_threads = int(num_threads)
-        options.random_seed = int(seed)
-        options.mapper.random_seed = int(seed)
-        reconstructions = pycolmap.incremental_mapping(database, sfm_dir, models_dir, options=options)
+        options.num_threads = int(job.num_threads)
+        options.random_seed = int(job.seed)
+        options.mapper.random_seed = int(job.seed)
+        reconstructions = pycolmap.incremental_mapping(job.database, job.sfm_dir, models_dir, options=options)
     else:
         options = pycolmap.GlobalPipelineOptions()
         options.min_model_size = 3
-        options.num_threads = int(num_threads)
-        options.random_seed = int(seed)
-        reconstructions = pycolmap.global_mapping(database, sfm_dir, models_dir, options=options)
+        options.num_threads = int(job.num_threads)
+        options.random_seed = int(job.seed)
+        reconstructions = pycolmap.global_mapping(job.database, job.sfm_dir, models_dir, options=options)
     seconds["map"] = time.perf_counter() - start
 
     best = _largest(reconstructions)
     per_image, focal_gain = False, None
-    if best is not None and refine_focal_per_image and best.num_cameras() < best.num_reg_images():
+    if best is not None and job.refine_focal_per_image and best.num_cameras() < best.num_reg_images():
         start = time.perf_counter()
         before = float(best.compute_mean_reprojection_error())
         split = split_cameras(best)
-        refine_focal_lengths(split, camera_model not in ("PINHOLE", "SIMPLE_PINHOLE"))
+        refine_focal_lengths(split, job.camera_model not in ("PINHOLE", "SIMPLE_PINHOLE"))
         after = float(split.compute_mean_reprojection_error())
         seconds["per_image_ba"] = time.perf_counter() - start
         focal_gain = 1.0 - after / before if before > 0 else 0.0
         # K-1 more unknowns, weakly determined for a small object (focal/depth ambiguity):
         # keep them only when they explain the keypoints clearly better
-        if focal_gain >= min_focal_gain:
+        if focal_gain >= job.min_focal_gain:
             best, per_image = split, True
         log.info("per-image focal lengths: reprojection error %.4f -> %.4f px (%.1f%% lower); %s", before, after,
-                 100 * focal_gain, "kept" if per_image else f"kept the shared camera (gain < {min_focal_gain:.0%})")
+                 100 * focal_gain,
+                 "kept" if per_image else f"kept the shared camera (gain < {job.min_focal_gain:.0%})")
     registered: List[str] = []
-    model_dir = work_dir / "sparse" / "0"
+    model_dir = job.work_dir / "sparse" / "0"
     if model_dir.exists():
         shutil.rmtree(model_dir)
     if best is not None:
         for image in best.images.values():
             if image.has_pose:
-                image.name = names[image.name]  # the photo's own file name (view_000.exr)
+                image.name = job.names[image.name]  # the photo's own file name (view_000.exr)
                 registered.append(image.name)
         model_dir.mkdir(parents=True)
         best.write_text(str(model_dir))
     registered.sort()
-    unregistered = sorted(set(names.values()) - set(registered))
+    unregistered = sorted(set(job.names.values()) - set(registered))
     result = {"model_dir": str(model_dir) if best is not None else None,
-              "registered": registered, "unregistered": unregistered, "num_images": len(names),
+              "registered": registered, "unregistered": unregistered, "num_images": len(job.names),
               "mean_reprojection_error": float(best.compute_mean_reprojection_error()) if best is not None else None,
               "num_points3D": int(best.num_points3D()) if best is not None else 0,
-              "num_models": len(reconstructions), "camera_model": camera_model,
-              "camera_mode": camera_mode.name, "per_image_focal": per_image or best is not None and
-              best.num_cameras() >= best.num_reg_images(), "per_image_focal_gain": focal_gain, "mapper": mapper,
+              "num_models": len(reconstructions), "camera_model": job.camera_model,
+              "camera_mode": job.camera_mode.name, "per_image_focal": per_image or best is not None and
+              best.num_cameras() >= best.num_reg_images(), "per_image_focal_gain": focal_gain, "mapper": job.mapper,
               "seconds": {k: round(v, 2) for k, v in seconds.items()}}
-    message = (f"SfM ({mapper}, {camera_model}, {camera_mode.name}) registered {len(registered)} of "
-               f"{len(names)} photos, {result['num_points3D']} points, mean reprojection error "
+    message = (f"SfM ({job.mapper}, {job.camera_model}, {job.camera_mode.name}) registered {len(registered)} of "
+               f"{len(job.names)} photos, {result['num_points3D']} points, mean reprojection error "
                f"{result['mean_reprojection_error'] or float('nan'):.3f} px")
     log.info(message)
-    if progress:
+    if job.progress:
         print(message, file=sys.stderr)
     return result
 
@@ -392,271 +415,3 @@ def refine_focal_lengths(reconstruction, refine_extra_params: bool = False) -> N
     pycolmap.bundle_adjustment(reconstruction, options)
 
 
-def _has_distortion(camera) -> bool:
-    extra = list(camera.extra_params_idxs())
-    params = np.asarray(camera.params, dtype=np.float64)
-    return bool(extra) and float(np.abs(params[extra]).max()) > 1e-12
-
-
-def _remap(data: np.ndarray, map_x: np.ndarray, map_y: np.ndarray, nearest: bool = False) -> np.ndarray:
-    import cv2
-
-    interpolation = cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR
-    return cv2.remap(data, map_x, map_y, interpolation, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-
-
-def undistort_to_pinhole(model_dir: str | Path, image_dir: str | Path, out_dir: str | Path,
-                         mask_dir: str | Path | None = None, image_names: Optional[Sequence[str]] = None) -> dict:
-    """A PINHOLE copy of a COLMAP model and of its photos, at the original image size.
-
-    Each distorted camera (SIMPLE_RADIAL, RADIAL, OPENCV, ...) becomes a PINHOLE camera with
-    the same size, focal length and principal point; every photo (and mask) is resampled
-    through the inverse of its camera's distortion with OpenCV. Linear EXR stays linear EXR
-    (float32); PNG/JPEG/TIFF are resampled in their stored values and written with their own
-    name and format, so the model's image names keep matching the files. Pixels that fall
-    outside the original photo become 0 (and 0 in the mask). Writes ``out_dir/sparse/0``
-    (text), ``out_dir/images/``, ``out_dir/masks/``; returns a dict of those paths and the
-    number of cameras changed.
-    """
-    import cv2
-    import pycolmap
-
-    from svflash.io.images import IMAGE_SUFFIXES, read_image, read_mask, write_exr
-
-    model_dir, image_dir, out_dir = Path(model_dir), Path(image_dir), Path(out_dir)
-    reconstruction = pycolmap.Reconstruction(str(model_dir))
-    (out_dir / "images").mkdir(parents=True, exist_ok=True)
-    masks_out = out_dir / "masks"
-    masks_in = {p.stem: p for p in Path(mask_dir).iterdir()} if mask_dir and Path(mask_dir).is_dir() else {}
-    maps, changed = {}, 0
-    for camera_id, camera in reconstruction.cameras.items():
-        if not _has_distortion(camera):
-            maps[camera_id] = None
-            continue
-        width, height = int(camera.width), int(camera.height)
-        fx, fy = float(camera.focal_length_x), float(camera.focal_length_y)
-        cx, cy = float(camera.principal_point_x), float(camera.principal_point_y)
-        u, v = np.meshgrid(np.arange(width, dtype=np.float64) + 0.5, np.arange(height, dtype=np.float64) + 0.5)
-        rays = np.stack([(u.ravel() - cx) / fx, (v.ravel() - cy) / fy, np.ones(u.size)], axis=1)
-        source = camera.img_from_cam(rays, check_cheirality=False) - 0.5  # COLMAP pixel centres at +0.5
-        maps[camera_id] = (source[:, 0].reshape(height, width).astype(np.float32),
-                           source[:, 1].reshape(height, width).astype(np.float32))
-        camera.model = pycolmap.CameraModelId.PINHOLE
-        camera.params = [fx, fy, cx, cy]
-        changed += 1
-    wanted = set(image_names) if image_names is not None else None
-    for image in reconstruction.images.values():
-        if wanted is not None and image.name not in wanted:
-            continue
-        source = image_dir / image.name
-        target = out_dir / "images" / image.name
-        mapping = maps.get(image.camera_id)
-        if target.exists() or target.is_symlink():
-            target.unlink()
-        if mapping is None:
-            os.symlink(source.resolve(), target)
-        elif source.suffix.lower() == ".exr":
-            write_exr(target, _remap(read_image(source), *mapping))
-        elif source.suffix.lower() in IMAGE_SUFFIXES:
-            raw = cv2.imread(str(source), cv2.IMREAD_UNCHANGED)
-            if raw is None:
-                raise SfMError(f"{source}: cannot be read for undistortion")
-            cv2.imwrite(str(target), _remap(raw, *mapping))
-        mask = masks_in.get(Path(image.name).stem)
-        if mask is not None:
-            masks_out.mkdir(parents=True, exist_ok=True)
-            data = read_mask(mask).astype(np.uint8) * 255
-            if mapping is not None:
-                data = _remap(data, *mapping, nearest=True)
-            cv2.imwrite(str(masks_out / (Path(image.name).stem + ".png")), data)
-    sparse = out_dir / "sparse" / "0"
-    if sparse.exists():
-        shutil.rmtree(sparse)
-    sparse.mkdir(parents=True)
-    reconstruction.write_text(str(sparse))
-    return {"model_dir": str(sparse), "image_dir": str(out_dir / "images"),
-            "mask_dir": str(masks_out) if masks_out.is_dir() else None, "cameras_undistorted": changed}
-
-
-def similarity_transform(source: np.ndarray, target: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """Umeyama's similarity ``(scale, rotation (3, 3), translation (3,))`` minimising
-    ``Σ |s R source_i + t − target_i|²`` for matched points ``(N, 3)`` (N >= 3, not collinear):
-    e.g. SfM camera centres onto known ones, to compare a reconstruction with ground truth."""
-    source, target = np.asarray(source, np.float64), np.asarray(target, np.float64)
-    mean_source, mean_target = source.mean(0), target.mean(0)
-    a, b = source - mean_source, target - mean_target
-    u, d, vt = np.linalg.svd(b.T @ a / len(source))
-    sign = np.eye(3)
-    sign[2, 2] = np.sign(np.linalg.det(u @ vt))
-    rotation = u @ sign @ vt
-    scale = float(np.trace(np.diag(d) @ sign) / (a ** 2).sum(1).mean())
-    return scale, rotation, mean_target - scale * rotation @ mean_source
-
-
-def scale_to_camera_distance(model_dir: str | Path, camera_distance: float) -> float:
-    """Scale a COLMAP model in place so that the mean distance from the camera centres to the
-    median of its 3D points is ``camera_distance`` (capture units); returns the factor.
-
-    SfM recovers poses only up to a similarity; the flash offset (flash.yaml, in capture
-    units, camera frame) and the 1/d² falloff need the scene in those units, so one measured
-    length fixes it: here the typical camera-to-object distance (a tape measure suffices:
-    an error of x% in it scales the flash offset by x%).
-    """
-    import pycolmap
-
-    if camera_distance <= 0:
-        raise SfMError(f"camera_distance={camera_distance} must be positive (capture units)")
-    reconstruction = pycolmap.Reconstruction(str(model_dir))
-    centres = np.array([image.projection_center() for image in reconstruction.images.values() if image.has_pose])
-    points = np.array([point.xyz for point in reconstruction.points3D.values()])
-    if len(centres) == 0 or len(points) == 0:
-        raise SfMError(f"{model_dir}: the SfM model has no posed photos or no 3D points to scale")
-    current = float(np.linalg.norm(centres - np.median(points, axis=0), axis=1).mean())
-    factor = camera_distance / current
-    reconstruction.transform(pycolmap.Sim3d(factor, pycolmap.Rotation3d(), np.zeros(3)))
-    reconstruction.write_text(str(model_dir))
-    return factor
-
-
-def sfm_report(capture_dir: str | Path | None) -> Optional[Path]:
-    """``sfm.json`` of a capture directory that ``ensure_poses`` made (it sits next to the
-    capture, in ``output/sfm/``), or None for a capture with its own COLMAP model."""
-    if not capture_dir:
-        return None
-    report = Path(capture_dir).parent / "sfm.json"
-    return report if report.is_file() else None
-
-
-def _link(source: Path, target: Path) -> None:
-    if target.exists() or target.is_symlink():
-        if target.is_dir() and not target.is_symlink():
-            shutil.rmtree(target)
-        else:
-            target.unlink()
-    os.symlink(source.resolve(), target)
-
-
-def ensure_poses(capture_dir: str | Path, output_dir: str | Path, min_registered: int = 3,
-                 camera_model: str = "PINHOLE", mapper: str = "incremental", refine_focal_per_image: bool = True,
-                 single_camera: bool = True, use_masks: bool = True, progress: bool = True, seed: int = 0,
-                 report: Optional[dict] = None, camera_distance: float = 0.0, **options) -> Path:
-    """A capture directory ``load_capture`` can read, with poses from SfM when it has none.
-
-    If ``capture_dir`` already holds a COLMAP model it is returned unchanged. Otherwise SfM runs in
-    ``output_dir/sfm/`` and
-    ``output_dir/sfm/capture/`` is built: ``images/`` links to the *registered* photos only
-    (every file of a registered bracket), ``masks/``, ``flash.yaml``, ``capture.yaml`` and
-    ``mesh.ply``/``mesh.obj`` link to the capture's, and ``sparse/0`` is the new PINHOLE
-    model (undistorted copies of the photos replace the links when the camera model has
-    distortion). Raises ``SfMError`` when fewer than ``min_registered`` photos register.
-
-    Returns the directory. ``report`` (a dict, optional) is updated with ``sfm`` (whether SfM
-    ran), ``sfm_registered``/``sfm_unregistered`` counts, the ``registered``/``unregistered``
-    names, the reprojection error, the number of points and timings (also written to
-    ``output_dir/sfm/sfm.json``). ``camera_distance`` > 0 scales the model to capture units
-    (``scale_to_camera_distance``); 0 leaves SfM's arbitrary unit, with a warning, since the
-    flash offset of flash.yaml is then in the wrong unit.
-    """
-    from svflash.io.capture import read_capture_options
-    from svflash.io.colmap import find_model_dir
-
-    capture_dir, output_dir = Path(capture_dir), Path(output_dir)
-    report = {} if report is None else report
-    if find_model_dir(capture_dir) is not None:
-        report["sfm"] = False
-        return capture_dir
-    files = _image_files(capture_dir / "images")
-    capture_options = read_capture_options(capture_dir / "capture.yaml")
-    # one photo per pose: a bracket is posed by its first file (as load_capture looks it up)
-    members = {m for group in capture_options.brackets.values() for m in group[1:]}
-    posed = [f.name for f in files if f.name not in members]
-    work = output_dir / "sfm"
-    result = run_sfm(capture_dir / "images", work, mask_dir=(capture_dir / "masks") if use_masks else None,
-                     camera_model=camera_model, single_camera=single_camera,
-                     refine_focal_per_image=refine_focal_per_image, mapper=mapper, progress=progress,
-                     image_names=posed, colour_space=capture_options.colour_space, seed=seed, **options)
-    registered, unregistered = result["registered"], result["unregistered"]
-    info = report
-    info.update({"sfm": True, "sfm_registered": len(registered), "sfm_unregistered": len(unregistered),
-            "registered": registered, "unregistered": unregistered,
-            "mean_reprojection_error": result["mean_reprojection_error"], "num_points3D": result["num_points3D"],
-            "seconds": result["seconds"], "camera_model": camera_model, "mapper": mapper,
-            "intrinsics": intrinsics_source(options.get("camera_params"), options.get("refine_intrinsics", True))})
-    if len(registered) < max(int(min_registered), 1):
-        shown = some_of(unregistered)
-        raise SfMError(
-            f"{capture_dir}: SfM registered {len(registered)} of {result['num_images']} photos "
-            f"(need at least {min_registered}; not posed: {shown or 'none'}): add more overlapping photos "
-            f"({MIN_RECOMMENDED}+ recommended) of a textured object, each sharing most of its view with its "
-            "neighbours, or add a COLMAP model as sparse/0")
-
-    model_dir = Path(result["model_dir"])
-    if camera_distance > 0:
-        info["sfm_scale"] = scale_to_camera_distance(model_dir, camera_distance)
-        log.info("SfM model scaled by %.4g to a mean camera distance of %g", info["sfm_scale"], camera_distance)
-    else:
-        info["sfm_scale"] = None
-        log.warning("SfM poses are in an arbitrary unit, but flash.yaml's flash offset is in capture units: "
-                    "set init.camera_distance=D (the typical camera-to-object distance, capture units) "
-                    "so the flash sits where it was")
-    out = work / "capture"
-    if out.exists():
-        shutil.rmtree(out)
-    (out / "images").mkdir(parents=True)
-    brackets = {group[0]: group for group in capture_options.brackets.values()}
-    keep = [m for name in registered for m in brackets.get(name, [name])]
-    import pycolmap
-
-    needs_undistortion = any(_has_distortion(c) for c in pycolmap.Reconstruction(str(model_dir)).cameras.values())
-    if needs_undistortion:
-        undistorted = undistort_to_pinhole(model_dir, capture_dir / "images", work / "undistorted",
-                                           mask_dir=capture_dir / "masks", image_names=registered)
-        for name in keep:
-            source = Path(undistorted["image_dir"]) / name
-            _link(source if source.exists() else capture_dir / "images" / name, out / "images" / name)
-        (out / "sparse").mkdir()
-        _link(Path(undistorted["model_dir"]), out / "sparse" / "0")
-        if undistorted["mask_dir"]:
-            _link(Path(undistorted["mask_dir"]), out / "masks")
-        info["undistorted"] = True
-    else:
-        for name in keep:
-            _link(capture_dir / "images" / name, out / "images" / name)
-        (out / "sparse").mkdir()
-        _link(model_dir, out / "sparse" / "0")
-        if (capture_dir / "masks").is_dir():
-            _link(capture_dir / "masks", out / "masks")
-        info["undistorted"] = False
-    for name in ("flash.yaml", "capture.yaml", "mesh.ply", "mesh.obj"):
-        if (capture_dir / name).is_file():
-            _link(capture_dir / name, out / name)
-    (work / "sfm.json").write_text(json.dumps(info, indent=1))   # found again by sfm_report(out)
-    log.info("SfM registered %d of %d photos; unregistered (left out): %s", len(registered), result["num_images"],
-             ", ".join(unregistered) or "none")
-    return out
-
-
-_CUDA_PROBE = ("import pycolmap, sys; "
-               "flag = getattr(pycolmap, 'has_cuda', None); "
-               "flag = flag() if callable(flag) else flag; "
-               "sys.stdout.write('1' if flag else '0')")
-
-
-def cuda_mvs_available(timeout: float = 60.0) -> bool:
-    """Whether pycolmap can run dense MVS (``patch_match_stereo``): a CUDA build and a GPU.
-
-    Probed in a subprocess, since the CUDA build aborts the process (SIGABRT) without a
-    GPU; any failure of the probe counts as False.
-    """
-    try:
-        done = subprocess.run([sys.executable, "-c", _CUDA_PROBE], capture_output=True, text=True, timeout=timeout)
-    except (OSError, subprocess.SubprocessError):
-        return False
-    if done.returncode != 0 or done.stdout.strip() != "1":
-        return False
-    try:
-        probe = ("import torch, sys; sys.stdout.write('1' if torch.cuda.is_available() else '0')")
-        gpu = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=timeout)
-        return gpu.returncode == 0 and gpu.stdout.strip() == "1"
-    except (OSError, subprocess.SubprocessError):
-        return False

@@ -37,6 +37,7 @@ from torch import Tensor
 
 from svflash.geometry.mesh import safe_normalize
 from svflash.render.observe import project_points
+from svflash.types import camera_centres
 
 __all__ = ["MatchOptions", "choose_neighbours", "matching_image", "chromatic_axis", "log_chromaticity",
            "window_statistics", "pixel_rays_camera",
@@ -267,7 +268,7 @@ def depth_normals(depth: Tensor, intrinsics: Tensor, world_to_camera: Tensor) ->
     ok[:, [0, -1]] = False
     ok[[0, -1]] = False
     normals = safe_normalize(torch.linalg.cross(dx, dy, dim=-1))
-    centre = -(world_to_camera[:3, :3].T @ world_to_camera[:3, 3])
+    centre = camera_centres(world_to_camera)
     towards = ((centre - points) * normals).sum(-1, keepdim=True)
     normals = torch.where(towards < 0, -normals, normals)
     return torch.where(ok.unsqueeze(-1), normals, torch.zeros_like(normals))

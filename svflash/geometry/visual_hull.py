@@ -1,4 +1,4 @@
-"""The visual hull of object masks: voxel carving, marching cubes, screened Poisson.
+"""The visual hull of object masks: voxel carving and marching cubes.
 
 A point of space is *inside* the hull when it projects inside the object's mask in every
 photo whose image it projects into (photos that do not see it do not carve it), and at
@@ -27,8 +27,9 @@ Pure functions on tensors and arrays:
 - ``estimate_bounds(masks, intrinsics, world_to_camera)`` -> ``(2, 3)`` box around the hull
 - ``remove_small_components(grid, fraction)`` -> ``HullGrid`` without the small pieces
 - ``hull_surface(grid, sigma)`` -> marching-cubes ``(vertices, faces)``, oriented outward
-- ``poisson_refine(vertices, faces, depth, target_vertices, method)`` -> the paper's start mesh
-- ``signed_volume(vertices, faces)``, ``orient_outward(vertices, faces)``
+
+The paper's start mesh from a hull surface is ``svflash.geometry.start_mesh.poisson_refine``;
+mesh utilities (``signed_volume``, ``orient_outward``, ...) are in ``svflash.geometry.mesh``.
 """
 from __future__ import annotations
 
@@ -41,15 +42,13 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from svflash.errors import UserError
-from svflash.geometry.surface import REMESH_METHODS, remesh
+from svflash.geometry.mesh import orient_outward
+from svflash.types import camera_centres
 
 __all__ = ["VisualHullError", "HullGrid", "mask_distance_maps", "estimate_bounds", "carve", "allowed_rejections",
            "tolerant_field", "tolerated_voxels", "check_max_rejections", "MAX_REJECTIONS",
-           "remove_small_components", "hull_surface", "poisson_refine", "poisson_start_mesh", "signed_volume",
-           "orient_outward",
-           "REFINE_METHODS"]
+           "remove_small_components", "hull_surface"]
 
-REFINE_METHODS = REMESH_METHODS
 _BAND_VOXELS = 3.0          # the field is clamped to +-3 voxels (enough for the smoothing)
 _MAX_PAIRS = 1 << 22        # voxel x photo pairs evaluated at once (~4M: ~200 MB of temporaries)
 _FAR = 1e6                  # the signed pixel distance of a mask with no boundary (all True / all False)
@@ -490,8 +489,7 @@ def _centroid_rays(masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor):
     radius = torch.sqrt(torch.maximum((cx - left) ** 2, (right - cx) ** 2)
                         + torch.maximum((cy - top) ** 2, (bottom - cy) ** 2))
     rotation = world_to_camera[:, :3, :3].to(torch.float64)
-    translation = world_to_camera[:, :3, 3].to(torch.float64)
-    centres = -(rotation.transpose(1, 2) @ translation.unsqueeze(-1)).squeeze(-1)
+    centres = camera_centres(world_to_camera.to(torch.float64))
     pixel = torch.stack([cx, cy, torch.ones_like(cx)], dim=-1)
     local = torch.linalg.solve(intrinsics.to(torch.float64), pixel.unsqueeze(-1)).squeeze(-1)
     directions = (rotation.transpose(1, 2) @ local.unsqueeze(-1)).squeeze(-1)
@@ -533,8 +531,7 @@ def _estimate_bounds(projector: _Projector, masks: Tensor, intrinsics: Tensor, w
     box = _initial_box(masks, intrinsics, world_to_camera)
     # the box grows at most to the cameras' bounding box: what lies beyond every camera is
     # a cone seen by few photos, not the object
-    rotation = world_to_camera[:, :3, :3].to(torch.float64).cpu()
-    centres = -(rotation.transpose(1, 2) @ world_to_camera[:, :3, 3].to(torch.float64).cpu().unsqueeze(-1))[..., 0]
+    centres = camera_centres(world_to_camera.to(torch.float64).cpu())
     limit = torch.stack([torch.minimum(centres.min(0).values, box[0]), torch.maximum(centres.max(0).values, box[1])])
     for attempt in range(passes):
         grid = _carve_grid(projector, box, coarse_resolution, hierarchical=False)
@@ -611,18 +608,6 @@ def remove_small_components(grid: HullGrid, fraction: float) -> HullGrid:
     return grid._replace(occupancy=grid.occupancy & kept, field=field)
 
 
-def signed_volume(vertices: np.ndarray, faces: np.ndarray) -> float:
-    """Volume enclosed by a closed triangle mesh (positive when the faces point outward)."""
-    corners = np.asarray(vertices, np.float64)[np.asarray(faces)]
-    return float(np.einsum("ij,ij->i", corners[:, 0], np.cross(corners[:, 1], corners[:, 2])).sum() / 6.0)
-
-
-def orient_outward(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """``faces`` with their winding flipped if the mesh's signed volume is negative."""
-    faces = np.asarray(faces)
-    return faces[:, ::-1].copy() if signed_volume(vertices, faces) < 0 else faces
-
-
 def hull_surface(grid: HullGrid, sigma: float = 0.0, source: str = "field") -> Tuple[np.ndarray, np.ndarray]:
     """Marching cubes of the hull, in world coordinates, faces counter-clockwise from outside.
 
@@ -655,81 +640,4 @@ def hull_surface(grid: HullGrid, sigma: float = 0.0, source: str = "field") -> T
     vertices, faces, _, _ = marching_cubes(volume, level, spacing=(grid.voxel_size,) * 3, allow_degenerate=False)
     vertices = vertices.astype(np.float64) + (grid.origin.numpy() - grid.voxel_size)
     faces = faces.astype(np.int64)
-    return vertices, orient_outward(vertices, faces)
-
-
-def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    corners = vertices[faces]
-    cross = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-    normals = np.zeros_like(vertices)
-    for corner in range(3):
-        np.add.at(normals, faces[:, corner], cross)
-    return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
-
-
-def largest_piece(vertices: np.ndarray, faces: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """The connected piece with the most faces (Poisson can leave small islands)."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    graph = coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(vertices),) * 2)
-    count, labels = connected_components(graph, directed=False)
-    if count <= 1:
-        return vertices, faces
-    face_labels = labels[faces[:, 0]]
-    keep = face_labels == np.bincount(face_labels).argmax()
-    faces = faces[keep]
-    used = np.unique(faces)
-    remap = -np.ones(len(vertices), np.int64)
-    remap[used] = np.arange(len(used))
-    return vertices[used], remap[faces]
-
-
-def poisson_refine(vertices: np.ndarray, faces: np.ndarray, depth: int = 7, target_vertices: int = 40000,
-                   method: str = "isotropic", screening: float = 4.0, iterations: int = 6,
-                   threads: int = 1) -> Tuple[np.ndarray, np.ndarray]:
-    """The paper's start mesh: a coarse screened Poisson surface, refined to the working size.
-
-    Args:
-        vertices, faces: an outward-oriented surface (e.g. ``hull_surface``); its vertices
-            with their area-weighted normals are Poisson's oriented points.
-        depth: Poisson octree depth (0 skips Poisson and refines the input itself).
-        target_vertices: about how many vertices the result should have (0: as Poisson gives).
-        method: ``isotropic`` (pymeshlab explicit isotropic remeshing to the edge length of
-            ``target_vertices``, up or down), ``loop`` / ``midpoint`` (subdivision, only up,
-            levels chosen to come closest to the target), ``none``.
-        screening: Poisson's screening weight (pymeshlab ``pointweight``).
-        threads: Poisson threads (1 keeps the result bit-for-bit reproducible).
-    Returns:
-        float64 vertices and int64 faces of one closed, outward-oriented mesh.
-    """
-    if method not in REFINE_METHODS:
-        raise ValueError(f"method={method!r}; choose one of {', '.join(REFINE_METHODS)}")
-    vertices = np.asarray(vertices, np.float64)
-    faces = np.asarray(faces, np.int64)
-    if depth > 0:
-        return poisson_start_mesh(vertices, _vertex_normals(vertices, faces), depth, target_vertices, method,
-                                  screening, iterations, threads)
-    return _refined(vertices, faces, target_vertices, method, iterations)
-
-
-def poisson_start_mesh(points: np.ndarray, normals: np.ndarray, depth: int = 7, target_vertices: int = 40000,
-                       method: str = "isotropic", screening: float = 4.0, iterations: int = 6,
-                       threads: int = 1) -> Tuple[np.ndarray, np.ndarray]:
-    """METHOD.md's start mesh from oriented points ``(N, 3), (N, 3)`` (a hull's vertices or MVS
-    points): screened Poisson at ``depth``, its largest piece oriented outward, refined to about
-    ``target_vertices`` by ``method`` (as in ``poisson_refine``). Empty faces if Poisson made none."""
-    from svflash.geometry.surface import screened_poisson
-
-    vertices, faces, _ = screened_poisson(points, normals, int(depth), float(screening), threads=int(threads))
-    vertices, faces = largest_piece(vertices, faces)
-    return _refined(vertices, orient_outward(vertices, faces), target_vertices, method, iterations)
-
-
-def _refined(vertices: np.ndarray, faces: np.ndarray, target_vertices: int, method: str,
-             iterations: int) -> Tuple[np.ndarray, np.ndarray]:
-    if method == "none" or target_vertices <= 0 or len(faces) == 0:
-        return vertices, faces
-    vertices, faces = remesh(vertices, faces, target_vertices, method, iterations)
     return vertices, orient_outward(vertices, faces)

@@ -35,19 +35,20 @@ from svflash.io.exif import (
     read_tags,
     relative_exposures,
 )
-from svflash.io.images import IMAGE_SUFFIXES, ImageError, read_image, read_mask
+from svflash.io.images import IMAGE_SUFFIXES, ImageError, read_mask, read_photo
 from svflash.io.radiometry import apply_response, group_brackets, merge_exposures, recover_response
-from svflash.io.raw import RAW_COLOURS, RAW_SUFFIXES, is_raw, read_raw
+from svflash.io.raw import RAW_COLOURS, RAW_SUFFIXES, is_raw
 from svflash.types import Cameras, Capture, Flash
 
 __all__ = ["CaptureError", "CaptureOptions", "CapturePlan", "load_capture", "read_flash", "read_capture_options",
            "list_images", "is_photo_file", "bracket_groups", "plan_capture", "capture_inputs", "photo_problem",
-           "PHOTO_SUFFIXES"]
+           "PHOTO_SUFFIXES", "MASK_SUFFIXES", "response_table", "photo_radiance", "mask_file"]
 
 UNITS = ("m", "cm", "mm", "unit")
 COLOUR_SPACES = ("srgb", "linear")
 PHOTO_SUFFIXES = IMAGE_SUFFIXES + RAW_SUFFIXES
 TAGGED_SUFFIXES = (".jpg", ".jpeg", ".tif", ".tiff") + RAW_SUFFIXES  # formats that carry EXIF
+MASK_SUFFIXES = (".png", ".tif", ".tiff", ".jpg", ".exr")  # a photo's mask: masks/<stem><suffix>, first found
 
 
 class CaptureError(UserError, ValueError):
@@ -397,18 +398,40 @@ def _response_table(plan: CapturePlan) -> Optional[np.ndarray]:
     return table
 
 
+def response_table(plan: CapturePlan) -> Optional[np.ndarray]:
+    """The ``(256, 3)`` response that decodes the plan's 8-bit photos, or None (inverse sRGB /
+    linear): read once per capture and given to ``photo_radiance``."""
+    return _response_table(plan)
+
+
+def photo_radiance(plan: CapturePlan, name: str, response: Optional[np.ndarray] = None):
+    """One photo of ``plan`` (``name``: a key of ``plan.groups``; a bracket merged) as
+    ``load_capture`` reads it: linear radiance ``(H, W, 3)`` divided by its exposure, and its
+    confidence ``(H, W)`` (0 = clipped). ``response``: ``response_table(plan)``."""
+    try:
+        return _load_photo(plan.groups[name], plan.options, plan.exposures, response)
+    except ImageError as error:
+        raise CaptureError(str(error)) from error
+
+
+def mask_file(plan: CapturePlan, name: str, masks_dir: Optional[Path] = None) -> Optional[Path]:
+    """The mask file ``load_capture`` reads for photo ``name`` from ``masks_dir`` (default
+    ``DIR/masks``): None without that folder; a ``CaptureError`` when the folder lacks it."""
+    members = plan.groups[name]
+    group = next((g for g, files in plan.options.brackets.items() if files and files[0] == members[0].name), None) \
+        if isinstance(plan.options.brackets, dict) else None
+    return _mask_path(plan.root / "masks" if masks_dir is None else Path(masks_dir), members[0], group)
+
+
 def _read_file(path: Path, options: CaptureOptions, response: Optional[np.ndarray]):
     """One file as linear ``(H, W, 3)`` plus its known-saturated ``(H, W)`` mask (None if unknown)."""
-    if is_raw(path):
-        raw = read_raw(path, options.raw_white_balance, options.raw_colour)
-        return raw.image, raw.saturated
-    if response is not None and _is_eight_bit(path):
+    if response is not None and _is_eight_bit(path):   # never a RAW file (JPEG, 8-bit PNG)
         from svflash.io.images import read_raster
         codes, _ = read_raster(path)
         if codes.shape[-1] == 1:
             codes = np.repeat(codes, 3, axis=-1)
         return apply_response(codes, response), codes.max(-1) >= round(255 * options.saturation)
-    return read_image(path, options.colour_space), None
+    return read_photo(path, options.colour_space, options.raw_white_balance, options.raw_colour)
 
 
 def _load_photo(members: List[Path], options: CaptureOptions, exposures: Dict[str, float],
@@ -595,7 +618,7 @@ def _mask_path(masks_dir: Path, photo: Path, group: Optional[str] = None) -> Opt
     if not masks_dir.is_dir():
         return None
     for stem in [photo.stem] + ([group] if group else []):
-        for suffix in (".png", ".tif", ".tiff", ".jpg", ".exr"):
+        for suffix in MASK_SUFFIXES:
             candidate = masks_dir / f"{stem}{suffix}"
             if candidate.is_file():
                 return candidate

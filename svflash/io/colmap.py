@@ -10,7 +10,8 @@ import numpy as np
 
 from svflash.errors import UserError
 
-__all__ = ["ColmapError", "CameraPose", "read_model", "write_model", "find_model_dir", "check_binary_model"]
+__all__ = ["ColmapError", "CameraPose", "read_model", "read_points", "write_model", "find_model_dir",
+           "check_binary_model"]
 
 PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
 DISTORTED_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
@@ -190,17 +191,22 @@ def check_binary_model(model_dir: Path) -> None:
         stream.finish()
 
 
-def read_model(model_dir: str | Path) -> Dict[str, CameraPose]:
-    """Registered images of a COLMAP model (text or binary) by image name."""
+def _read_reconstruction(model_dir: Path):
+    """``pycolmap.Reconstruction`` of a COLMAP model folder (text or binary), checked first."""
     import pycolmap
 
-    model_dir = Path(model_dir)
     check_binary_model(model_dir)
     try:
-        reconstruction = pycolmap.Reconstruction(str(model_dir))
+        return pycolmap.Reconstruction(str(model_dir))
     except Exception as error:
         raise ColmapError(f"{model_dir}: not a readable COLMAP model ({error}); "
                           "it needs cameras, images and points3D as .txt or .bin") from error
+
+
+def read_model(model_dir: str | Path) -> Dict[str, CameraPose]:
+    """Registered images of a COLMAP model (text or binary) by image name."""
+    model_dir = Path(model_dir)
+    reconstruction = _read_reconstruction(model_dir)
     poses = {}
     for image in reconstruction.images.values():
         if hasattr(image, "has_pose") and not image.has_pose:
@@ -214,6 +220,13 @@ def read_model(model_dir: str | Path) -> Dict[str, CameraPose]:
         poses[image.name] = CameraPose(_intrinsics(camera, model_dir, image.name), world_to_camera,
                                        int(camera.width), int(camera.height))
     return poses
+
+
+def read_points(model_dir: str | Path) -> np.ndarray:
+    """The sparse points ``(N, 3)`` float64 of a COLMAP model (text or binary), world frame."""
+    reconstruction = _read_reconstruction(Path(model_dir))
+    points = [point.xyz for point in reconstruction.points3D.values()]
+    return np.asarray(points, dtype=np.float64).reshape(-1, 3)
 
 
 def write_model(model_dir: str | Path, names: Sequence[str], intrinsics: np.ndarray,

@@ -1,19 +1,22 @@
 """Reading and writing images as linear float arrays ``(H, W, C)``.
 
 EXR through OpenEXR (linear by definition); PNG, TIFF and JPEG through OpenCV (8 and
-16 bit), decoded from sRGB or taken as linear according to ``colour_space``.
+16 bit), decoded from sRGB or taken as linear according to ``colour_space``; camera RAW files
+through ``svflash.io.raw.read_raw``. ``read_photo`` is the one reader of a photo (and of its
+saturation, which a RAW file gives); ``read_image`` is it without the saturation.
 """
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Optional, Sequence
 
 import numpy as np
 
 from svflash.errors import UserError
 from svflash.io.outputs import atomic_path
 
-__all__ = ["ImageError", "IMAGE_SUFFIXES", "read_image", "read_raster", "write_exr", "write_png", "encode_png",
-           "srgb_to_linear", "linear_to_srgb", "read_mask"]
+__all__ = ["ImageError", "IMAGE_SUFFIXES", "read_image", "read_photo", "read_raster", "write_exr", "write_png",
+           "encode_png", "srgb_to_linear", "linear_to_srgb", "read_mask"]
 
 IMAGE_SUFFIXES = (".exr", ".png", ".tif", ".tiff", ".jpg", ".jpeg")
 
@@ -80,20 +83,37 @@ def read_raster(path: str | Path) -> tuple[np.ndarray, float]:
 
 
 def read_image(path: str | Path, colour_space: str = "srgb") -> np.ndarray:
-    """Read ``path`` as linear float32 ``(H, W, C)``.
+    """Read ``path`` as linear float32 ``(H, W, C)`` (:func:`read_photo` without the saturation).
 
     Args:
         colour_space: ``"srgb"`` or ``"linear"``; ignored for EXR (always linear), float
             TIFFs and camera RAW files (read linearly by ``svflash.io.raw``, camera colour
             and white balance).
     """
+    return read_photo(path, colour_space)[0]
+
+
+def read_photo(path: str | Path, colour_space: str = "srgb", white_balance: Optional[Sequence[float]] = None,
+               raw_colour: str = "camera") -> tuple[np.ndarray, Optional[np.ndarray]]:
+    """Read ``path`` as linear float32 ``(H, W, C)`` and its known-saturated ``(H, W)`` bool mask
+    (None when the file does not tell): the one way a photo is read, camera RAW files included.
+
+    Args:
+        colour_space: ``"srgb"`` or ``"linear"``; ignored for EXR (always linear), float
+            TIFFs and camera RAW files.
+        white_balance, raw_colour: of a camera RAW file (``svflash.io.raw.read_raw``: None for
+            the camera's as-shot white balance; ``"camera"`` RGB or ``"srgb"``), which comes
+            with its saturation mask.
+    """
+    from svflash.io.raw import is_raw, read_raw
+
     path = Path(path)
     if not path.is_file():
         raise ImageError(f"{path}: no such file")
+    if is_raw(path):
+        photo = read_raw(path, white_balance, raw_colour)
+        return photo.image, photo.saturated
     suffix = path.suffix.lower()
-    from svflash.io.raw import RAW_SUFFIXES, read_raw
-    if suffix in RAW_SUFFIXES:
-        return read_raw(path).image
     if suffix not in IMAGE_SUFFIXES:
         raise ImageError(f"{path}: unsupported image type {suffix!r}; use one of {', '.join(IMAGE_SUFFIXES)}")
     try:
@@ -114,17 +134,28 @@ def read_image(path: str | Path, colour_space: str = "srgb") -> np.ndarray:
         raise ImageError(f"{path}: {bad} pixels are NaN or infinite; repair or re-export the image")
     if image.shape[-1] == 1:
         image = np.repeat(image, 3, axis=-1)
-    return image
+    return image, None
 
 
 def read_mask(path: str | Path) -> np.ndarray:
-    """Read a mask image as bool ``(H, W)`` (nonzero = object)."""
+    """Read a mask image as bool ``(H, W)`` (nonzero = object).
+
+    A grey or colour image: nonzero in any channel is object. An image with an alpha channel
+    (RGBA or grey + alpha PNG/TIFF, as cut-out tools write them): its alpha is the mask (nonzero =
+    object), unless the alpha is opaque everywhere, which says nothing: then its colour is, as for
+    an image without alpha.
+    """
     import cv2
 
     path = Path(path)
     data = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.suffix.lower() != ".exr" else _read_exr(path)
     if data is None:
         raise ImageError(f"{path}: mask is not a readable image; write it as an 8-bit PNG (nonzero = object)")
+    if data.ndim == 3 and data.shape[-1] in (2, 4):  # OpenCV: grey + alpha, BGRA; alpha last
+        alpha = data[..., -1]
+        if (alpha < np.iinfo(alpha.dtype).max if np.issubdtype(alpha.dtype, np.integer) else alpha < 1.0).any():
+            return alpha > 0
+        data = data[..., :-1]
     if data.ndim == 3:
         data = data.max(axis=-1)
     return data > 0

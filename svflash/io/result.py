@@ -174,10 +174,11 @@ def save_result(directory: str | Path, state: State) -> None:
     directory = Path(directory)
     save_mesh(directory / "mesh.ply", state.vertices, state.faces, state.normals, state.weights)
     if state.basis is not None:
-        options = state.brdf_model
-        document = basis_document(state.basis, options.get("fresnel", "constant"), options.get("ior", 1.5),
-                                  options.get("cutoff_degrees", 60.0))
-        document.update({key: MODEL_KEYS[key](options[key]) for key in MODEL_KEYS if key in options})
+        from svflash.brdf import BrdfModel
+
+        model = BrdfModel.of(state)
+        document = basis_document(state.basis, model.fresnel, model.ior, model.cutoff_degrees)
+        document.update(model.as_dict([key for key in MODEL_KEYS if key in state.brdf_model]))
         write_basis_document(directory / "basis.json", document)
 
 

@@ -250,7 +250,7 @@ def observe(capture: Capture, vertices: Tensor, faces: Tensor, options: Visibili
                                                 world_to_camera, centres[k], edge_length, options)
     observations = _pack_observations(capture, vertices, normals, visibility)
     if options.flash_shadows and len(observations):
-        from svflash.render.relight import ShadowCaster
+        from svflash.render.shadows import ShadowCaster
 
         lit = ShadowCaster(vertices, faces).visible(vertices[observations.vertex], normals[observations.vertex],
                                                     observations.light, observations.light_distance)

@@ -13,10 +13,11 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from svflash.brdf.options import BrdfModel
 from svflash.geometry.mesh import safe_normalize
-from svflash.types import Capture, State
+from svflash.types import Capture, State, camera_centres
 
-__all__ = ["PointLight", "BrdfOptions", "SurfacePoints", "pixel_rays", "ray_triangle_barycentrics",
+__all__ = ["PointLight", "SurfacePoints", "pixel_rays", "ray_triangle_barycentrics",
            "visible_surface", "point_light_rays", "shade_direct", "supersampled_camera", "box_downsample",
            "check_supersample", "render_view", "render_capture_views", "photometric_error"]
 
@@ -28,31 +29,6 @@ class PointLight:
     intensity: Tensor
 
 
-@dataclass(frozen=True)
-class BrdfOptions:
-    """Model options passed to ``svflash.brdf`` (the NDF cut-off, the Fresnel variant and the
-    diffuse term's angular shape ``retro``, see ``svflash.brdf.diffuse_factor``)."""
-    fresnel: str = "constant"
-    ior: float = 1.5
-    cutoff_degrees: float = 60.0
-    retro: tuple = (0.0, 0.0)
-
-    def as_kwargs(self) -> dict:
-        import math
-        return {"fresnel": self.fresnel, "ior": self.ior, "cutoff": math.radians(self.cutoff_degrees),
-                "retro": tuple(self.retro)}
-
-    @classmethod
-    def of(cls, brdf_model: dict) -> "BrdfOptions":
-        """The rendering options of a state's ``brdf_model`` (which may also hold fitting
-        options such as ``weights`` and ``diffuse_bases``, irrelevant to rendering)."""
-        names = {"fresnel", "ior", "cutoff_degrees", "retro"}
-        options = {key: value for key, value in brdf_model.items() if key in names}
-        if "retro" in options:
-            options["retro"] = tuple(float(v) for v in options["retro"])
-        return cls(**options)
-
-
 def pixel_rays(pixels: Tensor, intrinsics: Tensor, world_to_camera: Tensor) -> tuple[Tensor, Tensor]:
     """World-space rays through pixel positions.
 
@@ -61,11 +37,11 @@ def pixel_rays(pixels: Tensor, intrinsics: Tensor, world_to_camera: Tensor) -> t
     Returns:
         origin ``(3,)`` (the camera centre) and unit directions ``(N, 3)``.
     """
-    rotation, translation = world_to_camera[:3, :3], world_to_camera[:3, 3]
+    rotation = world_to_camera[:3, :3]
     ones = torch.ones_like(pixels[:, :1])
     camera_dirs = torch.cat([pixels, ones], dim=-1) @ torch.linalg.inv(intrinsics).T
     directions = safe_normalize(camera_dirs @ rotation)  # R^T d, row form
-    origin = -(rotation.T @ translation)
+    origin = camera_centres(world_to_camera)
     return origin, directions
 
 
@@ -172,7 +148,7 @@ def point_light_rays(light: PointLight, points: Tensor) -> tuple[Tensor, Tensor,
 
 
 def shade_direct(state: State, surface: "SurfacePoints", direction: Tensor, distance: Optional[Tensor],
-                 irradiance: Tensor, brdf: BrdfOptions, shadows=None) -> Tensor:
+                 irradiance: Tensor, brdf: BrdfModel, shadows=None) -> Tensor:
     """``(N, C)`` radiance of the surface points toward their view under light arriving from
     ``direction`` ``(N, 3)`` with ``irradiance`` ``(N, C)``; ``shadows`` (a
     ``relight.ShadowCaster``, or None for none) zeroes it where the mesh blocks the ray up to
@@ -186,10 +162,10 @@ def shade_direct(state: State, surface: "SurfacePoints", direction: Tensor, dist
         seen = shadows.visible(surface.points, geometric, direction, distance)
         irradiance = irradiance * seen.unsqueeze(-1).to(irradiance)
     return shade(state.basis, surface.weights(state), direction, surface.view, surface.normals(state), irradiance,
-                 **brdf.as_kwargs())
+                 **brdf.brdf_kwargs())
 
 
-def _shade_points(state: State, surface: "SurfacePoints", light: PointLight, brdf: BrdfOptions,
+def _shade_points(state: State, surface: "SurfacePoints", light: PointLight, brdf: BrdfModel,
                   shadows=None) -> Tensor:
     """``(N, C)`` radiance of the surface points toward their view under one point light."""
     return shade_direct(state, surface, *point_light_rays(light, surface.points), brdf, shadows)
@@ -225,10 +201,10 @@ def check_supersample(supersample: int, width: int, height: int, rasterizer) -> 
 
 
 def render_view(state: State, intrinsics: Tensor, world_to_camera: Tensor, width: int, height: int,
-                light: PointLight, brdf: Optional[BrdfOptions] = None, rasterizer=None,
+                light: PointLight, brdf: Optional[BrdfModel] = None, rasterizer=None,
                 chunk: int = 1 << 18, supersample: int = 1, shadows=None) -> tuple[Tensor, Tensor]:
-    """Render one view of ``state`` lit by ``light`` (BRDF options: ``state.brdf_model``
-    unless ``brdf`` is given).
+    """Render one view of ``state`` lit by ``light`` (BRDF options: ``BrdfModel.of(state)``, its
+    ``brdf_model``, unless ``brdf`` is given).
 
     ``shadows``: a ``svflash.render.relight.ShadowCaster`` of the mesh (the light's shadow
     rays, one a pixel), or None to render unshadowed (as the photos' model does).
@@ -243,7 +219,7 @@ def render_view(state: State, intrinsics: Tensor, world_to_camera: Tensor, width
     if state.basis is None or state.weights is None:
         raise ValueError("cannot render a state without basis BRDFs and weights; run the brdf and weights stages")
     check_supersample(supersample, width, height, rasterizer)
-    brdf = BrdfOptions.of(state.brdf_model) if brdf is None else brdf
+    brdf = BrdfModel.of(state) if brdf is None else brdf
     fine, fine_width, fine_height = supersampled_camera(intrinsics, width, height, supersample)
     surface, covered = visible_surface(state, fine, world_to_camera, fine_width, fine_height, rasterizer, chunk)
     channels = state.basis.shape[1]
@@ -264,7 +240,7 @@ def flash_light(capture: Capture, index: int) -> PointLight:
 
 
 def render_capture_views(state: State, capture: Capture, indices: Optional[Iterable[int]] = None,
-                         brdf: Optional[BrdfOptions] = None, progress: bool = False):
+                         brdf: Optional[BrdfModel] = None, progress: bool = False):
     """Yield ``(index, radiance (C, H, W), coverage (H, W))`` for photos of ``capture`` lit by their
     flash, one sample per pixel (as ``svflash synth`` renders its photos; the pipeline's RMSE)."""
     from svflash.progress import progress_bar
@@ -279,7 +255,7 @@ def render_capture_views(state: State, capture: Capture, indices: Optional[Itera
             yield k, image, covered
 
 
-def photometric_error(state: State, capture: Capture, which: Tensor, brdf: Optional[BrdfOptions] = None,
+def photometric_error(state: State, capture: Capture, which: Tensor, brdf: Optional[BrdfModel] = None,
                       progress: bool = False) -> Dict[str, float]:
     """RMSE and PSNR of renders against photos where bool ``which`` ``(K,)`` is True.
 

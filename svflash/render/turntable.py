@@ -26,7 +26,7 @@ def orbit_poses(vertices: Tensor, count: int, resolution: int, elevation_deg: fl
     Returns:
         intrinsics ``(count, 3, 3)`` and OpenCV world-to-camera ``(count, 4, 4)`` (float64).
     """
-    from svflash.render.relight import envmap_frame
+    from svflash.render.envmap import envmap_frame
     from svflash.synth import look_at
 
     points = vertices.detach().cpu().double().numpy()

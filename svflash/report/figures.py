@@ -152,10 +152,9 @@ def basis_spheres(basis: Tensor, model: dict, size: int = 96, light_degrees: flo
     Returns:
         ``(B, size, size, C)`` linear radiance (0 off the sphere).
     """
-    from svflash.brdf import shade
-    from svflash.render.shade import BrdfOptions
+    from svflash.brdf import BrdfModel, shade
 
-    options = BrdfOptions.of(model)
+    options = BrdfModel.from_dict(model)
     basis = basis.to(torch.float64)
     normals, disk = sphere_geometry(size)
     angle = math.radians(light_degrees)
@@ -167,7 +166,7 @@ def basis_spheres(basis: Tensor, model: dict, size: int = 96, light_degrees: flo
     for b in range(count):
         weights = torch.zeros(len(normals), count, dtype=torch.float64)
         weights[:, b] = 1.0
-        images[b][disk] = shade(basis, weights, light, view, normals, irradiance, **options.as_kwargs())
+        images[b][disk] = shade(basis, weights, light, view, normals, irradiance, **options.brdf_kwargs())
     return images.numpy()
 
 
@@ -181,9 +180,11 @@ def basis_figure(basis: Tensor, model: dict, size: int = 96, light_degrees: floa
         the figure: one (sphere, lobe) pair per basis, two pairs a row beyond three bases,
         at most ``svflash.report.html.PAGE_WIDTH_PX`` wide at ``DPI`` (the page does not shrink it).
     """
+    from svflash.brdf import BrdfModel
     from svflash.brdf.ndf import node_angles
 
     plt = _pyplot()
+    cutoff_degrees = BrdfModel.from_dict(model).cutoff_degrees
     spheres = basis_spheres(basis, model, size, light_degrees)
     disk = spheres.sum(-1) > 0
     scale = exposure_for(spheres.reshape(-1, *spheres.shape[2:]), disk.reshape(-1, *disk.shape[2:]), 98.0)
@@ -205,7 +206,7 @@ def basis_figure(basis: Tensor, model: dict, size: int = 96, light_degrees: floa
         ndf_axis.set_axis_on()
         for c in range(specular.shape[1]):
             ndf_axis.plot(angles, specular[b, c], color=colours[c % 3], label="rgb"[c] if c < 3 else str(c))
-        ndf_axis.set_xlim(0, model.get("cutoff_degrees", 60.0) * 1.05)
+        ndf_axis.set_xlim(0, cutoff_degrees * 1.05)
         ndf_axis.set_ylabel(with_unit("ρs·F·D", PER_STERADIAN), fontsize=TEXT_PT)
         ndf_axis.set_xlabel(with_unit("θh", DEGREES), fontsize=TEXT_PT)
         ndf_axis.tick_params(labelsize=TEXT_PT)

@@ -148,11 +148,12 @@ def _curves_section(metrics: dict, units: str):
 
 
 def _basis_section(state):
+    from svflash.brdf import BrdfModel
     from svflash.report.figures import basis_figure, figure_png
     from svflash.report.html import Section, image_tag, paragraph, table_html
     from svflash.report.units import NUMBER, PER_STERADIAN, RELATIVE, with_unit
 
-    model = dict(state.brdf_model)
+    model = BrdfModel.of(state)
     diffuse = state.basis[:, :, 0].cpu().numpy()
     peak = state.basis[:, :, 1:].amax(-1).cpu().numpy()
     rows = [[b] + diffuse[b].tolist() + peak[b].tolist() for b in range(state.basis.shape[0])]
@@ -161,9 +162,9 @@ def _basis_section(state):
         tuple(with_unit(f"max ρs·F·D {c}", PER_STERADIAN) for c in channels)
     body = paragraph(f"Each basis BRDF alone on a sphere lit by a light co-located with the camera "
                      f"(one exposure for all), and its tabulated specular lobe over θh; "
-                     f"fresnel={model.get('fresnel', 'constant')}, cut-off {model.get('cutoff_degrees', 60.0)}°.")
+                     f"fresnel={model.fresnel}, cut-off {model.cutoff_degrees}°.")
     body += table_html(header, rows, "basis-table")
-    body += image_tag(figure_png(basis_figure(state.basis, model)), "basis BRDFs on spheres and their NDFs")
+    body += image_tag(figure_png(basis_figure(state.basis, state.brdf_model)), "basis BRDFs on spheres and their NDFs")
     return Section("basis", "Basis BRDFs", body)
 
 

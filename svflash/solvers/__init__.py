@@ -4,10 +4,13 @@
 - ``fista``: accelerated projected gradient with adaptive restart for ``1/2 x^T A x - b^T x``;
 - ``active_set``: an exact batched active-set method for many small simplex QPs (the
   default solver of the basis weights);
-- ``least_squares``: the reflectance problems (basis weights, basis BRDFs) and the
-  normal-equation builders.
+- ``normal_equations``: the Gram form of weighted least squares (padded, ragged and sparse rows);
+- ``face_polish``: exact minimisers on the face of an iterate and active-set refinement (the
+  solvers' polish step);
+- ``least_squares``: the reflectance problems (basis weights, basis BRDFs).
 """
 from .active_set import ActiveSetResult, simplex_active_set, simplex_kkt_residual
+from .face_polish import basis_face_groups, polish_orthant_face, polish_simplex_face, refine_basis_active_set
 from .fista import (
                     QuadraticProgramResult,
                     accelerated_projected_gradient,
@@ -17,21 +20,19 @@ from .fista import (
                     quadratic_objective,
 )
 from .least_squares import (
-                    NormalEquations,
-                    accumulate_normal_equations,
-                    basis_face_groups,
                     basis_least_squares,
                     least_squares_objective,
                     nonnegative_least_squares,
                     partial_simplex_kkt_residual,
                     partial_simplex_quadratic_program,
-                    polish_orthant_face,
-                    polish_simplex_face,
-                    ragged_normal_equations,
                     ragged_simplex_least_squares,
-                    refine_basis_active_set,
                     simplex_least_squares,
                     simplex_quadratic_program,
+)
+from .normal_equations import (
+                    NormalEquations,
+                    accumulate_normal_equations,
+                    ragged_normal_equations,
                     weighted_normal_equations,
 )
 from .projections import (

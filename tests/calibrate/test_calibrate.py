@@ -161,7 +161,7 @@ def test_errors_name_the_file_and_the_fix(tmp_path, capsys):
 
 
 def test_ball_not_found_is_reported(photos, tmp_path):
-    from svflash.calibrate.command import estimate_flash
+    from svflash.calibrate.flash import estimate_flash
 
     intrinsics = pinhole(opencv_truth())
     board_only = list_photos(str(photos / "board"), "balls")[:1]

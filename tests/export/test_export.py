@@ -152,7 +152,7 @@ def test_obj_uvs_are_the_glb_uvs_flipped(scene):
 
 
 def test_gltf_validator_finds_no_errors(scene, tmp_path):
-    from svflash.export.command import export_result
+    from svflash.export.writer import export_result
 
     schlick = tmp_path / "schlick"
     state, _ = load_result(scene["result"], dtype=torch.float64)
@@ -171,8 +171,8 @@ def test_gltf_validator_finds_no_errors(scene, tmp_path):
 def render_svflash(state, intrinsics, world_to_camera, light, shadows=False):
     """svflash's render ``(H, W, 3)`` and coverage; ``shadows``: the light's shadows too (as Cycles
     renders them; three.js, without a shadow map, does not)."""
-    from svflash.render.relight import ShadowCaster
     from svflash.render.shade import render_view
+    from svflash.render.shadows import ShadowCaster
 
     caster = ShadowCaster(state.vertices, state.faces) if shadows else None
     image, covered = render_view(state, intrinsics, world_to_camera, RENDER_SIZE, RENDER_SIZE, light, shadows=caster)

@@ -10,9 +10,9 @@ from scipy.optimize import minimize_scalar
 
 from svflash.brdf.ndf import beckmann_ndf, ggx_ndf, make_basis, tabulate_ndf
 from svflash.export.pbr import (
-    fit_basis,
     fit_lobes,
     fit_vertices,
+    ggx_fits_of_basis,
     gltf_parameters,
     linear_blend_error,
     lobe_quadrature,
@@ -33,7 +33,7 @@ def ggx_basis(alphas, specular, diffuse=0.3, num_bins=90):
 def test_fit_recovers_the_ggx_parameters_of_a_ggx_table():
     alphas = [0.03, 0.12, 0.3, 0.45]
     specular = [[0.1, 0.2, 0.3], [0.05, 0.05, 0.05], [0.4, 0.2, 0.1], [0.3, 0.3, 0.3]]
-    fits = fit_basis(ggx_basis(alphas, specular), CUTOFF)
+    fits = ggx_fits_of_basis(ggx_basis(alphas, specular), CUTOFF)
     for fit, alpha, colour in zip(fits, alphas, specular):
         assert fit.alpha == pytest.approx(alpha, rel=0.01)
         np.testing.assert_allclose(fit.colour, colour, rtol=0.01)
@@ -77,7 +77,7 @@ def test_vertex_fits_agree_with_basis_fits_and_beat_the_linear_blend():
     weights = np.random.default_rng(0).dirichlet(np.ones(3), size=300)
     weights[:3] = np.eye(3)
     alpha, colour, error = fit_vertices(basis, weights, CUTOFF)
-    fits = fit_basis(basis, CUTOFF)
+    fits = ggx_fits_of_basis(basis, CUTOFF)
     for b, fit in enumerate(fits):
         assert alpha[b] == pytest.approx(fit.alpha, rel=0.01)
         np.testing.assert_allclose(colour[b], fit.colour, rtol=0.01)

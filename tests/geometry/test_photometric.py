@@ -52,14 +52,15 @@ def test_best_offset_is_the_parabola_minimum():
 def displaced(textured_sphere, shift: float = 0.0015):
     """The sphere's vertices pushed ``shift`` outward, observed: (capture, truth, normals, moved
     state, row weights, 13 candidate offsets over +-3 mm, patch spacing)."""
-    from svflash.reflectance import ModelOptions, reflectance_rows
+    from svflash.brdf import BrdfModel
+    from svflash.reflectance import reflectance_rows
     from svflash.registry import get_stage
 
     capture, truth = textured_sphere
     normals = truth.geometric_normals()
     moved = truth.replace(vertices=truth.vertices + shift * normals)
     moved = get_stage("observe", "pyrender")({"flash_shadows": False})(capture, moved)
-    rows = reflectance_rows(moved.observations, normals, ModelOptions(diffuse_bases=3))
+    rows = reflectance_rows(moved.observations, normals, BrdfModel(diffuse_bases=3))
     offsets = torch.linspace(-0.003, 0.003, 13, dtype=torch.float64)
     spacing = 0.3 / float(capture.cameras.intrinsics[0, 0, 0])
     return capture, truth, normals, moved, rows.weight, offsets, spacing

@@ -1,4 +1,5 @@
-"""svflash.geometry.sfm (pycolmap SfM on CPU) and init=colmap on a textured synthetic scene."""
+"""svflash.geometry.sfm (pycolmap SfM on CPU), its undistortion, similarity, poses and CUDA probe
+modules, and init=colmap on a textured synthetic scene."""
 from __future__ import annotations
 
 import math
@@ -12,6 +13,10 @@ import torch
 import svflash_plugins.init_colmap as plugin  # registers init=colmap
 from svflash.errors import UserError
 from svflash.geometry import sfm
+from svflash.geometry.cuda_probe import cuda_mvs_available
+from svflash.geometry.poses import ensure_poses
+from svflash.geometry.similarity import scale_to_camera_distance, similarity_transform
+from svflash.geometry.undistort import undistort_to_pinhole
 from svflash.synth import orbit_cameras
 
 COUNT, RESOLUTION, DISTANCE, FOV = 40, 256, 0.35, 30.0
@@ -72,7 +77,7 @@ def test_registers_and_recovers_poses(scene, sfm_result):
     index = [int(name[5:8]) for name in result["registered"]]
     true_centres = cameras.centres.numpy()[index]
     recovered = np.stack([poses[n].centre for n in result["registered"]])
-    scale, rotation, shift = sfm.similarity_transform(recovered, true_centres)
+    scale, rotation, shift = similarity_transform(recovered, true_centres)
     aligned = scale * recovered @ rotation.T + shift
     residual = np.linalg.norm(aligned - true_centres, axis=1)
     print(f"registered {len(poses)}/{COUNT}, centre residual RMS {np.sqrt((residual ** 2).mean()) / DISTANCE:.2%} "
@@ -92,15 +97,15 @@ def test_scale_to_camera_distance_gives_capture_units(scene, sfm_result, tmp_pat
     _, cameras = scene
     model = tmp_path / "model"
     shutil.copytree(sfm_result["model_dir"], model)
-    factor = sfm.scale_to_camera_distance(model, DISTANCE)
+    factor = scale_to_camera_distance(model, DISTANCE)
     poses = read_model(model)
     names = sorted(poses)
     recovered = np.stack([poses[n].centre for n in names])
     true_centres = cameras.centres.numpy()[[int(n[5:8]) for n in names]]
-    scale, _, _ = sfm.similarity_transform(recovered, true_centres)
+    scale, _, _ = similarity_transform(recovered, true_centres)
     assert factor > 0 and abs(scale - 1.0) < 0.02, (factor, scale)
     with pytest.raises(UserError, match="camera_distance"):
-        sfm.scale_to_camera_distance(model, 0.0)
+        scale_to_camera_distance(model, 0.0)
 
 
 def test_known_intrinsics_stay_fixed(scene, tmp_path):
@@ -121,7 +126,7 @@ def test_known_intrinsics_stay_fixed(scene, tmp_path):
     names = sorted(poses)
     recovered = np.stack([poses[n].centre for n in names])
     true_centres = cameras.centres.numpy()[[int(n[5:8]) for n in names]]
-    scale, rotation, shift = sfm.similarity_transform(recovered, true_centres)
+    scale, rotation, shift = similarity_transform(recovered, true_centres)
     residual = np.linalg.norm(scale * recovered @ rotation.T + shift - true_centres, axis=1)
     assert np.sqrt((residual ** 2).mean()) < 0.02 * DISTANCE
 
@@ -163,7 +168,7 @@ def test_noise_images_are_unregistered_and_left_out(scene, tmp_path):
     for name in ("noise_a.png", "noise_b.png"):
         write_png(capture / "images" / name, rng.uniform(size=(RESOLUTION, RESOLUTION, 3)), srgb=False)
     report = {}
-    out = sfm.ensure_poses(capture, tmp_path / "output", progress=False, report=report)
+    out = ensure_poses(capture, tmp_path / "output", progress=False, report=report)
     assert set(report["unregistered"]) >= {"noise_a.png", "noise_b.png"}
     assert report["sfm_registered"] >= 22 and report["sfm_registered"] + report["sfm_unregistered"] == 26
     linked = sorted(p.name for p in (out / "images").iterdir())
@@ -171,7 +176,7 @@ def test_noise_images_are_unregistered_and_left_out(scene, tmp_path):
     loaded = load_capture(out, progress=False)
     assert len(loaded) == report["sfm_registered"]
     # a capture with its own model is returned as is
-    assert sfm.ensure_poses(out, tmp_path / "other", progress=False) == out
+    assert ensure_poses(out, tmp_path / "other", progress=False) == out
 
 
 def test_too_few_photos_error(scene, tmp_path):
@@ -181,7 +186,7 @@ def test_too_few_photos_error(scene, tmp_path):
     for name in ("view_000.png", "view_001.png"):
         shutil.copy(root / "images" / name, capture / "images" / name)
     with pytest.raises(UserError, match=r"SfM registered [0-2] of 2 photos.*add more overlapping photos \(60\+"):
-        sfm.ensure_poses(capture, tmp_path / "output", progress=False)
+        ensure_poses(capture, tmp_path / "output", progress=False)
 
 
 def test_undistort_to_pinhole(tmp_path):
@@ -207,7 +212,7 @@ def test_undistort_to_pinhole(tmp_path):
     picture[..., 0] = np.exp(-((u - distorted[0]) ** 2 + (v - distorted[1]) ** 2) / 4.0) * 5.0  # HDR > 1
     (tmp_path / "images").mkdir()
     write_exr(tmp_path / "images" / "photo.exr", picture)
-    result = sfm.undistort_to_pinhole(tmp_path / "model", tmp_path / "images", tmp_path / "out")
+    result = undistort_to_pinhole(tmp_path / "model", tmp_path / "images", tmp_path / "out")
     assert result["cameras_undistorted"] == 1
     new = pycolmap.Reconstruction(result["model_dir"])
     pinhole = new.cameras[1]
@@ -220,7 +225,7 @@ def test_undistort_to_pinhole(tmp_path):
 
 
 def test_cuda_mvs_probe_is_a_bool():
-    value = sfm.cuda_mvs_available()
+    value = cuda_mvs_available()
     assert isinstance(value, bool)
 
 

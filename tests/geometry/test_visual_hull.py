@@ -12,6 +12,8 @@ import trimesh
 import svflash_plugins.init_visual_hull as plugin  # registers init=visual_hull
 from svflash.errors import UserError
 from svflash.geometry import visual_hull as vh
+from svflash.geometry.mesh import orient_outward, signed_volume
+from svflash.geometry.start_mesh import poisson_refine
 from svflash.render.rasterize import Rasterizer
 from svflash.synth import load_synth_mesh, look_at, orbit_cameras
 from svflash.types import Cameras
@@ -241,7 +243,7 @@ def test_sphere_surface_contains_the_sphere_is_close_and_points_outward(sphere_v
     grid, vertices, faces = sphere_hull
     hull = trimesh.Trimesh(vertices, faces, process=False)
     assert hull.is_watertight and hull.euler_number == 2
-    assert vh.signed_volume(vertices, faces) > 0
+    assert signed_volume(vertices, faces) > 0
     corners = vertices[faces]
     normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])   # tiny faces too
     outward = np.einsum("ij,ij->i", normals, corners.mean(1) - vertices.mean(0))
@@ -261,11 +263,11 @@ def test_sphere_surface_contains_the_sphere_is_close_and_points_outward(sphere_v
 def test_occupancy_surface_and_orientation_fix(sphere_hull):
     grid, _, _ = sphere_hull
     vertices, faces = vh.hull_surface(grid, sigma=0.0, source="occupancy")
-    assert vh.signed_volume(vertices, faces) > 0
+    assert signed_volume(vertices, faces) > 0
     assert np.abs(np.linalg.norm(vertices, axis=1) - RADIUS).mean() < 0.05 * RADIUS
     flipped = faces[:, ::-1]
-    assert vh.signed_volume(vertices, flipped) < 0
-    assert np.array_equal(vh.orient_outward(vertices, flipped), faces)
+    assert signed_volume(vertices, flipped) < 0
+    assert np.array_equal(orient_outward(vertices, flipped), faces)
 
 
 def test_torus_hole_is_open_with_views_from_above_and_closed_without():
@@ -277,7 +279,7 @@ def test_torus_hole_is_open_with_views_from_above_and_closed_without():
         grid = carve_views(render_masks(vertices, faces, cameras), cameras, bounds=None, resolution=48,
                            min_views=12)
         hull_v, hull_f = vh.hull_surface(grid, sigma=0.5)
-        refined_v, refined_f = vh.poisson_refine(hull_v, hull_f, depth=6, target_vertices=2000)
+        refined_v, refined_f = poisson_refine(hull_v, hull_f, depth=6, target_vertices=2000)
         results[name] = [trimesh.Trimesh(v, f, process=False) for v, f in ((hull_v, hull_f), (refined_v, refined_f))]
     probes = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.01], [0.035, 0.0, 0.0], [0.0, -0.035, 0.0]])
     for mesh in results["above"]:
@@ -292,13 +294,13 @@ def test_torus_hole_is_open_with_views_from_above_and_closed_without():
 def test_poisson_refine_reaches_the_target_and_stays_outward(method):
     sphere = trimesh.creation.icosphere(subdivisions=2, radius=RADIUS)
     target = 5000
-    vertices, faces = vh.poisson_refine(sphere.vertices, sphere.faces, depth=4, target_vertices=target, method=method)
+    vertices, faces = poisson_refine(sphere.vertices, sphere.faces, depth=4, target_vertices=target, method=method)
     mesh = trimesh.Trimesh(vertices, faces, process=False)
-    assert mesh.is_watertight and vh.signed_volume(vertices, faces) > 0
+    assert mesh.is_watertight and signed_volume(vertices, faces) > 0
     slack = 1.3 if method == "isotropic" else 2.5       # subdivision multiplies the count by 4
     assert target / slack < len(vertices) < target * slack
     assert np.abs(np.linalg.norm(vertices, axis=1) - RADIUS).max() < 0.1 * RADIUS
-    coarse, _ = vh.poisson_refine(sphere.vertices, sphere.faces, depth=4, target_vertices=0)
+    coarse, _ = poisson_refine(sphere.vertices, sphere.faces, depth=4, target_vertices=0)
     assert len(coarse) < len(vertices)
 
 
@@ -346,7 +348,7 @@ def test_stage_on_small_scene(small_scene):
     assert 1500 < state.num_vertices < 6000
     assert state.info["min_views"] == 3 and state.info["photos"] == 6
     vertices, faces = state.vertices.numpy(), state.faces.numpy()
-    assert vh.signed_volume(vertices, faces) > 0
+    assert signed_volume(vertices, faces) > 0
     # 6 photos: a loose hull, but around the true (bumpy) sphere of radius ~0.05
     true_mesh = trimesh.Trimesh(truth.vertices.numpy(), truth.faces.numpy(), process=False)
     hull = trimesh.Trimesh(vertices, faces, process=False)

@@ -15,7 +15,7 @@ from support import BLACK, SHARED_DATA, WHITE, uniform_mosaic, write_dng
 from svflash.io.capture import CaptureError, load_capture, plan_capture
 from svflash.io.colmap import read_model, write_model
 from svflash.io.exif import read_tags
-from svflash.io.images import ImageError, read_image
+from svflash.io.images import ImageError, read_image, read_photo, write_png
 from svflash.io.raw import read_raw, saturation_mask
 
 RAW_DIR = SHARED_DATA / "raw"
@@ -53,6 +53,24 @@ def test_saturation_mask_covers_the_demosaic_footprint(tmp_path):
                 reference[i, j] |= abs(i - row) <= 1 and abs(j - column) <= 1
     assert (raw.saturated == reference).all()
     assert (saturation_mask(mosaic, WHITE, radius=0) == (mosaic >= WHITE)).all()
+
+
+def test_read_photo_is_the_one_reader_of_raw_and_other_images(tmp_path):
+    """read_photo reads a RAW file as read_raw does (its options, its saturation mask), and
+    read_image is it without the mask; another image comes without one."""
+    mosaic = uniform_mosaic(64, 64, 1000, 2000, 3000)
+    mosaic[10, 20] = WHITE
+    path = write_dng(tmp_path / "p.dng", mosaic, neutral=(0.5, 1.0, 0.8))
+    for options in ((None, "camera"), ([1.0, 1.0, 1.0], "camera"), (None, "srgb")):
+        raw = read_raw(path, *options)
+        image, saturated = read_photo(path, "linear", *options)
+        assert np.array_equal(image, raw.image) and np.array_equal(saturated, raw.saturated) and saturated.any()
+    assert np.array_equal(read_image(path), read_raw(path).image)
+    write_png(tmp_path / "p.png", np.full((4, 6, 3), 0.5, np.float32))
+    image, saturated = read_photo(tmp_path / "p.png")
+    assert saturated is None and np.array_equal(image, read_image(tmp_path / "p.png"))
+    with pytest.raises(ImageError, match="no such file"):
+        read_photo(tmp_path / "missing.dng")
 
 
 def test_tags_read_from_a_dng(tmp_path):

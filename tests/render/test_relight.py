@@ -7,24 +7,22 @@ import numpy as np
 import pytest
 import torch
 
-from svflash.brdf import evaluate_brdf, make_basis
+from svflash.brdf import BrdfModel, evaluate_brdf, make_basis
 from svflash.geometry.mesh import safe_normalize
-from svflash.render.rasterize import Rasterizer
-from svflash.render.relight import (
-    DirectionalLight,
+from svflash.render.envmap import (
     EnvironmentMap,
-    ShadowCaster,
     build_sampler,
     envmap_frame,
     envmap_pdf,
-    estimate_envmap,
     lookup_envmap,
     pixel_directions,
-    render_relit,
     sample_envmap,
-    shade_surface,
 )
-from svflash.render.shade import BrdfOptions, PointLight, render_view, visible_surface
+from svflash.render.lights import DirectionalLight
+from svflash.render.rasterize import Rasterizer
+from svflash.render.relight import estimate_envmap, render_relit, shade_surface
+from svflash.render.shade import PointLight, render_view, visible_surface
+from svflash.render.shadows import ShadowCaster
 from svflash.synth import look_at
 from svflash.types import State
 
@@ -102,7 +100,7 @@ def constant_envmap(radiance, height=16):
 
 
 def test_envmap_layout_is_blenders_and_rotation_turns_it_about_up():
-    from svflash.render.relight import direction_to_uv
+    from svflash.render.envmap import direction_to_uv
 
     env = constant_envmap([1.0, 1.0, 1.0], height=8)
     directions = safe_normalize(torch.randn(1000, 3, generator=torch.Generator().manual_seed(0), dtype=F64))
@@ -130,7 +128,7 @@ def test_diffuse_sphere_under_constant_envmap_is_radiance_times_albedo():
     expected = (level * albedo).expand(len(surface), 3)
     assert len(surface) > 300
     for sampling in ("envmap", "mis"):
-        values = shade_surface(state, surface, [constant_envmap(level)], BrdfOptions(), samples,
+        values = shade_surface(state, surface, [constant_envmap(level)], BrdfModel(), samples,
                                generator=torch.Generator().manual_seed(1), sampling=sampling)
         relative = values / expected
         # env-map sampling: one sample is 4 L rho cos(theta) or 0, standard deviation sqrt(5/3) L rho;
@@ -139,7 +137,7 @@ def test_diffuse_sphere_under_constant_envmap_is_radiance_times_albedo():
         assert abs(float(relative.mean()) - 1) < 4 * sigma / math.sqrt(values.numel())
         assert float((relative - 1).abs().max()) < 6 * sigma
     # shadow rays on a convex object block (almost) nothing
-    shadowed = shade_surface(state, surface, [constant_envmap(level)], BrdfOptions(), 32,
+    shadowed = shade_surface(state, surface, [constant_envmap(level)], BrdfModel(), 32,
                              ShadowCaster(state.vertices, state.faces), torch.Generator().manual_seed(1))
     assert abs(float((shadowed / expected).mean()) - 1) < 0.02
 
@@ -215,7 +213,7 @@ def test_importance_sampling_agrees_with_uniform_hemisphere_sampling_with_lower_
     variances = {}
     for sampling in ("envmap", "mis"):
         estimates = estimate_envmap(basis, weights, normal, view, env, sampler, 10_000, generator,
-                                    brdf=BrdfOptions(), sampling=sampling)
+                                    brdf=BrdfModel(), sampling=sampling)
         mean, error = estimates.mean(1), estimates.std(1) / math.sqrt(estimates.shape[1])
         z = (mean - mean_uniform).abs() / (error.square() + error_uniform.square()).sqrt()
         assert float(z.max()) < 5.0, (sampling, z)
@@ -272,8 +270,8 @@ def test_box_casts_the_ray_cast_shadow_on_the_plane(kind):
         propagation = torch.tensor([-1.0, -0.3, -1.0], dtype=F64)
         light = DirectionalLight(propagation, torch.tensor([1.0, 1.0, 1.0], dtype=F64))
         far_point = plane.points - safe_normalize(propagation) * 100.0  # (N, 3): parallel rays
-    shadowed = shade_surface(state, plane, [light], BrdfOptions(), shadows=ShadowCaster(state.vertices, state.faces))
-    unshadowed = shade_surface(state, plane, [light], BrdfOptions(), shadows=None)
+    shadowed = shade_surface(state, plane, [light], BrdfModel(), shadows=ShadowCaster(state.vertices, state.faces))
+    unshadowed = shade_surface(state, plane, [light], BrdfModel(), shadows=None)
     blocked = segment_hits_box(plane.points, far_point)
     assert blocked.sum() > 30 and (~blocked).sum() > 300  # a visible shadow and lit floor
     assert (unshadowed > 0.01).all()
@@ -348,8 +346,8 @@ def test_point_light_under_the_box_is_not_shadowed_by_it():
     plane = surface.select((surface.faces < 4).all(-1).nonzero().squeeze(-1))
     light = PointLight(torch.tensor([0.1, 0.05, 0.12], dtype=F64), torch.tensor([1.0, 1.0, 1.0], dtype=F64))
     assert not segment_hits_box(plane.points, light.position).any()
-    shadowed = shade_surface(state, plane, [light], BrdfOptions(), shadows=ShadowCaster(state.vertices, state.faces))
-    unshadowed = shade_surface(state, plane, [light], BrdfOptions(), shadows=None)
+    shadowed = shade_surface(state, plane, [light], BrdfModel(), shadows=ShadowCaster(state.vertices, state.faces))
+    unshadowed = shade_surface(state, plane, [light], BrdfModel(), shadows=None)
     assert len(plane) > 300 and torch.allclose(shadowed, unshadowed, rtol=1e-12)
 
 

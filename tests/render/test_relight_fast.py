@@ -10,22 +10,19 @@ import pytest
 import torch
 from test_relight import F64, box_on_plane, camera, diffuse_basis, segment_hits_box
 
-from svflash.brdf import make_basis, shade
+from svflash.brdf import BrdfModel, make_basis, shade
 from svflash.geometry.mesh import face_normals
-from svflash.render.relight import (
+from svflash.render.envmap import (
     EnvironmentMap,
-    ShadowCaster,
     build_sampler,
-    cosine_hemisphere,
     envmap_frame,
     envmap_pdf,
-    estimate_envmap,
     lookup_envmap,
-    render_relit,
     sample_envmap,
-    sample_uniforms,
 )
-from svflash.render.shade import BrdfOptions, PointLight, render_view, visible_surface
+from svflash.render.relight import cosine_hemisphere, estimate_envmap, render_relit, sample_uniforms
+from svflash.render.shade import PointLight, render_view, visible_surface
+from svflash.render.shadows import ShadowCaster
 from svflash.types import State
 
 LIGHT = (0.8, 0.3, 1.5)  # the point light whose shadow the box throws on the plane
@@ -71,7 +68,7 @@ def reference_estimates(state, surface, env, samples, seed, sampling, caster, br
             density = (from_envmap * envmap_pdf(env, sampler, directions) + (samples - from_envmap) * cosine) / samples
         seen = caster.visible(surface.points, geometric, directions).unsqueeze(-1).to(F64)
         columns.append(shade(state.basis, weights, directions, surface.view, normal, radiance / density.unsqueeze(-1)
-                             * seen, **brdf.as_kwargs()))
+                             * seen, **brdf.brdf_kwargs()))
     return torch.stack(columns, dim=1)
 
 
@@ -81,7 +78,7 @@ def test_batched_estimator_equals_the_per_sample_loop(sampling, samples):
     surface, _ = visible_surface(state, *camera(**VIEW))
     env = sky_with_sun()
     caster = ShadowCaster(state.vertices, state.faces)
-    brdf = BrdfOptions(fresnel="schlick", retro=(0.4, -0.2))
+    brdf = BrdfModel(fresnel="schlick", retro=(0.4, -0.2))
     fast = estimate_envmap(state.basis, surface.weights(state), surface.normals(state), surface.view, env,
                            build_sampler(env), samples, torch.Generator().manual_seed(7),
                            lambda d, owner: caster.visible(surface.points[owner], face_normals(
@@ -172,7 +169,7 @@ def test_envmap_shadow_of_the_box_matches_explicit_rays_toward_the_sun():
     shadowed, _ = render_relit(state, *view, [env], samples=8, shadows=True, seed=1)
     unshadowed, _ = render_relit(state, *view, [env], samples=8, shadows=False, seed=1)
     plane = plane_pixels(state, view)
-    from svflash.render.relight import uv_to_direction
+    from svflash.render.envmap import uv_to_direction
 
     corners = torch.tensor([[sun[1] + a, sun[0] + b] for a in (0.0, 1.0) for b in (0.0, 1.0)], dtype=F64)
     corners = corners / torch.tensor([2 * height, height], dtype=F64)

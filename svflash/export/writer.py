@@ -1,4 +1,4 @@
-"""``svflash export result=DIR out=DIR [format=all|exr|gltf|ply] [resolution=1024] [up=[0,0,1]] [json=FILE]``.
+"""What ``svflash export`` writes (``export_result``; the command: ``svflash.commands.export``).
 
 Every file is in the exports' y-up frame: the capture's world turned so that ``up`` (the
 object's up, default +z) becomes +y (:mod:`svflash.export.frame`). Writes, under ``out``:
@@ -24,45 +24,28 @@ object's up, default +z) becomes +y (:mod:`svflash.export.frame`). Writes, under
 """
 from __future__ import annotations
 
-import math
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import List, Sequence
 
 import numpy as np
 
-from svflash.config import CommandOptions, choices, output_path, value_range
-from svflash.io.outputs import atomic_path, write_json_summary, write_text_atomic
+from svflash.brdf.options import BrdfModel
+from svflash.io.outputs import atomic_path, write_text_atomic
 
-__all__ = ["ExportOptions", "export_result", "command_export"]
+__all__ = ["export_result"]
 
 DILATION_TEXELS = 4
 
 
-@dataclass
-class ExportOptions(CommandOptions):
-    result: str = "???"
-    out: str = output_path("dir", "???")
-    format: str = choices("all", "exr", "gltf", "ply", help="what to write")
-    resolution: int = value_range(1024, 16, 16384, help="texture width = height in texels")
-    up: List[float] = field(default_factory=lambda: [0.0, 0.0, 1.0],
-                            metadata={"length": 3, "help": "the object's up in the capture's frame; it becomes the "
-                                                           "exports' +y"})
-
-
-def _formats(name: str) -> set:
-    return {"exr", "gltf", "ply"} if name == "all" else {name}
-
-
-def _vertex_fields(state, options: dict, progress: bool) -> dict:
+def _vertex_fields(state, model: BrdfModel, progress: bool) -> dict:
     """Per-vertex reflectance of the result (numpy, float64) and the GGX fits."""
-    from svflash.export.pbr import fit_basis, fit_vertices, gltf_parameters, linear_blend_error, specular_albedo
+    from svflash.export.pbr import fit_vertices, ggx_fits_of_basis, gltf_parameters, linear_blend_error, specular_albedo
 
     basis = state.basis.numpy()
     weights = state.weights.numpy()
-    cutoff = math.radians(options.get("cutoff_degrees", 60.0))
-    fits = fit_basis(basis, cutoff)
+    cutoff = model.cutoff
+    fits = ggx_fits_of_basis(basis, cutoff)
     alpha, colour, error = fit_vertices(basis, weights, cutoff, progress=progress)
     basis_albedo = specular_albedo(basis, cutoff)                     # (B, C)
     fields = {
@@ -73,8 +56,7 @@ def _vertex_fields(state, options: dict, progress: bool) -> dict:
         "shading_normals": state.shading_normals().numpy(), "geometric_normals": state.geometric_normals().numpy(),
         "weights": weights,
     }
-    fields["gltf"] = gltf_parameters(fields["diffuse_albedo"], colour, alpha, options.get("fresnel", "constant"),
-                                     options.get("ior", 1.5))
+    fields["gltf"] = gltf_parameters(fields["diffuse_albedo"], colour, alpha, model.fresnel, model.ior)
     fields["material"] = _material(fields["diffuse_albedo"], fields["gltf"])
     return {"fields": fields, "fits": fits, "basis": basis, "cutoff": cutoff, "basis_specular_albedo": basis_albedo}
 
@@ -196,7 +178,7 @@ def _gltf_textures(maps: dict, extension: bool):
                         specular_factor=MAX_DIELECTRIC_F0 / DIELECTRIC_F0 if extension else None)
 
 
-def _basis_materials(fitted: dict, options: dict) -> list:
+def _basis_materials(fitted: dict, model: BrdfModel) -> list:
     """Per basis, its own BRDF mapped to glTF (``_material``) and the mapping's error."""
     from svflash.export.pbr import gltf_parameters
 
@@ -204,7 +186,7 @@ def _basis_materials(fitted: dict, options: dict) -> list:
     diffuse = basis[:, :, 0]
     colour = np.stack([fit.colour for fit in fitted["fits"]])
     alpha = np.array([fit.alpha for fit in fitted["fits"]])
-    gltf = gltf_parameters(diffuse, colour, alpha, options.get("fresnel", "constant"), options.get("ior", 1.5))
+    gltf = gltf_parameters(diffuse, colour, alpha, model.fresnel, model.ior)
     material = _material(diffuse, gltf)
     return [{"base_colour": material["base_colour"][b].tolist(), "metallic": float(material["metallic"][b]),
              "roughness": float(material["roughness"][b]),
@@ -224,13 +206,12 @@ def _write_material_pngs(textures: Path, maps: dict) -> List[str]:
     return [f"textures/{name}.png" for name in images]
 
 
-def _write_basis(path: Path, fitted: dict, options: dict) -> None:
+def _write_basis(path: Path, fitted: dict, model: BrdfModel) -> None:
     import torch
 
     from svflash.io.result import basis_document, write_basis_document
 
-    document = basis_document(torch.as_tensor(fitted["basis"]), options.get("fresnel", "constant"),
-                              options.get("ior", 1.5), options.get("cutoff_degrees", 60.0))
+    document = basis_document(torch.as_tensor(fitted["basis"]), model.fresnel, model.ior, model.cutoff_degrees)
     for entry, fit, value in zip(document["basis"], fitted["fits"], fitted["basis_specular_albedo"]):
         entry["specular_albedo"] = value.tolist()
         entry["ggx"] = {"alpha": fit.alpha, "roughness": fit.roughness, "colour": fit.colour.tolist(),
@@ -262,13 +243,14 @@ def export_result(result: str | Path, out: str | Path, formats: set, resolution:
 
     started = time.perf_counter()
     rotation = up_to_y_rotation(up)
-    state, options = load_result(result, dtype=torch.float64)
+    state, _ = load_result(result, dtype=torch.float64)
     if state.basis is None or state.weights is None:
         raise ResultError(f"{result}: needs basis.json and per-vertex weights in mesh.ply (a finished `svflash run`)")
     state = _in_export_frame(state, rotation)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    fitted = _vertex_fields(state, options, progress)
+    model = BrdfModel.of(state)
+    fitted = _vertex_fields(state, model, progress)
     fields = fitted["fields"]
     files: List[str] = []
     summary = {"result": str(result), "out": str(out), "resolution": resolution, "vertices": state.num_vertices,
@@ -290,7 +272,7 @@ def export_result(result: str | Path, out: str | Path, formats: set, resolution:
         "metallic": _statistics(material["metallic"]), "mapping_error": _statistics(material["error"]),
         "mapping_error_without_specular_extension": _statistics(material["error_without_extension"]),
         "specular_extension": material["dielectric_f0"] is not None,
-        "per_basis": _basis_materials(fitted, options)}
+        "per_basis": _basis_materials(fitted, model)}
     if "exr" in formats:
         textures = out / "textures"
         for name in ("diffuse_albedo", "specular_albedo", "normal_tangent", "normal_object"):
@@ -302,7 +284,7 @@ def export_result(result: str | Path, out: str | Path, formats: set, resolution:
             write_exr(textures / f"weight_{b}.exr", maps["weights"][..., b])
             files.append(f"textures/weight_{b}.exr")
         pngs = _write_material_pngs(textures, maps)
-        _write_basis(out / "basis_brdfs.json", fitted, options)
+        _write_basis(out / "basis_brdfs.json", fitted, model)
         _write_mtl(out / "mesh_uv.mtl", {Path(png).stem: png for png in pngs})
         _write_obj(out / "mesh_uv.obj", atlas, fields["geometric_normals"][atlas.source], "mesh_uv.mtl")
         files += pngs + ["basis_brdfs.json", "mesh_uv.obj", "mesh_uv.mtl"]
@@ -322,16 +304,3 @@ def export_result(result: str | Path, out: str | Path, formats: set, resolution:
     summary["files"] = files
     summary["seconds"] = time.perf_counter() - started
     return summary
-
-
-def command_export(arguments: List[str]) -> int:
-    """The ``svflash export`` command (arguments are ``key=value`` strings)."""
-    from svflash.cli import parse_options
-
-    options = parse_options(ExportOptions, arguments, "export")
-    summary = export_result(options.result, options.out, _formats(options.format), options.resolution,
-                            progress=options.progress, up=options.up)
-    write_json_summary(options.json, summary)
-    print(f"svflash export: wrote {len(summary['files'])} files to {options.out} in {summary['seconds']:.1f} s "
-          f"(vertex GGX fit error mean {summary['vertex_fit_error']['mean']:.3f})")
-    return 0

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import List
 
-from svflash.config import CommandOptions, output_path, value_range
+from svflash.config import CommandOptions, output_path, parse_options, value_range
 from svflash.io.outputs import write_bytes_atomic, write_json_summary, write_text_atomic
 
 __all__ = ["ReportOptions", "SweepReportOptions", "command_report", "command_sweep_report"]
@@ -34,7 +34,6 @@ class SweepReportOptions(CommandOptions):
 
 
 def command_report(arguments: List[str]) -> int:
-    from svflash.cli import parse_options
     from svflash.report.run_report import build_run_report
 
     options = parse_options(ReportOptions, arguments, "report")
@@ -57,7 +56,6 @@ def _with_positional_dir(arguments: List[str]) -> List[str]:
 
 
 def command_sweep_report(arguments: List[str]) -> int:
-    from svflash.cli import parse_options
     from svflash.report.sweep import build_sweep_report
 
     options = parse_options(SweepReportOptions, _with_positional_dir(arguments), "sweep-report")
