@@ -8,7 +8,8 @@ bounding-box diagonal of ``ATLAS_DIAGONAL``: xatlas's chart growing is not scale
 scale. UVs follow glTF: (0, 0) is the top-left corner of the image, u to the right, v down,
 texel (row i, column j) centred at ``((j + 0.5)/W, (i + 0.5)/H)``.
 
-Packing (``pack_charts``). xatlas's own packer used 55-60% of the texture (random positions,
+Packing (``pack_charts``). xatlas's own packer used 45-66% of the texture on benchmarks/atlas.py's
+meshes (random positions,
 2·padding texels plus a bilinear ring between charts, an atlas of any aspect squashed into the
 square). Here every chart gets the same texel density (its UV area scaled to its 3D area), and
 the charts are placed one by one, largest first, each where it touches the texture's corner
@@ -26,10 +27,11 @@ Padding (``PADDING``). A chart owns the texels within ``ceil(padding / 2)`` ring
 its triangles touch, and no texel has two owners, so between the texel centres of two charts
 lie at least ``padding`` free texels (and ``padding / 2`` to the image edge, glTF's clamp). The
 bake's dilation (4 rings) fills the first ``padding / 2`` rings around a chart from that chart
-alone; farther rings may blend two charts half-way between them. With ``PADDING`` = 6, the three
-clean rings hold all that bilinear lookups from inside a chart read, at full resolution and at
-the first mip level, as xatlas's packing did (7 to 11 free texels). ``padding`` = 4 (two clean
-rings, full resolution only) packs the same or a little more (benchmarks/atlas.py).
+alone; farther rings may blend two charts half-way between them. With ``PADDING`` = 4, the two
+clean rings hold all that bilinear lookups from inside a chart read at full resolution; lookups
+at the first mip level, within a texel of a seam, may read a blend (xatlas's packing left 7 to
+11 free texels: three or more clean rings). ``padding`` = 6 keeps that first mip level clean, at
+some coverage (on benchmarks/atlas.py's held-out meshes, 0.58-0.74 instead of 0.65-0.74).
 """
 from __future__ import annotations
 
@@ -46,11 +48,12 @@ __all__ = ["UvMesh", "ATLAS_DIAGONAL", "PADDING", "CHART_OPTIONS", "COVERAGE_TAR
            "MIN_PIECE_FACES", "Charts", "Layout", "build_atlas", "atlas_coordinates", "xatlas_charts", "pack_charts"]
 
 ATLAS_DIAGONAL = 10.0
-PADDING = 6
+PADDING = 4
 # xatlas.ChartOptions fields to set; none: xatlas's defaults chart as before (benchmarks/atlas.py
 # measured the alternatives: none packs reliably better, and max_iterations=2, the best on the
 # tuning meshes, made 4x more charts on a held-out one).
 CHART_OPTIONS: Dict[str, float] = {}
+# the first fits the tuning meshes of benchmarks/atlas.py; 0.77 fits two of three, with ~3x the cuts
 COVERAGE_TARGETS = (0.74, 0.71, 0.68, 0.65, 0.62, 0.58, 0.54, 0.50, 0.40, 0.30, 0.20, 0.10, 0.05)
 MAX_CUTS = 16          # cuts allowed: this many, plus one per CHARTS_PER_CUT charts xatlas made
 CHARTS_PER_CUT = 4

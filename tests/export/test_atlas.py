@@ -15,7 +15,7 @@ from svflash.export.bake import dilate, interpolate, rasterize_uv
 
 REPO = Path(__file__).resolve().parents[2]
 RESOLUTION = 1024     # svflash export's default
-PADDING = 6           # build_atlas's default (atlas.PADDING): the free texels between two charts
+PADDING = 4           # build_atlas's default (atlas.PADDING): the free texels between two charts
 DILATION = 4          # svflash export's dilation of the baked maps (writer.DILATION_TEXELS)
 MIN_COVERAGE = 0.70   # issue 16, item 4 (xatlas's packing: 0.66 here, 0.62 on spot, 0.53 on the bunny at 40k)
 
@@ -72,9 +72,8 @@ def piece_of_face(atlas) -> np.ndarray:
 def test_charts_are_padding_texels_apart(case):
     """No texel of another chart within PADDING texels (chessboard) of a chart's texel, and
     PADDING / 2 free texels to the image edge; so the bake's first PADDING / 2 rings of dilation,
-    all that bilinear lookups from inside a chart read (at full resolution and the first mip
-    level), never mix two charts (farther rings may, half-way between two charts closer than
-    2 x DILATION)."""
+    all that bilinear lookups from inside a chart read at full resolution, never mix two charts
+    (farther rings may, half-way between two charts closer than 2 x DILATION)."""
     atlas, face_map = case["atlas"], case["face_map"]
     covered = face_map >= 0
     piece = piece_of_face(atlas)
