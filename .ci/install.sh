@@ -2,7 +2,7 @@
 # Install svflash and everything it needs on a fresh Debian/Ubuntu machine:
 #   1. system GL libraries for headless pyrender (EGL and OSMesa) and pymeshlab,
 #   2. torch (the CPU build 2.13.0 where this machine has it on disk, else PyTorch's CPU index),
-#   3. svflash itself (editable, with the [dev] extras),
+#   3. svflash itself (editable, with the [dev] and [cluster] extras: tests, Ray and submitit launchers),
 #      then PyOpenGL 3.1.10 for OSMesa
 #      (pyrender pins 3.1.0, which cannot use OSMesa; installing it afterwards is safe).
 # Usage: bash .ci/install.sh        (PYTHON=python3.11 to choose the interpreter)
@@ -31,7 +31,7 @@ if ! "$PYTHON" -c "import torch" >/dev/null 2>&1; then
   fi
 fi
 
-"$PYTHON" -m pip install -q -e ".[dev]"
+"$PYTHON" -m pip install -q -e ".[dev,cluster]"
 "$PYTHON" -m pip install -q "PyOpenGL==3.1.10" 2>&1 | grep -v "dependency conflicts\|pyrender 0.1.45 requires" || true
 if command -v npm >/dev/null 2>&1; then   # svflash export's tests: glTF-Validator and three.js (.ci/node/package-lock.json)
   npm ci --prefix .ci/node --no-audit --no-fund --loglevel=error

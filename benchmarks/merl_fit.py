@@ -328,8 +328,8 @@ def row_weights(samples: Slice, weighting: str) -> Optional[Tensor]:
 
 
 def fit_merl_basis(samples: Slice, targets: Tensor, fresnel: str, *, weighting: str = "cos",
-              num_bins: int = NUM_BINS, cutoff: float = CUTOFF, ior: float = IOR,
-              max_iter: int = 20000) -> Tensor:
+                   num_bins: int = NUM_BINS, cutoff: float = CUTOFF, ior: float = IOR,
+                   max_iter: int = 20000) -> Tensor:
     """One basis BRDF fitted to BRDF values ``targets (N, 3)`` at the slice's samples.
 
     Returns:

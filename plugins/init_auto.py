@@ -7,6 +7,12 @@
   dense MVS where a CUDA build and a GPU exist, else the visual hull);
 - it has a model but no mesh: ``init=visual_hull``.
 
+Without ``masks/`` (and without a mesh), the masks are made first from the flash-lit photos
+(``svflash masks``, after SfM so its points seed them) into ``output/masks``, and the run reads
+the capture through ``output/masked_capture`` (links; nothing is written into the capture);
+``init.make_masks=false`` turns that off. Stored in metrics.json as ``init.auto_masks`` (the folder),
+``init.auto_masks_photos`` and ``init.auto_masks_flagged``.
+
 The choice is logged and stored in metrics.json (``init.init_choice``). Pick one of those
 stages by name to force it.
 """
@@ -25,7 +31,7 @@ from svflash.stage import Stage
 from svflash.types import Capture, State
 from svflash_plugins.mesh_options import mesh_path_option, subdivisions_option
 
-__all__ = ["AutoInit", "choose_init"]
+__all__ = ["AutoInit", "choose_init", "auto_masks_summary"]
 
 log = logging.getLogger(__name__)
 
@@ -73,19 +79,27 @@ class AutoInit(Stage):
         max_rejections: float = value_range(0.0, 0.0, None, below=MAX_REJECTIONS,
                                             help="visual hull: fraction of the photos that see a voxel allowed to "
                                                  "put it outside their masks (init=visual_hull's)")
+        make_masks: bool = switch(True, help="a capture without masks/ (and without a mesh): make them from the "
+                                             "flash-lit photos (svflash masks) into output/masks first")
 
     outputs = ("vertices", "faces", "normals", "basis", "weights", "observations", "iteration", "info")
 
     @classmethod
     def prepare(cls, capture_dir, output_dir, cfg=None, progress: bool = True) -> Path:
+        from svflash.geometry.poses import sfm_report
         from svflash.io.colmap import find_model_dir
 
         cfg = cls(cfg).cfg
-        if find_model_dir(Path(capture_dir)) is not None:
-            return Path(capture_dir)
-        colmap = get_stage("init", "colmap")
-        log.info("init=auto: %s has no COLMAP model; running SfM (init=colmap)", capture_dir)
-        return colmap.prepare(capture_dir, output_dir, forwarded_options(cfg, colmap), progress)
+        posed = Path(capture_dir)
+        if find_model_dir(posed) is None:
+            colmap = get_stage("init", "colmap")
+            log.info("init=auto: %s has no COLMAP model; running SfM (init=colmap)", capture_dir)
+            posed = colmap.prepare(capture_dir, output_dir, forwarded_options(cfg, colmap), progress)
+        if not cfg.make_masks or cfg.path or choose_init(posed, sfm_report(posed) is not None) == "mesh":
+            return posed
+        from svflash.masks import ensure_masks
+
+        return ensure_masks(posed, output_dir, progress)[0]
 
     def __call__(self, capture: Capture, state=None) -> State:
         root = Path(capture.source) if capture.source else Path.cwd()
@@ -97,4 +111,22 @@ class AutoInit(Stage):
         options = forwarded_options(self.cfg, stage, exclude=("target_vertices",) if choice == "mesh" else ())
         log.info("init=auto: starting with init=%s", choice)
         result = stage(options)(capture, None)
-        return result.replace(info={**result.info, "init_choice": choice})
+        info = {**result.info, "init_choice": choice}
+        return result.replace(info={**info, **auto_masks_summary(root)})
+
+
+def auto_masks_summary(capture_dir: Path) -> dict:
+    """``{"auto_masks": folder, "auto_masks_photos": count, "auto_masks_flagged": count}`` when the
+    capture's ``masks`` is the link ``ensure_masks`` made to masks it computed (``output/masks``),
+    else ``{}``."""
+    import json
+
+    from svflash.geometry.auto_masks import SUMMARY_NAME
+    from svflash.masks import AUTO_MASKS_DIR
+
+    masks = Path(capture_dir) / "masks"
+    if not (masks.is_symlink() and masks.resolve().name == AUTO_MASKS_DIR and (masks / SUMMARY_NAME).is_file()):
+        return {}
+    summary = json.loads((masks / SUMMARY_NAME).read_text())
+    return {"auto_masks": str(masks.resolve()), "auto_masks_photos": len(summary["photos"]),
+            "auto_masks_flagged": len(summary.get("flagged", {}))}

@@ -124,9 +124,10 @@ class FreeDiffuseBrdf(Stage):
         observations = state.observations
         channels = observations.radiance.shape[1]
         size = self.cfg.num_basis + channels
+        recorded = BrdfModel.of(state) if state.basis is not None else BrdfModel()
         reuse = state.weights is not None and state.weights.shape[1] == size and state.basis is not None and \
-            state.basis.shape[2] == self.cfg.num_bins + 1 and BrdfModel.of(state).diffuse_bases == channels
-        retro = BrdfModel.of(state).retro if reuse else (0.0, 0.0)
+            state.basis.shape[2] == self.cfg.num_bins + 1 and recorded.diffuse_bases == channels
+        retro = recorded.retro if reuse else (0.0, 0.0)
         if not reuse:
             coupled = BasisBrdf(BasisBrdf.Config(**{f.name: getattr(self.cfg, f.name)
                                                     for f in dataclasses.fields(BasisBrdf.Config)}))

@@ -348,8 +348,14 @@ def check_capture(options: CheckOptions) -> tuple[dict, Optional[dict]]:
         except UserError as error:
             report["errors"].append(str(error))
     report["warnings"] += plan.notes
+    if not (root / "masks").exists() and not any((root / name).is_file() for name in ("mesh.ply", "mesh.obj")):
+        report["warnings"].append(f"{root / 'masks'}: none; `svflash run` (init=auto) will make them from the "
+                                  f"flash-lit photos into OUTPUT/masks, or run `svflash masks capture={root}` to "
+                                  "make and look at them first")
     try:
-        report["warnings"] += suspicious_masks(root)  # masks that look wrong (svflash masks flags the same)
+        # masks that look wrong (as svflash masks flags them); where load_capture ran, it has reported the
+        # missing, unreadable and empty ones (as errors or warnings)
+        report["warnings"] += suspicious_masks(root, plan=plan, loaded=posed)
     except UserError as error:
         report["errors"].append(str(error))
     if capture is not None:

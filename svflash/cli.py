@@ -9,28 +9,24 @@
     svflash sweep-report DIR
     svflash check capture=DIR [json=FILE]
     svflash calibrate checkerboard=DIR balls=DIR ball_radius_mm=R [board=DIR] out=flash.yaml
+    svflash masks capture=DIR [out=DIR] [overwrite=false]
 
 Every command also takes ``progress=true|false`` (progress bars on or off) and ``json=FILE`` (a
 JSON summary of what it did, written atomically): ``svflash.config.COMMON_KEYS``.
 
-Each command lives in ``svflash.commands``; this module only dispatches. User mistakes (bad
-keys, values, files, paths that cannot be written) print one error naming the key or file and
-exit 2; Ctrl-C prints one line and exits 130.
+User mistakes (bad keys, values, files, paths that cannot be written) print one error naming
+the key or file and exit 2; Ctrl-C prints one line and exits 130.
 """
+# Each command lives in svflash.commands (svflash.commands.HANDLERS); this module only dispatches.
 from __future__ import annotations
 
 import logging
 import sys
 from typing import List, Optional
 
-from svflash.commands import COMMANDS, handler
+from svflash.commands import COMMANDS, fail, handler, report_interrupted
 
 __all__ = ["main"]
-
-
-def _fail(message: str) -> int:
-    print(f"svflash: error: {message}", file=sys.stderr)
-    return 2
 
 
 def _usage() -> str:
@@ -47,13 +43,13 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 0
     command, arguments = argv[0], argv[1:]
     if command not in COMMANDS:
-        return _fail(f"unknown command {command!r}; commands: {', '.join(COMMANDS)}")
+        return fail(f"unknown command {command!r}; commands: {', '.join(COMMANDS)}")
     if command != "run" and any(a in ("-h", "--help") for a in arguments):
         print(f"svflash {command}: {COMMANDS[command]}\n{__doc__}")
         return 0
     logging.basicConfig(level=logging.INFO, format="[%(asctime)s] %(message)s", datefmt="%H:%M:%S")
     logging.getLogger("OpenGL").setLevel(logging.WARNING)
-    from svflash.errors import InterruptWatch, UserError, report_interrupted
+    from svflash.errors import InterruptWatch, UserError
     from svflash.io.outputs import describe_os_error
     from svflash.progress import kept_setting
 
@@ -64,9 +60,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     except KeyboardInterrupt:
         return report_interrupted(command)
     except UserError as error:
-        return report_interrupted(command) if watch.seen else _fail(str(error))
+        return report_interrupted(command) if watch.seen else fail(str(error))
     except OSError as error:  # a path that cannot be written or read (full disk, read-only, ...)
-        return report_interrupted(command) if watch.seen else _fail(describe_os_error(error))
+        return report_interrupted(command) if watch.seen else fail(describe_os_error(error))
     except SystemExit as stop:  # a run's job has said its one line already (exit 2 or 130)
         if isinstance(stop.code, int) and not isinstance(stop.code, bool):
             return stop.code

@@ -58,11 +58,3 @@ def some_of(items, shown: int = 5, separator: str = ", ") -> str:
     items = [str(item) for item in items]
     rest = len(items) - shown
     return separator.join(items[:shown]) + (f" and {rest} more" if rest > 0 else "")
-
-
-def report_interrupted(command: str) -> int:
-    """A command the user interrupted: its one line on stderr; returns the exit status, 130."""
-    import sys
-
-    print(f"svflash: {INTERRUPTED if command == 'run' else 'interrupted'}", file=sys.stderr)
-    return 130

@@ -442,8 +442,8 @@ def run_pipeline(cfg, output: Path, start: Optional[RunStart] = None) -> dict:
         return start.finished
     aside = None if start.resume else _start_afresh(cfg, output, start)
     with _restored_on_failure(output, aside):
-        capture = _run_capture(cfg, output, start, device, dtype)
-    train_capture = capture.subset(capture.train)
+        capture = _run_capture(cfg, output, start, device, dtype).train_first()
+    train_capture = capture.subset(capture.train)  # views of the capture's photos (train_first), not a copy
     log.info("capture %s: %d photos (%d train, %d test), %dx%d, on %s/%s", cfg.capture, len(capture),
              int(capture.train.sum()), int(capture.test.sum()), capture.cameras.width, capture.cameras.height,
              device, cfg.dtype)

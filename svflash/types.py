@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Dict, Optional, Sequence
+from typing import Dict, Optional, Sequence, Union
 
 import torch
 from torch import Tensor
@@ -177,6 +177,25 @@ class Flash:
         return _convert(self, device, dtype)
 
 
+def permute_rows_in_place(tensor: Tensor, order: list) -> Tensor:
+    """``tensor`` ``(K, ...)`` with row i replaced by the old row ``order[i]`` (a permutation of
+    range(K)), in place, following each cycle with one row of extra memory. Returns ``tensor``."""
+    done = [False] * len(order)
+    for start in range(len(order)):
+        if done[start]:
+            continue
+        done[start] = True
+        if order[start] == start:
+            continue
+        buffer, row = tensor[start].clone(), start
+        while order[row] != start:
+            tensor[row].copy_(tensor[order[row]])
+            row = order[row]
+            done[row] = True
+        tensor[row].copy_(buffer)
+    return tensor
+
+
 @dataclass(frozen=True)
 class Capture:
     """K flash photos of one object as linear radiance, with cameras, flash, masks and split.
@@ -239,14 +258,35 @@ class Capture:
         return ~self.train
 
     def subset(self, which: Tensor) -> "Capture":
-        """The capture restricted to photos ``which`` (bool ``(K,)`` or indices)."""
+        """The capture restricted to photos ``which`` (bool ``(K,)`` or indices). Consecutive
+        ascending photos (``train_first``'s training photos) are views of these tensors, not copies."""
         index = which.nonzero().squeeze(-1) if which.dtype == torch.bool else which
         index_list = index.tolist()
+        rows: Union[Tensor, slice] = index
+        if index_list and index_list == list(range(index_list[0], index_list[-1] + 1)):
+            rows = slice(index_list[0], index_list[-1] + 1)
         return dataclasses.replace(
-            self, names=tuple(self.names[i] for i in index_list), photos=self.photos[index],
-            masks=self.masks[index], cameras=self.cameras.index(index), flash=self.flash.index(index),
+            self, names=tuple(self.names[i] for i in index_list), photos=self.photos[rows],
+            masks=self.masks[rows], cameras=self.cameras.index(index), flash=self.flash.index(index),
             train=self.train[index],
-            confidence=None if self.confidence is None else self.confidence[index])
+            confidence=None if self.confidence is None else self.confidence[rows])
+
+    def train_first(self) -> "Capture":
+        """The same photos with the training ones first (each group in its order), so that
+        ``subset(train)`` is a view. The photo and confidence tensors are reordered in place
+        (``permute_rows_in_place``: one photo of extra memory): this capture must not be used after."""
+        order = torch.cat([self.train.nonzero().squeeze(-1), (~self.train).nonzero().squeeze(-1)]).cpu()
+        order_list = order.tolist()
+        if order_list == list(range(len(self))):
+            return self
+        photos = permute_rows_in_place(self.photos, order_list)
+        confidence = None if self.confidence is None else permute_rows_in_place(self.confidence, order_list)
+        index = order.to(self.train.device)
+        return dataclasses.replace(
+            self, names=tuple(self.names[i] for i in order_list), photos=photos, masks=self.masks[index],
+            cameras=self.cameras.index(index.to(self.cameras.intrinsics.device)),
+            flash=self.flash.index(index.to(self.flash.position.device)), train=self.train[index],
+            confidence=confidence)
 
     def with_split(self, train: Tensor) -> "Capture":
         return dataclasses.replace(self, train=train.to(self.device))

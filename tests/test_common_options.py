@@ -16,6 +16,7 @@ def schemas():
     from svflash.check import CheckOptions
     from svflash.commands.calibrate import CalibrateOptions
     from svflash.commands.export import ExportOptions
+    from svflash.commands.masks import MasksOptions
     from svflash.commands.plugins import PluginsOptions
     from svflash.commands.render import RenderOptions
     from svflash.commands.report import ReportOptions, SweepReportOptions
@@ -28,7 +29,18 @@ def schemas():
             "synth": (SynthOptions, ["out={tmp}/synth"]),
             "plugins": (PluginsOptions, []),
             "report": (ReportOptions, ["result=r"]),
-            "sweep-report": (SweepReportOptions, ["dir=d"])}
+            "sweep-report": (SweepReportOptions, ["dir=d"]),
+            "masks": (MasksOptions, ["capture=c"])}
+
+
+def test_the_table_covers_every_command():
+    """Every command but run (whose keys are the run config's) has its options above, and the
+    command table and the handler table name the same commands, each handler importable."""
+    from svflash.commands import COMMANDS, HANDLERS, handler
+
+    assert set(schemas()) == set(COMMANDS) - {"run"}
+    assert set(HANDLERS) == set(COMMANDS)
+    assert all(callable(handler(name)) for name in COMMANDS)
 
 
 @pytest.fixture(autouse=True)

@@ -12,10 +12,13 @@ COMMAND_MODULES = ("svflash.commands", "svflash.cli")
 
 def imported_modules(source: str, package: str) -> list:
     """Every module an ``import`` or ``from ... import`` of ``source`` names (relative imports
-    resolved against ``package``, the dotted package of the file)."""
+    resolved against ``package``, the dotted package of the file), and every string constant that
+    names a module of svflash (what ``importlib.import_module("svflash....")`` would import)."""
     names = []
     for node in ast.walk(ast.parse(source)):
-        if isinstance(node, ast.Import):
+        if isinstance(node, ast.Constant) and isinstance(node.value, str) and node.value.startswith("svflash."):
+            names.append(node.value.split(":")[0])
+        elif isinstance(node, ast.Import):
             names += [alias.name for alias in node.names]
         elif isinstance(node, ast.ImportFrom):
             base = node.module or ""
@@ -32,7 +35,8 @@ def is_command(module: str) -> bool:
 
 def library_files() -> list:
     files = sorted((ROOT / "svflash").rglob("*.py")) + sorted((ROOT / "plugins").rglob("*.py"))
-    return [f for f in files if "commands" not in f.relative_to(ROOT).parts and f.name != "cli.py"]
+    commands = ROOT / "svflash" / "commands"
+    return [f for f in files if commands not in f.parents and f != ROOT / "svflash" / "cli.py"]
 
 
 def test_the_check_sees_a_command_import():
@@ -41,6 +45,8 @@ def test_the_check_sees_a_command_import():
     assert any(is_command(m) for m in imported_modules("def f():\n    from svflash.cli import main\n", "svflash"))
     assert any(is_command(m) for m in imported_modules("from ..commands import run\n", "svflash.export"))
     assert any(is_command(m) for m in imported_modules("from svflash import cli\n", "svflash"))
+    assert any(is_command(m) for m in imported_modules(
+        "import importlib\nimportlib.import_module('svflash.commands.run')\n", "svflash"))
     assert not any(is_command(m) for m in imported_modules("from svflash.config import parse_options\n", "svflash"))
 
 

@@ -99,6 +99,17 @@ def test_discovery_is_lazy():
     assert result.stdout.split() == ["False", "False"], result.stdout + result.stderr
 
 
+@pytest.mark.parametrize("command", ["run", "render", "synth", "plugins", "export", "report", "check", "calibrate",
+                                     "masks"])
+def test_a_command_module_imports_no_torch_or_hydra(command):
+    """A command checks its arguments before anything heavy is imported: a mistake is refused in
+    a fraction of a second (`svflash export foo=1` took 2.7 s when its module imported torch)."""
+    code = (f"import sys, svflash.commands.{command}; "
+            "print(*[name in sys.modules for name in ('torch', 'hydra', 'omegaconf')])")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.stdout.split() == ["False", "False", "False"], result.stdout + result.stderr
+
+
 def test_a_stage_module_imported_before_discovery_keeps_its_distribution():
     """A script (or another stage) that imports a built-in stage module directly registers it
     outside any entry point; discovery then attributes it to its distribution, not `runtime`."""

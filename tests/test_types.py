@@ -81,3 +81,48 @@ def test_camera_centres():
     pose[:3, 3] = torch.tensor([1.0, 2.0, 3.0])
     cameras = dataclasses.replace(cameras, world_to_camera=pose[None])
     assert torch.allclose(cameras.centres, torch.tensor([[-1.0, -2.0, -3.0]]))
+
+
+def test_permute_rows_in_place_matches_indexing():
+    import random
+
+    from svflash.types import permute_rows_in_place
+
+    generator = random.Random(3)
+    for count in (1, 2, 3, 8, 25):
+        for _ in range(10):
+            order = list(range(count))
+            generator.shuffle(order)
+            rows = torch.randn(count, 2, 3)
+            expected = rows[torch.tensor(order)].clone()
+            storage = rows.data_ptr()
+            assert torch.equal(permute_rows_in_place(rows, order), expected)
+            assert rows.data_ptr() == storage          # in place
+
+
+def test_train_first_puts_training_photos_first_and_their_subset_is_a_view():
+    from svflash.testing import small_scene
+
+    capture, _ = small_scene(num_photos=6, resolution=16)
+    train = torch.tensor([False, True, True, False, True, True])
+    before = capture.with_split(train)
+    confidences = before.confidence if before.confidence is not None else [None] * len(before)
+    copy = {name: (before.photos[k].clone(), None if confidences[k] is None else confidences[k].clone(),
+                   before.masks[k].clone(), before.cameras.world_to_camera[k].clone(),
+                   before.flash.intensity[k].clone())
+            for k, name in enumerate(before.names)}
+    ordered = before.train_first()
+    assert ordered.names == tuple(before.names[i] for i in (1, 2, 4, 5, 0, 3))
+    assert ordered.train.tolist() == [True] * 4 + [False] * 2
+    for k, name in enumerate(ordered.names):   # every photo keeps its own pixels, mask, camera and flash
+        photo, confidence, mask, pose, intensity = copy[name]
+        assert torch.equal(ordered.photos[k], photo) and torch.equal(ordered.masks[k], mask)
+        assert torch.equal(ordered.cameras.world_to_camera[k], pose)
+        assert torch.equal(ordered.flash.intensity[k], intensity)
+        if confidence is not None:
+            assert torch.equal(ordered.confidence[k], confidence)
+    train_only = ordered.subset(ordered.train)
+    assert train_only.photos.data_ptr() == ordered.photos.data_ptr()           # a view: no copy of the photos
+    assert train_only.names == ordered.names[:4] and torch.equal(train_only.photos, ordered.photos[:4])
+    scattered = ordered.subset(torch.tensor([0, 2]))
+    assert torch.equal(scattered.photos, ordered.photos[[0, 2]])              # other subsets are still right

@@ -8,7 +8,8 @@
 - ``falloff``: the flash's angular falloff from photos of a white board.
 - ``synthetic``: closed-form ray-traced calibration photos with known camera and flash
   (``python -m svflash.calibrate.synthetic --out DIR``), for tests and measurements.
-- ``command``: the command line, writing ``flash.yaml`` (capture format) and a JSON report.
+- ``flash``: the flash from the balls' lines (``estimate_flash``) and ``flash.yaml`` (``write_flash_yaml``);
+  the command (``svflash.commands.calibrate``) also writes a JSON report.
 
 Lengths are millimetres inside this package; ``flash.yaml`` is written in ``units=``.
 """

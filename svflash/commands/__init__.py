@@ -10,7 +10,7 @@ from __future__ import annotations
 import importlib
 from typing import Callable, Dict, List, Tuple
 
-__all__ = ["COMMANDS", "HANDLERS", "handler"]
+__all__ = ["COMMANDS", "HANDLERS", "handler", "fail", "report_interrupted"]
 
 COMMANDS: Dict[str, str] = {
     "run": "run the configured reconstruction on a capture",
@@ -37,6 +37,24 @@ HANDLERS: Dict[str, Tuple[str, str]] = {
     "calibrate": ("svflash.commands.calibrate", "command_calibrate"),
     "masks": ("svflash.commands.masks", "command_masks"),
 }
+
+
+def fail(message: str) -> int:
+    """A command's one error line on stderr; returns the exit status, 2."""
+    import sys
+
+    print(f"svflash: error: {message}", file=sys.stderr)
+    return 2
+
+
+def report_interrupted(command: str) -> int:
+    """A command the user interrupted: its one line on stderr; returns the exit status, 130."""
+    import sys
+
+    from svflash.errors import INTERRUPTED
+
+    print(f"svflash: {INTERRUPTED if command == 'run' else 'interrupted'}", file=sys.stderr)
+    return 130
 
 
 def handler(command: str) -> Callable[[List[str]], int]:

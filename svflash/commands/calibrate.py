@@ -59,8 +59,6 @@ def command_calibrate(arguments: List[str]) -> int:
         raise CalibrationError("svflash calibrate needs checkerboard=DIR (intrinsics) and/or balls=DIR (the flash)")
     if options.balls and options.ball_radius_mm <= 0:
         raise CalibrationError("balls= needs ball_radius_mm=R, the chrome balls' radius in millimetres")
-    if len(options.intensity) != 3:
-        raise CalibrationError(f"intensity={options.intensity}: give three values, e.g. intensity=[1,1,1]")
     ball_files = list_photos(options.balls, "balls") if options.balls else []
     files = list_photos(options.checkerboard, "checkerboard") if options.checkerboard else []
     files += ball_files if options.balls_on_board else []

@@ -8,7 +8,6 @@ from dataclasses import dataclass, field
 from typing import List
 
 from svflash.config import CommandOptions, choices, output_path, parse_options, value_range
-from svflash.export.writer import export_result
 from svflash.io.outputs import write_json_summary
 
 __all__ = ["ExportOptions", "command_export"]
@@ -31,6 +30,8 @@ def _formats(name: str) -> set:
 
 def command_export(arguments: List[str]) -> int:
     """The ``svflash export`` command (arguments are ``key=value`` strings)."""
+    from svflash.export.writer import export_result  # after the options are checked: it imports torch
+
     options = parse_options(ExportOptions, arguments, "export")
     summary = export_result(options.result, options.out, _formats(options.format), options.resolution,
                             progress=options.progress, up=options.up)

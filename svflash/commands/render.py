@@ -110,7 +110,7 @@ def command_render(arguments: List[str]) -> int:
     from svflash.render.turntable import turntable_views, write_gif
 
     options = parse_options(RenderOptions, arguments, "render")
-    if len(options.up) != 3 or not any(options.up):
+    if not any(options.up):  # its length: validate_fields
         raise ConfigError(f"up={options.up}: give a non-zero axis [x, y, z]")
     if bool(options.cameras) == bool(options.turntable):
         raise ConfigError("`svflash render` needs cameras=COLMAP_MODEL_DIR or turntable=N (frames orbiting the "

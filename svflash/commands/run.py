@@ -11,8 +11,9 @@ import sys
 from pathlib import Path
 from typing import List, Optional
 
-from svflash.config import compose_run, hydra_override, validate_run_overrides
-from svflash.errors import UserError, report_interrupted, some_of
+from svflash.commands import fail, report_interrupted
+from svflash.config import compose_run, hydra_override, sweep_variants, validate_run_overrides
+from svflash.errors import INTERRUPTED, InterruptWatch, UserError, some_of
 from svflash.io.outputs import write_json_summary
 
 __all__ = ["command_run"]
@@ -31,7 +32,13 @@ def _split_run_arguments(arguments: List[str]):
 _CHECKED_RUNS: dict = {}
 
 
-SWEEP_FAILURES = "SVFLASH_SWEEP_FAILURES"  # a folder where sweep jobs that fail leave their message
+# A sweep's jobs that fail leave their message in SWEEP_DIR/.svflash_failures/<token>/<job>.txt; the
+# token reaches each job through hydra.job.env_set, which every launcher applies where the job runs
+# (another process, a Ray worker, a SLURM node), so the failures are seen whichever launcher ran it.
+SWEEP_FAILURES = "SVFLASH_SWEEP_FAILURES"
+SWEEP_FOLDER = "SVFLASH_SWEEP_FOLDER"  # the folder `svflash run -m` ran in: jobs elsewhere (Ray) go there first
+FAILURES_DIR = ".svflash_failures"
+PATH_KEYS = ("capture", "output", "json")  # made absolute for a sweep: its jobs may run in another folder
 
 
 
@@ -39,7 +46,21 @@ def _is_multirun(flags: List[str], overrides: List[str]) -> bool:
     """Whether `svflash run` sweeps: ``-m``, or a config (an experiment) that sets hydra.mode."""
     if "-m" in flags or "--multirun" in flags:
         return True
-    return str(compose_run(overrides, with_hydra=True).hydra.mode) == "MULTIRUN"
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    variants = sweep_variants(overrides)
+    try:
+        mode = compose_run(variants[0], with_hydra=True).hydra.mode  # a RunMode (str() of it: "RunMode.MULTIRUN")
+    except (HydraException, OmegaConfBaseException) as error:  # a hydra.* override the run's own check let by
+        raise UserError(f"hydra config: {' '.join(str(error).split())[:400]}") from None
+    if getattr(mode, "name", str(mode)) == "MULTIRUN":
+        return True
+    if len(variants) > 1:
+        swept = [o for o in overrides if o not in variants[0]]
+        raise UserError(f"{swept[0]}: several values sweep; add -m (svflash run -m ...) to run one job per value, "
+                        "or quote the value (key='a,b') to mean one string")
+    return False
 
 
 def _run_job(cfg) -> Optional[float]:
@@ -51,11 +72,13 @@ def _run_job(cfg) -> Optional[float]:
     from hydra.types import RunMode
     from omegaconf import OmegaConf
 
-    from svflash.errors import InterruptWatch
     from svflash.io.outputs import describe_os_error
     from svflash.pipeline import run_pipeline
 
     hydra_cfg = HydraConfig.get()
+    folder = os.environ.get(SWEEP_FOLDER)
+    if folder and os.path.isdir(folder):  # relative paths (init.path=...) mean what they meant where the sweep ran
+        os.chdir(folder)
     output = Path(hydra_cfg.runtime.output_dir)
     checked = _CHECKED_RUNS.pop(str(output.resolve()), None)
     start = checked[1] if checked and checked[0] == OmegaConf.to_container(cfg, resolve=True) else None
@@ -70,13 +93,14 @@ def _run_job(cfg) -> Optional[float]:
         log.error("%s", message)  # into the run's log file
         if hydra_cfg.mode == RunMode.MULTIRUN:
             name = f"job {hydra_cfg.job.num} ({hydra_cfg.job.override_dirname or 'no overrides'})"
-            print(f"svflash: error: {name}: {message}", file=sys.stderr)
-            failures = os.environ.get(SWEEP_FAILURES)
-            if failures:
-                Path(failures, f"{hydra_cfg.job.num}.txt").write_text(f"{name}: {message}")
+            fail(f"{name}: {message}")
+            token = os.environ.get(SWEEP_FAILURES)
+            if token:
+                failures = Path(hydra_cfg.sweep.dir) / FAILURES_DIR / token
+                failures.mkdir(parents=True, exist_ok=True)
+                (failures / f"{hydra_cfg.job.num}.txt").write_text(f"{name}: {message}")
             return None
-        print(f"svflash: error: {message}", file=sys.stderr)
-        raise SystemExit(2) from None
+        raise SystemExit(fail(message)) from None
     except Exception:  # a Ctrl-C inside a C call (OpenGL via ctypes) can arrive as another exception
         if not watch.seen:
             raise
@@ -89,8 +113,6 @@ def _run_job(cfg) -> Optional[float]:
 
 def _say_interrupted() -> None:
     """A run the user interrupted: its one line (log and stderr), exit status 130."""
-    from svflash.errors import INTERRUPTED
-
     log.error("%s", INTERRUPTED)
     raise SystemExit(report_interrupted("run")) from None
 
@@ -120,9 +142,83 @@ def _run_help(overrides: List[str]) -> str:
     return "\n".join(lines)
 
 
-def command_run(arguments: List[str]) -> int:
+def absolute_path_override(argument: str) -> str:
+    """``capture=``, ``output=`` or ``json=`` with a relative path made absolute (against the
+    current folder); sweeps over several values, other keys and ``+``/``~`` forms unchanged."""
     import os
-    import tempfile
+
+    key, _, value = argument.partition("=")
+    if key not in PATH_KEYS or not value:
+        return argument
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from hydra.errors import HydraException
+
+    try:
+        parsed = OverridesParser.create().parse_override(argument)
+    except HydraException:
+        return argument
+    if parsed.is_sweep_override() or not isinstance(parsed.value(), str) or os.path.isabs(parsed.value()):
+        return argument
+    path = os.path.abspath(str(parsed.value()))
+    quote = next((q for q in ("'", '"') if q not in path), "")  # quoted: a comma must not make it a sweep
+    return f"{key}={quote}{path}{quote}"
+
+
+def ray_needs_no_store_size(launcher) -> bool:
+    """Whether the sweep's ``launcher`` config (``hydra/launcher=ray``) connects to a running Ray
+    cluster (``ray.init.address`` or ``RAY_ADDRESS``) without its own ``object_store_memory``:
+    the launcher would then set a size (meant for a Ray it starts itself) that ``ray.init``
+    refuses for an existing cluster."""
+    import os
+
+    if not str(launcher.get("_target_", "")).endswith("ray_launcher.RayLauncher"):
+        return False
+    init = launcher.ray.init
+    if init.get("object_store_memory") is not None:
+        return False
+    return init.get("address") is not None or bool(os.environ.get("RAY_ADDRESS"))
+
+
+def ray_head_problem(launcher) -> Optional[str]:
+    """Why the Ray head the sweep's ``launcher`` config names (``ray.init.address`` or
+    ``RAY_ADDRESS``, ``host:port``) cannot be reached, or None (no address, ``auto``, or it answers):
+    checked before any job, since ``ray.init`` would keep retrying."""
+    import os
+    import socket
+
+    if not str(launcher.get("_target_", "")).endswith("ray_launcher.RayLauncher"):
+        return None
+    given = launcher.ray.init.get("address")
+    address = str(given if given is not None else os.environ.get("RAY_ADDRESS", ""))
+    host, _, port = address.split("://", 1)[-1].rpartition(":")
+    if not host or not port.isdigit():
+        return None
+    try:
+        socket.create_connection((host, int(port)), timeout=5).close()
+    except OSError as error:
+        source = "hydra.launcher.ray.init.address" if given is not None else "RAY_ADDRESS"
+        return (f"{source}={address}: no Ray head answers there ({error.strerror or error}); start one "
+                f"(`ray start --head --port={port}`) or give the head's address")
+    return None
+
+
+def sweep_arguments(arguments: List[str], token: str, launcher) -> List[str]:
+    """The arguments Hydra gets for a sweep: absolute paths (``absolute_path_override``), the
+    failures token and this folder in every job's environment, and Ray's store size left to a
+    running cluster."""
+    flags, overrides = _split_run_arguments(arguments)
+    import os
+
+    extra = [f"++hydra.job.env_set.{SWEEP_FAILURES}={token}",
+             hydra_override(f"++hydra.job.env_set.{SWEEP_FOLDER}={os.getcwd()}")]
+    if ray_needs_no_store_size(launcher):
+        extra.append("++hydra.launcher.ray.init.object_store_memory=null")
+    return flags + [absolute_path_override(o) for o in overrides] + extra
+
+
+def command_run(arguments: List[str]) -> int:
+    import contextlib
+    import secrets
 
     import hydra
     from omegaconf import OmegaConf
@@ -156,11 +252,18 @@ def command_run(arguments: List[str]) -> int:
         register_configs()
     stage_help = _run_help(overrides) if "--help" in flags or "-h" in flags else ""
     task = hydra.main(version_base=None, config_path="pkg://svflash_configs", config_name="config")(_run_job)
+    failures = None
+    if multirun:
+        token = secrets.token_hex(8)
+        hydra_node = compose_run(sweep_variants(overrides)[0], with_hydra=True).hydra  # the first job's
+        failures = Path(str(hydra_node.sweep.dir)).resolve() / FAILURES_DIR / token
+        launcher = hydra_node.launcher
+        problem = ray_head_problem(launcher)
+        if problem:
+            raise UserError(problem)
+        arguments = sweep_arguments(arguments, token, launcher)
     saved = sys.argv
     sys.argv = ["svflash run"] + arguments
-    failures = tempfile.mkdtemp(prefix="svflash_sweep_") if multirun else None
-    if failures:
-        os.environ[SWEEP_FAILURES] = failures
     try:
         task()
     finally:
@@ -168,14 +271,14 @@ def command_run(arguments: List[str]) -> int:
         _CHECKED_RUNS.clear()
         if stage_help:  # after Hydra's help (which ends in SystemExit(0))
             print(stage_help)
-        if failures:
-            os.environ.pop(SWEEP_FAILURES, None)
     messages = []
-    if failures:
+    if failures is not None and failures.is_dir():
         import shutil
 
-        messages = [path.read_text() for path in sorted(Path(failures).iterdir(), key=lambda p: int(p.stem))]
+        messages = [path.read_text() for path in sorted(failures.iterdir(), key=lambda p: int(p.stem))]
         shutil.rmtree(failures, ignore_errors=True)
+        with contextlib.suppress(OSError):
+            failures.parent.rmdir()  # only when no other sweep's failures are there
     if summary_file:  # after the failures are read and their folder removed: a summary error loses neither
         write_json_summary(summary_file, run_summary(Path(composed[0].output), multirun))
     if messages:

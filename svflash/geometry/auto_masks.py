@@ -95,17 +95,14 @@ class MaskResult:
 
     Attributes:
         mask: ``(H, W)`` bool, True on the object.
-        initial: ``(H, W)`` bool, the thresholded mask it started from.
         level: the flash-lit level (luminance units of the photo).
         confidence: in [0, 1] (``mask_confidence``).
         contrast: median luminance just inside the outline over just outside (1: no step).
         separation: the flash-lit level over the room's (``background_level``).
         seeds: how many seeds fell in the frame.
-        details: the working size and the trimap's label counts (background, object, probable
-            background, probable object).
+        details: the working size ``[width, height]`` the mask was computed at.
     """
     mask: np.ndarray
-    initial: np.ndarray
     level: float
     confidence: float
     contrast: float
@@ -165,17 +162,13 @@ def keep_components(mask: np.ndarray, seeds: Optional[np.ndarray] = None, bright
     return keep[labels]
 
 
-def background_level(lum: np.ndarray, below: Optional[float] = None, frame: float = 0.08,
-                     percentile: float = 95.0) -> float:
+def background_level(lum: np.ndarray, frame: float = 0.08, percentile: float = 95.0) -> float:
     """A bright level of the room behind the object: the ``percentile`` of ``lum`` ``(H, W)`` over the
-    photo's outer ``frame`` (a fraction of its width and height), where the object seldom is; only
-    over the values under ``below`` when given (the object's flash-lit pixels left out)."""
+    photo's outer ``frame`` (a fraction of its width and height), where the object seldom is."""
     height, width = lum.shape
     rows, cols = max(1, int(round(frame * height))), max(1, int(round(frame * width)))
     ring = np.concatenate([lum[:rows].ravel(), lum[-rows:].ravel(), lum[rows:-rows, :cols].ravel(),
                            lum[rows:-rows, -cols:].ravel()])
-    if below is not None:
-        ring = ring[ring < below]
     return float(np.percentile(ring, percentile)) if ring.size else 0.0
 
 
@@ -416,10 +409,8 @@ def auto_mask(image: np.ndarray, seeds: Optional[np.ndarray] = None,
     confidence, contrast, separation = mask_confidence(lum, mask, initial, level)
     if scale != 1.0:
         mask = _resized(mask.astype(np.float32), width, height, cv2.INTER_LINEAR) >= 0.5
-        initial = _resized(initial.astype(np.float32), width, height, cv2.INTER_LINEAR) >= 0.5
-    return MaskResult(mask=mask, initial=initial, level=level, confidence=confidence, contrast=contrast,
-                      separation=separation, seeds=0 if seeds is None else len(seeds),
-                      details={"working_size": [small_w, small_h], "labels": np.bincount(labels.ravel(), minlength=4)})
+    return MaskResult(mask=mask, level=level, confidence=confidence, contrast=contrast, separation=separation,
+                      seeds=0 if seeds is None else len(seeds), details={"working_size": [small_w, small_h]})
 
 
 # ---------------------------------------------------------------------------------------- flags
@@ -427,9 +418,10 @@ def auto_mask(image: np.ndarray, seeds: Optional[np.ndarray] = None,
 def object_centre(intrinsics: np.ndarray, world_to_camera: np.ndarray) -> np.ndarray:
     """``(3,)`` the point closest (least squares) to the optical axes of cameras ``intrinsics``
     ``(K, 3, 3)`` (principal points), ``world_to_camera`` ``(K, 4, 4)``: where the photos look."""
+    from svflash.types import camera_centres
+
     rotation = np.asarray(world_to_camera, np.float64)[:, :3, :3]
-    translation = np.asarray(world_to_camera, np.float64)[:, :3, 3]
-    centres = -np.einsum("kji,kj->ki", rotation, translation)
+    centres = camera_centres(np.asarray(world_to_camera, np.float64))
     local = np.linalg.solve(np.asarray(intrinsics, np.float64),
                             np.stack([np.asarray(intrinsics)[:, 0, 2], np.asarray(intrinsics)[:, 1, 2],
                                       np.ones(len(centres))], -1)[..., None])[..., 0]
@@ -461,8 +453,9 @@ def neighbours(count: int, world_to_camera: Optional[np.ndarray] = None, centre:
     if world_to_camera is None or centre is None:
         order = np.arange(count)
         return [order[np.argsort(np.abs(order - k), kind="stable")[1:number + 1]] for k in range(count)]
-    poses = np.asarray(world_to_camera, np.float64)
-    centres = -np.einsum("kji,kj->ki", poses[:, :3, :3], poses[:, :3, 3])
+    from svflash.types import camera_centres
+
+    centres = camera_centres(np.asarray(world_to_camera, np.float64))
     directions = centres - np.asarray(centre)
     directions /= np.maximum(np.linalg.norm(directions, axis=1, keepdims=True), 1e-12)
     cosines = directions @ directions.T
@@ -592,13 +585,17 @@ def _recorded_confidences(masks_dir) -> dict:
         return {}
 
 
-def suspicious_masks(capture_dir, min_confidence: float = MaskSettings.min_confidence) -> List[str]:
+def suspicious_masks(capture_dir, min_confidence: float = MaskSettings.min_confidence, plan=None,
+                     loaded: bool = False) -> List[str]:
     """One line per photo of ``capture_dir`` whose mask in ``masks/`` looks wrong, naming the mask
     file, its photo and why (``mask_flags``: empty, touching the image border, an area far from its
     neighbours'; low confidence where ``masks/masks.json``, written by ``svflash masks``, records
     one for this very file, by its sha256), or a mask that is missing or unreadable. ``[]`` without
     ``masks/`` or photos. What else is wrong with the capture (``svflash check`` reports it) is not
-    repeated: poses are used when the sparse model can be read, photo order otherwise."""
+    repeated: poses are used when the sparse model can be read, photo order otherwise. ``plan``:
+    the capture's ``CapturePlan`` when the caller has it (else it is planned here); ``loaded``: the
+    caller's ``load_capture`` already reported missing, unreadable and empty masks, so they are
+    not listed again."""
     import hashlib
     from pathlib import Path
 
@@ -607,7 +604,7 @@ def suspicious_masks(capture_dir, min_confidence: float = MaskSettings.min_confi
     from svflash.io.images import read_mask
 
     root = Path(capture_dir)
-    plan = plan_capture(root, problems=[])
+    plan = plan if plan is not None else plan_capture(root, problems=[])
     masks_dir = root / "masks"
     if not masks_dir.is_dir() or not plan.groups:
         return []
@@ -625,7 +622,7 @@ def suspicious_masks(capture_dir, min_confidence: float = MaskSettings.min_confi
             data = path.read_bytes()
             mask = read_mask(path)
         except UserError as error:
-            lines.append(str(error))
+            lines += [] if loaded else [str(error)]
             continue
         shape = shape or mask.shape
         digest = hashlib.sha256(data).hexdigest()
@@ -645,6 +642,7 @@ def suspicious_masks(capture_dir, min_confidence: float = MaskSettings.min_confi
     border_length = 2 * (shape[0] + shape[1]) - 4
     flags = mask_flags(areas, borders, border_length, sizes, near, confidences, min_confidence)
     for name, path, found in zip(names, paths, flags):
+        found = [flag for flag in found if not (loaded and flag == "empty")]
         if found:
             lines.append(f"{path}: {'; '.join(found)} (photo {name}): {_advice(found)}")
     return lines

@@ -374,8 +374,9 @@ def _is_eight_bit(path: Path) -> bool:
     return False
 
 
-def _response_table(plan: CapturePlan) -> Optional[np.ndarray]:
-    """The ``(256, 3)`` response for 8-bit photos: None (inverse sRGB / linear), a CSV, or recovered."""
+def response_table(plan: CapturePlan) -> Optional[np.ndarray]:
+    """The ``(256, 3)`` response that decodes the plan's 8-bit photos: None (inverse sRGB / linear),
+    a CSV, or recovered; read once per capture and given to ``photo_radiance``."""
     response = plan.options.response
     if not response:
         return None
@@ -398,12 +399,6 @@ def _response_table(plan: CapturePlan) -> Optional[np.ndarray]:
     return table
 
 
-def response_table(plan: CapturePlan) -> Optional[np.ndarray]:
-    """The ``(256, 3)`` response that decodes the plan's 8-bit photos, or None (inverse sRGB /
-    linear): read once per capture and given to ``photo_radiance``."""
-    return _response_table(plan)
-
-
 def photo_radiance(plan: CapturePlan, name: str, response: Optional[np.ndarray] = None):
     """One photo of ``plan`` (``name``: a key of ``plan.groups``; a bracket merged) as
     ``load_capture`` reads it: linear radiance ``(H, W, 3)`` divided by its exposure, and its
@@ -418,8 +413,7 @@ def mask_file(plan: CapturePlan, name: str, masks_dir: Optional[Path] = None) ->
     """The mask file ``load_capture`` reads for photo ``name`` from ``masks_dir`` (default
     ``DIR/masks``): None without that folder; a ``CaptureError`` when the folder lacks it."""
     members = plan.groups[name]
-    group = next((g for g, files in plan.options.brackets.items() if files and files[0] == members[0].name), None) \
-        if isinstance(plan.options.brackets, dict) else None
+    group = next((g for g, files in plan.options.brackets.items() if files and files[0] == members[0].name), None)
     return _mask_path(plan.root / "masks" if masks_dir is None else Path(masks_dir), members[0], group)
 
 
@@ -467,6 +461,28 @@ def _falloff_tensors(flash: dict, dtype):
     return torch.as_tensor(angles, dtype=dtype), torch.as_tensor(values, dtype=dtype)
 
 
+class _PhotoStack:
+    """The capture's photos ``(K, C, H, W)`` and confidences ``(K, H, W)``, allocated once in the
+    capture's dtype and filled photo by photo (no list of photos and stacked copy: the peak memory
+    of loading is the capture's own). A photo of another size than the first is not stored (the
+    loader refuses it once every size is known)."""
+
+    def __init__(self, count: int, first_shape: tuple, dtype: torch.dtype):
+        height, width, channels = first_shape
+        self.photos = torch.empty((count, channels, height, width), dtype=dtype)
+        self.confidence = torch.empty((count, height, width), dtype=dtype)
+
+    def put(self, index: int, radiance: np.ndarray, confidence: np.ndarray, source: Path) -> None:
+        """Store photo ``index`` (read from ``source``): ``radiance`` ``(H, W, C)``, ``confidence`` ``(H, W)``."""
+        if radiance.shape[:2] != tuple(self.photos.shape[2:]):
+            return
+        if radiance.shape[2] != self.photos.shape[1]:
+            raise CaptureError(f"{source}: has {radiance.shape[2]} colour channels, the first photo "
+                               f"{self.photos.shape[1]}; export every photo the same way")
+        self.photos[index].copy_(torch.from_numpy(np.ascontiguousarray(radiance)).permute(2, 0, 1))
+        self.confidence[index].copy_(torch.from_numpy(np.ascontiguousarray(confidence)))
+
+
 def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device="cpu",
                  progress: bool = False, plan: Optional[CapturePlan] = None) -> Capture:
     """Read a capture directory into a ``Capture`` (all photos in the training split).
@@ -477,7 +493,7 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
 
     plan = plan if plan is not None else plan_capture(root)
     root, options, flash, groups = plan.root, plan.options, plan.flash, plan.groups
-    response = _response_table(plan)
+    response = response_table(plan)
     model_dir = find_model_dir(root)
     if model_dir is None:
         raise CaptureError(f"{root}: no COLMAP model in sparse/0 (cameras, images, points3D as .txt or .bin); "
@@ -487,7 +503,8 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
     except ColmapError as error:
         raise CaptureError(str(error)) from error
 
-    names, photos, masks, confidences, intrinsics, extrinsics, gains = [], [], [], [], [], [], []
+    names, masks, intrinsics, extrinsics, gains = [], [], [], [], []
+    stack: Optional[_PhotoStack] = None
     sizes: Dict[str, tuple] = {}
     pose_sizes: Dict[str, tuple] = {}
     mask_errors: List[str] = []
@@ -502,9 +519,8 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
         height, width = radiance.shape[:2]
         sizes[name] = (width, height)
         pose_sizes[name] = (members[0], (pose.width, pose.height))
-        group = next((g for g, files in options.brackets.items() if files and files[0] == members[0].name), None)
         gains.append(plan.flash_gain[members[0].name])
-        mask_path = _mask_path(root / "masks", members[0], group)
+        mask_path = mask_file(plan, name)
         if mask_path is not None:
             try:
                 mask = read_mask(mask_path)
@@ -519,17 +535,19 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
         problem = photo_problem(radiance, confidence, mask, options.saturation)
         if problem:
             raise CaptureError(f"{members[0]}: {problem}")
+        if stack is None:  # the first photo fixes the size; one of another size is refused after the loop
+            stack = _PhotoStack(len(groups), radiance.shape, dtype)
+        stack.put(len(names), radiance, confidence, members[0])
         names.append(name)
-        photos.append(torch.from_numpy(np.ascontiguousarray(radiance.transpose(2, 0, 1))))
         masks.append(torch.from_numpy(mask))
-        confidences.append(torch.from_numpy(confidence))
         intrinsics.append(pose.intrinsics)
         extrinsics.append(pose.world_to_camera)
 
     size = _common_size(sizes)
     if mask_errors:
         raise CaptureError(mask_errors[0])
-    for note in mask_notes(names, masks, root / "masks") + grey_notes(names, photos):
+    assert stack is not None  # plan_capture refuses a capture without photos
+    for note in mask_notes(names, masks, root / "masks") + grey_notes(names, stack.photos):
         plan.notes.append(note)
         _warn(note)
     for name, (first, pose_size) in pose_sizes.items():
@@ -544,9 +562,9 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
                         torch.as_tensor(flash["intensity"], dtype=dtype).expand(count, 3) *
                         torch.as_tensor(gains, dtype=dtype).unsqueeze(-1),
                         angles, values)
-    capture = Capture(names=tuple(names), photos=torch.stack(photos).to(dtype), masks=torch.stack(masks),
+    capture = Capture(names=tuple(names), photos=stack.photos, masks=torch.stack(masks),
                       cameras=cameras, flash=flash_model, train=torch.ones(count, dtype=torch.bool),
-                      confidence=torch.stack(confidences).to(dtype), units=options.units, source=str(root))
+                      confidence=stack.confidence, units=options.units, source=str(root))
     return capture.to(device=device)
 
 
@@ -589,8 +607,9 @@ def mask_notes(names: List[str], masks: List[torch.Tensor], masks_dir: Path) -> 
             "remove the photo"]
 
 
-def grey_notes(names: List[str], photos: List[torch.Tensor]) -> List[str]:
-    """A warning when some photos are grey (one channel, or three equal ones) and others colour."""
+def grey_notes(names: List[str], photos: torch.Tensor) -> List[str]:
+    """A warning when some photos (``(K, C, H, W)``, or K ``(C, H, W)``) are grey (one channel, or
+    three equal ones) and others colour."""
     grey = [name for name, photo in zip(names, photos)
             if torch.equal(photo[0], photo[1]) and torch.equal(photo[1], photo[2])]
     if not grey or len(grey) == len(names):

@@ -151,7 +151,7 @@ def shade_direct(state: State, surface: "SurfacePoints", direction: Tensor, dist
                  irradiance: Tensor, brdf: BrdfModel, shadows=None) -> Tensor:
     """``(N, C)`` radiance of the surface points toward their view under light arriving from
     ``direction`` ``(N, 3)`` with ``irradiance`` ``(N, C)``; ``shadows`` (a
-    ``relight.ShadowCaster``, or None for none) zeroes it where the mesh blocks the ray up to
+    ``svflash.render.shadows.ShadowCaster``, or None for none) zeroes it where the mesh blocks the ray up to
     ``distance`` ``(N,)`` (None: unbounded, a directional light)."""
     from svflash.brdf import shade
 
@@ -206,7 +206,7 @@ def render_view(state: State, intrinsics: Tensor, world_to_camera: Tensor, width
     """Render one view of ``state`` lit by ``light`` (BRDF options: ``BrdfModel.of(state)``, its
     ``brdf_model``, unless ``brdf`` is given).
 
-    ``shadows``: a ``svflash.render.relight.ShadowCaster`` of the mesh (the light's shadow
+    ``shadows``: a ``svflash.render.shadows.ShadowCaster`` of the mesh (the light's shadow
     rays, one a pixel), or None to render unshadowed (as the photos' model does).
 
     ``supersample``: render ``supersample``² samples per pixel on a regular grid and average them

@@ -53,11 +53,15 @@ def read_run(result_dir: Path) -> tuple[dict, dict]:
 
 def resolve_capture_dir(result_dir: Path, config: dict, override: str = "") -> Path:
     """The capture the run loaded: ``override`` if given, the run's SfM capture
-    (``RESULT/sfm/capture``, init=colmap) if present, else config.yaml's ``capture``."""
+    (``RESULT/sfm/capture``, init=colmap) or the capture with the masks init=auto made
+    (``RESULT/masked_capture``) if present, else config.yaml's ``capture``."""
+    from svflash.masks import MASKED_CAPTURE_DIR
+
     if override:
         candidates = [Path(override)]
     else:
-        candidates = [result_dir / "sfm" / "capture", Path(str(config.get("capture", "")))]
+        candidates = [result_dir / "sfm" / "capture", result_dir / MASKED_CAPTURE_DIR,
+                      Path(str(config.get("capture", "")))]
     for candidate in candidates:
         if str(candidate) and candidate.is_dir() and (candidate / "images").is_dir():
             return candidate

@@ -10,12 +10,11 @@ from scipy.ndimage import binary_dilation, map_coordinates, maximum_filter, mini
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from svflash.export.atlas import build_atlas
+from svflash.export.atlas import PADDING, build_atlas  # PADDING: the free texels between two charts
 from svflash.export.bake import dilate, interpolate, rasterize_uv
 
 REPO = Path(__file__).resolve().parents[2]
 RESOLUTION = 1024     # svflash export's default
-PADDING = 4           # build_atlas's default (atlas.PADDING): the free texels between two charts
 DILATION = 4          # svflash export's dilation of the baked maps (writer.DILATION_TEXELS)
 MIN_COVERAGE = 0.70   # issue 16, item 4 (xatlas's packing: 0.66 here, 0.62 on spot, 0.53 on the bunny at 40k)
 
@@ -41,7 +40,7 @@ def spot_40k():
 @pytest.fixture(scope="module", params=["bundled_example", "spot_40k"])
 def case(request):
     vertices, faces = bundled_mesh() if request.param == "bundled_example" else spot_40k()
-    atlas = build_atlas(vertices, faces, RESOLUTION, padding=PADDING)
+    atlas = build_atlas(vertices, faces, RESOLUTION)  # the default padding, as svflash export uses it
     face_map, bary_map = rasterize_uv(atlas.uvs, atlas.faces, RESOLUTION, RESOLUTION)
     return {"name": request.param, "vertices": vertices, "faces": faces, "atlas": atlas, "face_map": face_map,
             "bary_map": bary_map}

@@ -334,6 +334,45 @@ def test_refusals_exit_2_in_one_line_and_write_nothing(tmp_path, monkeypatch, ca
         ["masks.json", "view_000.png", "view_001.png", "view_002.png", "view_003.png"]
 
 
+def test_masks_json_is_strict_json_when_a_photo_has_a_black_background(tmp_path):
+    """An object before a black background has an infinite contrast; masks.json (like json=FILE)
+    holds null there, not ``Infinity``, which JSON readers other than Python's refuse."""
+    from svflash.io.images import write_exr
+
+    handmade_capture(tmp_path, count=4)
+    image = np.zeros((64, 64, 3), np.float32)
+    image[20:44, 20:44] = 0.5
+    write_exr(tmp_path / "images" / "view_001.exr", image)
+    assert masks_command([f"capture={tmp_path}"]) == 0
+    text = (tmp_path / "masks" / "masks.json").read_text()
+    summary = json.loads(text, parse_constant=lambda constant: pytest.fail(f"{constant} in masks.json"))
+    assert summary["photos"][1]["contrast"] is None
+
+
+def test_svflash_check_lists_a_bad_mask_once(tmp_path):
+    """svflash check: an empty mask is one warning (load_capture's), a mask cut by the border is
+    listed by suspicious_masks, and the capture is planned once (its notes appear once)."""
+    from svflash.check import CheckOptions, check_capture
+
+    handmade_capture(tmp_path, count=6, bad={5: "border"})
+    assert masks_command([f"capture={tmp_path}"]) == 0
+    cv2.imwrite(str(tmp_path / "masks" / "view_002.png"), np.zeros((64, 64), np.uint8))
+    report, _ = check_capture(CheckOptions(capture=str(tmp_path), out=str(tmp_path / "check")))
+    warnings = report["warnings"]
+    assert sum("view_002" in w for w in warnings) == 1, warnings
+    assert sum("view_005" in w and "border" in w for w in warnings) == 1, warnings
+    assert len(warnings) == len(set(warnings)), warnings
+
+
+def test_the_photo_folder_is_refused_as_out(tmp_path, monkeypatch, capsys):
+    handmade_capture(tmp_path, count=4)
+    before = sorted(p.name for p in (tmp_path / "images").iterdir())
+    assert cli(monkeypatch, [f"capture={tmp_path}", f"out={tmp_path / 'images'}", "overwrite=true"]) == 2
+    error = capsys.readouterr().err.strip()
+    assert len(error.splitlines()) == 1 and "out=" in error and "photo folder" in error
+    assert sorted(p.name for p in (tmp_path / "images").iterdir()) == before
+
+
 def test_an_unreadable_photo_stops_before_anything_is_written(tmp_path, monkeypatch, capsys):
     handmade_capture(tmp_path, count=4)
     (tmp_path / "images" / "view_002.exr").write_bytes(b"not an exr")

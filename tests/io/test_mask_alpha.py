@@ -88,6 +88,7 @@ def test_a_capture_reads_rgba_masks_by_their_alpha(tmp_path, synthetic_capture):
 def test_rgba_mask_with_other_suffixes(tmp_path, suffix):
     inside = disc()
     rgba = np.zeros(inside.shape + (4,), np.uint8)
+    rgba[..., :3] = 255                       # white everywhere: only the alpha marks the object
     rgba[..., 3] = np.where(inside, 255, 0)
     write(tmp_path / f"m{suffix}", rgba)
     assert np.array_equal(read_mask(tmp_path / f"m{suffix}"), inside)
