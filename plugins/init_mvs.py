@@ -123,10 +123,14 @@ def field_values(grid: HullGrid, points: torch.Tensor) -> torch.Tensor:
 def _resized(capture: Capture, scale: float):
     """Photos ``(K, C, h, w)``, masks ``(K, h, w)`` and intrinsics ``(K, 3, 3)`` at ``scale``."""
     if scale == 1.0:
-        return capture.photos, capture.masks, capture.cameras.intrinsics
+        photos = capture.photos
+        return (photos if isinstance(photos, torch.Tensor) else photos.dense()), capture.masks, \
+            capture.cameras.intrinsics
     height = max(8, int(round(capture.cameras.height * scale)))
     width = max(8, int(round(capture.cameras.width * scale)))
-    photos = F.interpolate(capture.photos, size=(height, width), mode="area")
+    # photo by photo: a capture's photos may be a PhotoStore (a file, read one at a time)
+    photos = torch.stack([F.interpolate(photo[None], size=(height, width), mode="area")[0]
+                          for photo in capture.photos])
     masks = F.interpolate(capture.masks[:, None].to(capture.dtype), size=(height, width), mode="area")[:, 0] > 0.5
     factors = torch.tensor([width / capture.cameras.width, height / capture.cameras.height, 1.0],
                            dtype=capture.dtype, device=capture.device)

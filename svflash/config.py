@@ -183,6 +183,15 @@ class PipelineConfig:
                                                 "test RMSE (1: at the first rise, METHOD.md's rule)")
     keep: str = choices("best", "last", help="the result written: the iteration of lowest test RMSE, or the last")
     resume: bool = True
+    max_photo_memory_gb: float = value_range(1.0, 0.0, None, help="photos (with their confidences) larger than "
+                                             "this stay in files under cache_dir, read one at a time; 0: always")
+    cache_dir: str = field(default="", metadata={"help": "where those files go (empty: the system's temporary "
+                                                          "folder, TMPDIR); removed when the run ends"})
+
+
+# Root config keys that name a file or folder: config.yaml stores them absolute (svflash.pipeline's
+# stored_config), and a sweep passes them to its jobs absolute (they may run in another folder).
+PATH_KEYS = ("capture", "output", "json")
 
 
 @dataclass

@@ -21,9 +21,11 @@ from typing import Dict, Optional
 
 import torch
 
+from svflash.config import PATH_KEYS
 from svflash.errors import UserError, some_of
 from svflash.io.checkpoint import LEGACY_FILE, RECORD_FILE, CheckpointError, read_checkpoint, write_checkpoint
 from svflash.io.outputs import json_ready
+from svflash.photo_store import PhotoStore
 from svflash.types import Capture, State
 
 __all__ = ["split_photos", "resolve_device", "run_pipeline", "check_run", "RunStart", "RunError",
@@ -44,9 +46,9 @@ RUN_OUTPUTS = ("metrics.json", "mesh.ply", "basis.json", "init_mesh.ply", "itera
 PROGRESS_FILES = ("metrics.json", "mesh.ply", "basis.json", f"{CHECKPOINT_DIR}/{RECORD_FILE}",
                   f"{CHECKPOINT_DIR}/{LEGACY_FILE}")
 # Config keys that do not change the result (left out of the fingerprint).
-NEUTRAL_KEYS = ("capture", "output", "progress", "json", "pipeline.resume")
-# Root config keys that name a file or folder: config.yaml stores them absolute (stored_config).
-PATH_KEYS = ("capture", "output", "json")
+# Keys a result does not depend on (left out of the resume fingerprint).
+NEUTRAL_KEYS = ("capture", "output", "progress", "json", "pipeline.resume", "pipeline.max_photo_memory_gb",
+                "pipeline.cache_dir")
 # Config keys a resume may raise: the run goes on from its checkpoint to the result a fresh run
 # with the new value gives (a run is never cut back: more iterations done than allowed is refused).
 EXTENDABLE_KEYS = ("pipeline.max_iterations",)
@@ -281,8 +283,20 @@ def check_run(cfg, output: Path, load: bool = True) -> RunStart:
             raise RunError(_too_many_iterations(output, resumed[0].iteration, cfg.pipeline.max_iterations))
         capture = None
         if load and finished is None and find_model_dir(plan.root) is not None:
-            capture = load_capture(plan.root, dtype=dtype, device=device, progress=cfg.progress, plan=plan)
+            capture = load_capture(plan.root, dtype=dtype, device=device, progress=cfg.progress, plan=plan,
+                                   **photo_memory(cfg))
     return RunStart(stages, plan, fingerprint, resume, capture, finished, resumed, held.messages)
+
+
+def photo_memory(cfg) -> dict:
+    """``load_capture``'s ``max_photo_memory_gb`` and ``cache_dir`` from the run config."""
+    from svflash.config import ConfigError
+
+    folder = str(cfg.pipeline.cache_dir) or None
+    if folder is not None and Path(folder).exists() and not Path(folder).is_dir():
+        raise ConfigError(f"pipeline.cache_dir={folder}: is a file; give a folder for the photos' files (or leave it "
+                          "empty for the system's temporary folder)")
+    return {"max_photo_memory_gb": float(cfg.pipeline.max_photo_memory_gb), "cache_dir": folder}
 
 
 def _check_output_outside_capture(output: Path, capture: Path) -> None:
@@ -444,6 +458,9 @@ def run_pipeline(cfg, output: Path, start: Optional[RunStart] = None) -> dict:
     with _restored_on_failure(output, aside):
         capture = _run_capture(cfg, output, start, device, dtype).train_first()
     train_capture = capture.subset(capture.train)  # views of the capture's photos (train_first), not a copy
+    if isinstance(capture.photos, PhotoStore):
+        log.info("the photos take more than pipeline.max_photo_memory_gb=%g GB: they stay in %s, read one at a time",
+                 cfg.pipeline.max_photo_memory_gb, capture.photos.path.parent)
     log.info("capture %s: %d photos (%d train, %d test), %dx%d, on %s/%s", cfg.capture, len(capture),
              int(capture.train.sum()), int(capture.test.sum()), capture.cameras.width, capture.cameras.height,
              device, cfg.dtype)
@@ -499,7 +516,7 @@ def _run_capture(cfg, output: Path, start: RunStart, device, dtype) -> Capture:
     if start.capture is not None and Path(capture_dir) == Path(start.plan.root):
         capture = start.capture
     else:
-        capture = load_capture(capture_dir, dtype=dtype, device=device, progress=cfg.progress)
+        capture = load_capture(capture_dir, dtype=dtype, device=device, progress=cfg.progress, **photo_memory(cfg))
     return capture.with_split(split_photos(len(capture), cfg.pipeline.test_fraction, cfg.pipeline.split_seed))
 
 

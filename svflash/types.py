@@ -18,6 +18,8 @@ from typing import Dict, Optional, Sequence, Union
 import torch
 from torch import Tensor
 
+from svflash.photo_store import PhotoStore
+
 __all__ = ["ShapeError", "camera_centres", "Cameras", "Flash", "Capture", "Observations", "State", "MAX_COORDINATE"]
 
 # Scene coordinates (vertices, camera translations) beyond this, in any unit, come from a
@@ -39,7 +41,7 @@ def _check(name: str, tensor: Optional[Tensor], shape: Sequence, *, floating=Non
         if optional:
             return {}
         raise ShapeError(f"{name} is required")
-    if not isinstance(tensor, Tensor):
+    if not isinstance(tensor, (Tensor, PhotoStore)):
         raise ShapeError(f"{name} must be a torch.Tensor, got {type(tensor).__name__}")
     if tensor.dim() != len(shape):
         raise ShapeError(f"{name} must have shape {tuple(shape)}, got {tuple(tensor.shape)}")
@@ -87,7 +89,7 @@ def _convert(obj, device=None, dtype=None):
     changes = {}
     for f in dataclasses.fields(obj):
         value = getattr(obj, f.name)
-        if isinstance(value, Tensor):
+        if isinstance(value, (Tensor, PhotoStore)):
             cast = dtype if (dtype is not None and value.is_floating_point()) else None
             changes[f.name] = value.to(device=device, dtype=cast)
         elif dataclasses.is_dataclass(value) and hasattr(value, "to"):
@@ -196,28 +198,38 @@ def permute_rows_in_place(tensor: Tensor, order: list) -> Tensor:
     return tensor
 
 
+def reordered(rows, order: list):
+    """``rows`` (a tensor, reordered in place, or a ``PhotoStore``, whose order is only an index)
+    with row i the old row ``order[i]``."""
+    if isinstance(rows, PhotoStore):
+        return rows[torch.as_tensor(order)]
+    return permute_rows_in_place(rows, order)
+
+
 @dataclass(frozen=True)
 class Capture:
     """K flash photos of one object as linear radiance, with cameras, flash, masks and split.
 
     Attributes:
         names: K image names (file names as in the COLMAP model, e.g. ``view_000.exr``).
-        photos: ``(K, C, H, W)`` linear radiance (exposure and gain already divided out).
+        photos: ``(K, C, H, W)`` linear radiance (exposure and gain already divided out): a tensor,
+            or a ``PhotoStore`` (a large capture's photos in a file; ``photos[k]`` reads photo k).
         masks: ``(K, H, W)`` bool, True where the object is.
         cameras: the K cameras.
         flash: the K flashes.
         train: ``(K,)`` bool, True for training photos (the rest are held out).
-        confidence: ``(K, H, W)`` optional per-pixel weight in [0, 1] (0 = saturated/unknown).
+        confidence: ``(K, H, W)`` optional per-pixel weight in [0, 1] (0 = saturated/unknown); a
+            tensor or a ``PhotoStore`` as ``photos``.
         units: scene units (``"m"``, ``"cm"``, ``"mm"`` or ``"unit"``).
         source: the capture directory it was read from ("" if made in memory).
     """
     names: tuple
-    photos: Tensor
+    photos: Union[Tensor, PhotoStore]
     masks: Tensor
     cameras: Cameras
     flash: Flash
     train: Tensor
-    confidence: Optional[Tensor] = None
+    confidence: Optional[Union[Tensor, PhotoStore]] = None
     units: str = "unit"
     source: str = ""
 
@@ -279,8 +291,8 @@ class Capture:
         order_list = order.tolist()
         if order_list == list(range(len(self))):
             return self
-        photos = permute_rows_in_place(self.photos, order_list)
-        confidence = None if self.confidence is None else permute_rows_in_place(self.confidence, order_list)
+        photos, confidence = (reordered(self.photos, order_list),
+                              None if self.confidence is None else reordered(self.confidence, order_list))
         index = order.to(self.train.device)
         return dataclasses.replace(
             self, names=tuple(self.names[i] for i in order_list), photos=photos, masks=self.masks[index],

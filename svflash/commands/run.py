@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import List, Optional
 
 from svflash.commands import fail, report_interrupted
-from svflash.config import compose_run, hydra_override, sweep_variants, validate_run_overrides
+from svflash.config import PATH_KEYS, compose_run, hydra_override, sweep_variants, validate_run_overrides
 from svflash.errors import INTERRUPTED, InterruptWatch, UserError, some_of
 from svflash.io.outputs import write_json_summary
 
@@ -38,7 +38,6 @@ _CHECKED_RUNS: dict = {}
 SWEEP_FAILURES = "SVFLASH_SWEEP_FAILURES"
 SWEEP_FOLDER = "SVFLASH_SWEEP_FOLDER"  # the folder `svflash run -m` ran in: jobs elsewhere (Ray) go there first
 FAILURES_DIR = ".svflash_failures"
-PATH_KEYS = ("capture", "output", "json")  # made absolute for a sweep: its jobs may run in another folder
 
 
 

@@ -464,13 +464,32 @@ def _falloff_tensors(flash: dict, dtype):
 class _PhotoStack:
     """The capture's photos ``(K, C, H, W)`` and confidences ``(K, H, W)``, allocated once in the
     capture's dtype and filled photo by photo (no list of photos and stacked copy: the peak memory
-    of loading is the capture's own). A photo of another size than the first is not stored (the
-    loader refuses it once every size is known)."""
+    of loading is the capture's own): tensors, or, when they would take more than
+    ``max_memory_gb``, ``PhotoStore`` files in a new folder under ``cache_dir`` (the system's
+    temporary folder when None). A photo of another size than the first is not stored (the loader
+    refuses it once every size is known)."""
 
-    def __init__(self, count: int, first_shape: tuple, dtype: torch.dtype):
+    def __init__(self, count: int, first_shape: tuple, dtype: torch.dtype, max_memory_gb: float,
+                 cache_dir: Optional[Path]):
+        import math
+        import tempfile
+
+        from svflash.photo_store import PhotoStore
+
         height, width, channels = first_shape
-        self.photos = torch.empty((count, channels, height, width), dtype=dtype)
-        self.confidence = torch.empty((count, height, width), dtype=dtype)
+        self.gigabytes = count * (channels + 1) * height * width * torch.finfo(dtype).bits / 8 / 2 ** 30
+        self.folder: Optional[Path] = None
+        if math.isfinite(max_memory_gb) and self.gigabytes > max_memory_gb:
+            if cache_dir is not None:
+                Path(cache_dir).mkdir(parents=True, exist_ok=True)
+            self.folder = Path(tempfile.mkdtemp(prefix="svflash_photos_", dir=cache_dir))
+            self.photos = PhotoStore.create(self.folder / "photos.bin", count, (channels, height, width), dtype,
+                                            remove_folder=True)
+            self.confidence = PhotoStore.create(self.folder / "confidence.bin", count, (height, width), dtype,
+                                                remove_folder=True)
+        else:
+            self.photos = torch.empty((count, channels, height, width), dtype=dtype)
+            self.confidence = torch.empty((count, height, width), dtype=dtype)
 
     def put(self, index: int, radiance: np.ndarray, confidence: np.ndarray, source: Path) -> None:
         """Store photo ``index`` (read from ``source``): ``radiance`` ``(H, W, C)``, ``confidence`` ``(H, W)``."""
@@ -479,15 +498,23 @@ class _PhotoStack:
         if radiance.shape[2] != self.photos.shape[1]:
             raise CaptureError(f"{source}: has {radiance.shape[2]} colour channels, the first photo "
                                f"{self.photos.shape[1]}; export every photo the same way")
-        self.photos[index].copy_(torch.from_numpy(np.ascontiguousarray(radiance)).permute(2, 0, 1))
-        self.confidence[index].copy_(torch.from_numpy(np.ascontiguousarray(confidence)))
+        if isinstance(self.photos, torch.Tensor):
+            self.photos[index].copy_(torch.from_numpy(np.ascontiguousarray(radiance)).permute(2, 0, 1))
+            self.confidence[index].copy_(torch.from_numpy(np.ascontiguousarray(confidence)))
+        else:
+            self.photos.write(index, radiance.transpose(2, 0, 1))
+            self.confidence.write(index, confidence)
 
 
 def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device="cpu",
-                 progress: bool = False, plan: Optional[CapturePlan] = None) -> Capture:
+                 progress: bool = False, plan: Optional[CapturePlan] = None,
+                 max_photo_memory_gb: float = float("inf"), cache_dir: Optional[str | Path] = None) -> Capture:
     """Read a capture directory into a ``Capture`` (all photos in the training split).
 
     ``plan``: the directory's ``plan_capture(root)`` when the caller has it already (not re-read).
+    Photos and confidences that would take more than ``max_photo_memory_gb`` stay in files (a
+    ``PhotoStore`` each, in a new folder under ``cache_dir``, default the system's temporary
+    folder; removed when the capture is gone) and are read one at a time; the default holds them.
     """
     from svflash.progress import progress_bar
 
@@ -536,7 +563,8 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
         if problem:
             raise CaptureError(f"{members[0]}: {problem}")
         if stack is None:  # the first photo fixes the size; one of another size is refused after the loop
-            stack = _PhotoStack(len(groups), radiance.shape, dtype)
+            stack = _PhotoStack(len(groups), radiance.shape, dtype, max_photo_memory_gb,
+                                None if cache_dir is None else Path(cache_dir))
         stack.put(len(names), radiance, confidence, members[0])
         names.append(name)
         masks.append(torch.from_numpy(mask))
