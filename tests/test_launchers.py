@@ -66,12 +66,15 @@ def check_sweep_with_one_failed_job(result, sweep: Path):
 
 
 def test_submitit_local_sweep_runs_and_reports(tmp_path, synthetic_capture):
-    """Relative output= and init.path: the jobs run in other processes and still land in ./sweep."""
-    shutil.copy(synthetic_capture / "mesh.ply", tmp_path / "start.ply")
+    """Relative output= and init.path, started in a folder whose name has a comma and a space: the
+    jobs run in other processes and still land in ./sweep and find ./start.ply."""
+    folder = tmp_path / "my runs, 1"
+    folder.mkdir()
+    shutil.copy(synthetic_capture / "mesh.ply", folder / "start.ply")
     result = run_cli("run", "-m", f"capture={synthetic_capture}", "output=sweep", *RUN,
-                     "init.path=nope.ply,start.ply", "hydra/launcher=submitit_local", cwd=tmp_path)
-    check_sweep_with_one_failed_job(result, tmp_path / "sweep")
-    assert (tmp_path / "sweep" / ".submitit").is_dir()   # submitit's own logs, per job
+                     "init.path=nope.ply,start.ply", "hydra/launcher=submitit_local", cwd=folder)
+    check_sweep_with_one_failed_job(result, folder / "sweep")
+    assert (folder / "sweep" / ".submitit").is_dir()   # submitit's own logs, per job
 
 
 @pytest.fixture()
@@ -132,7 +135,7 @@ def test_the_failures_token_reaches_every_job_and_ray_gets_no_store_size_for_a_c
                             "ray": {"init": {"address": None}, "remote": {}}})
     arguments = sweep_arguments(["-m", "output=/o", "brdf.num_basis=1,2"], "abc", basic)
     assert arguments == ["-m", "output=/o", "brdf.num_basis=1,2", f"++hydra.job.env_set.{SWEEP_FAILURES}=abc",
-                         f"++hydra.job.env_set.{SWEEP_FOLDER}={tmp_path}"]
+                         f"++hydra.job.env_set.{SWEEP_FOLDER}='{tmp_path}'"]
     assert not ray_needs_no_store_size(basic) and not ray_needs_no_store_size(ray)   # Ray starts its own
     monkeypatch.setenv("RAY_ADDRESS", "10.0.0.5:6379")
     assert ray_needs_no_store_size(ray)

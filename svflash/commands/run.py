@@ -158,9 +158,13 @@ def absolute_path_override(argument: str) -> str:
         return argument
     if parsed.is_sweep_override() or not isinstance(parsed.value(), str) or os.path.isabs(parsed.value()):
         return argument
-    path = os.path.abspath(str(parsed.value()))
-    quote = next((q for q in ("'", '"') if q not in path), "")  # quoted: a comma must not make it a sweep
-    return f"{key}={quote}{path}{quote}"
+    return quoted_override(key, os.path.abspath(str(parsed.value())))
+
+
+def quoted_override(key: str, text: str) -> str:
+    """``key='text'`` (or with double quotes): one string value, though it holds a comma or a space."""
+    quote = next((q for q in ("'", '"') if q not in text), "")
+    return f"{key}={quote}{text}{quote}"
 
 
 def ray_needs_no_store_size(launcher) -> bool:
@@ -205,11 +209,11 @@ def sweep_arguments(arguments: List[str], token: str, launcher) -> List[str]:
     """The arguments Hydra gets for a sweep: absolute paths (``absolute_path_override``), the
     failures token and this folder in every job's environment, and Ray's store size left to a
     running cluster."""
-    flags, overrides = _split_run_arguments(arguments)
     import os
 
+    flags, overrides = _split_run_arguments(arguments)
     extra = [f"++hydra.job.env_set.{SWEEP_FAILURES}={token}",
-             hydra_override(f"++hydra.job.env_set.{SWEEP_FOLDER}={os.getcwd()}")]
+             quoted_override(f"++hydra.job.env_set.{SWEEP_FOLDER}", os.getcwd())]
     if ray_needs_no_store_size(launcher):
         extra.append("++hydra.launcher.ray.init.object_store_memory=null")
     return flags + [absolute_path_override(o) for o in overrides] + extra
