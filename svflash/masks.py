@@ -131,8 +131,9 @@ AUTO_MASKS_DIR = "masks"              # output/masks: the masks init=auto made (
 MASKED_CAPTURE_DIR = "masked_capture"  # output/masked_capture: links to the user's capture, masks/ to those
 
 
-def _reusable(out: Path, plan) -> bool:
-    """Whether ``out/masks.json`` records masks of exactly ``plan``'s photos whose files are unchanged."""
+def _earlier_summary(out: Path, plan) -> Optional[dict]:
+    """``out/masks.json`` when it records masks of exactly ``plan``'s photos whose files are
+    unchanged (sha256), else None."""
     import json
 
     from svflash.geometry.auto_masks import SUMMARY_NAME
@@ -141,16 +142,18 @@ def _reusable(out: Path, plan) -> bool:
         summary = json.loads((out / SUMMARY_NAME).read_text())
         entries = summary["photos"]
         if [e["photo"] for e in entries] != list(plan.groups):
-            return False
-        return all(hashlib.sha256((out / e["mask"]).read_bytes()).hexdigest() == e["sha256"] for e in entries)
+            return None
+        unchanged = all(hashlib.sha256((out / e["mask"]).read_bytes()).hexdigest() == e["sha256"] for e in entries)
     except (OSError, ValueError, KeyError, TypeError):
-        return False
+        return None
+    return summary if unchanged else None
 
 
 def _link_capture(capture: Path, target: Path, masks: Path) -> None:
     """``target`` becomes a capture folder of links to ``capture``'s entries, with ``masks/`` -> ``masks``."""
-    import os
     import shutil
+
+    from svflash.geometry.poses import replace_with_link
 
     if target.is_symlink() or target.is_file():
         target.unlink()
@@ -159,8 +162,8 @@ def _link_capture(capture: Path, target: Path, masks: Path) -> None:
     target.mkdir(parents=True)
     for entry in capture.iterdir():
         if entry.name != "masks":
-            os.symlink(entry.resolve(), target / entry.name)
-    os.symlink(masks.resolve(), target / "masks")
+            replace_with_link(entry, target / entry.name)
+    replace_with_link(masks, target / "masks")
 
 
 def ensure_masks(capture_dir: str | Path, output_dir: str | Path, progress: bool = True) -> tuple[Path, Optional[dict]]:
@@ -169,11 +172,10 @@ def ensure_masks(capture_dir: str | Path, output_dir: str | Path, progress: bool
     is ``capture_dir`` with a ``masks`` link added when it lies inside ``output_dir`` (the SfM
     capture), else ``output_dir/masked_capture`` (links to the user's capture: nothing is written
     into it). Masks made by an earlier run of the same photos are reused (``summary["reused"]``)."""
-    import json
     import logging
-    import os
 
     from svflash.geometry.auto_masks import SUMMARY_NAME
+    from svflash.geometry.poses import replace_with_link
     from svflash.io.capture import plan_capture
 
     capture_dir, output_dir = Path(capture_dir), Path(output_dir)
@@ -182,8 +184,9 @@ def ensure_masks(capture_dir: str | Path, output_dir: str | Path, progress: bool
     log = logging.getLogger(__name__)
     out = output_dir / AUTO_MASKS_DIR
     plan = plan_capture(capture_dir, [])
-    if _reusable(out, plan):
-        summary = {**json.loads((out / SUMMARY_NAME).read_text()), "reused": True}
+    earlier = _earlier_summary(out, plan)
+    if earlier is not None:
+        summary = {**earlier, "reused": True}
         log.info("init=auto: %s has no masks/; reusing the %d masks made earlier in %s", capture_dir,
                  len(summary["photos"]), out)
     else:
@@ -199,7 +202,7 @@ def ensure_masks(capture_dir: str | Path, output_dir: str | Path, progress: bool
                     out / SUMMARY_NAME)
     inside_output = output_dir.resolve() in capture_dir.resolve().parents
     if inside_output:
-        os.symlink(out.resolve(), capture_dir / "masks")
+        replace_with_link(out, capture_dir / "masks")
         return capture_dir, summary
     target = output_dir / MASKED_CAPTURE_DIR
     _link_capture(capture_dir, target, out)

@@ -33,7 +33,7 @@ class _File:
         self.row_bytes = int(np.prod(row_shape)) * self.numpy_dtype.itemsize
         self.handle = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
         os.ftruncate(self.handle, self.row_bytes * count)
-        self._finalizer = weakref.finalize(self, _close_and_remove, self.handle, str(self.path), remove_folder)
+        weakref.finalize(self, _close_and_remove, self.handle, str(self.path), remove_folder)
 
     def write(self, row: int, values: np.ndarray) -> None:
         data = np.ascontiguousarray(values, dtype=self.numpy_dtype)

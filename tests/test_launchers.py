@@ -150,7 +150,7 @@ def test_the_failures_token_reaches_every_job_and_ray_gets_no_store_size_for_a_c
 def test_slurm_example_config_composes_to_the_submitit_slurm_launcher():
     """The documented SLURM sweep (configs/experiment/basis_sweep_slurm.yaml): the launcher, the
     resources it asks for, and the basis values of the paper's ablation."""
-    from svflash.commands.run import _is_multirun
+    from svflash.commands.run import _sweep_hydra
     from svflash.config import compose_run, register_configs
 
     register_configs()
@@ -161,8 +161,9 @@ def test_slurm_example_config_composes_to_the_submitit_slurm_launcher():
     assert cfg.hydra.sweeper.params["brdf.num_basis"] == "1,2,3,5,7,9,13"
     assert launcher.timeout_min > 0 and launcher.cpus_per_task >= 1 and launcher.mem_gb >= 1
     # an experiment that sets hydra.mode sweeps without -m (its failed jobs are counted, as with -m)
-    assert _is_multirun([], overrides) and _is_multirun([], ["+experiment=basis_sweep", *overrides[1:]])
-    assert not _is_multirun([], overrides[1:])
+    assert _sweep_hydra([], overrides) is not None
+    assert _sweep_hydra([], ["+experiment=basis_sweep", *overrides[1:]]) is not None
+    assert _sweep_hydra([], overrides[1:]) is None
 
 
 FAKE_SLURM = Path(__file__).resolve().parent / "fake_slurm"   # sbatch, srun, sacct stand-ins

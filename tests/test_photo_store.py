@@ -99,3 +99,24 @@ def test_a_cache_folder_that_cannot_be_made_is_one_line(tmp_path, synthetic_capt
     assert code == 2 and "Traceback" not in error
     assert f"pipeline.cache_dir={blocker}: is a file; give a folder" in error
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("limit", [float("inf"), 0.0])
+def test_a_grey_photo_among_colour_ones_is_named_held_or_in_files(tmp_path, limit):
+    """The grey check runs as each photo is read (not over the stored photos again)."""
+    import shutil
+
+    from support import REPO
+
+    from svflash.io.capture import plan_capture
+    from svflash.io.images import read_image, write_exr
+
+    capture = tmp_path / "capture"
+    shutil.copytree(REPO / "tests" / "data" / "bumpy_sphere", capture)
+    photo = capture / "images" / "view_004.exr"
+    image = read_image(photo)
+    write_exr(photo, np.repeat(image.mean(axis=-1, keepdims=True), 3, axis=-1).astype(np.float32))
+    plan = plan_capture(capture)
+    load_capture(capture, plan=plan, max_photo_memory_gb=limit, cache_dir=tmp_path / "cache")
+    grey = [note for note in plan.notes if "grey" in note]
+    assert len(grey) == 1 and grey[0].startswith("view_004.exr: grey") and "among 29 colour photos" in grey[0]

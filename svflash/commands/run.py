@@ -41,25 +41,27 @@ FAILURES_DIR = ".svflash_failures"
 
 
 
-def _is_multirun(flags: List[str], overrides: List[str]) -> bool:
-    """Whether `svflash run` sweeps: ``-m``, or a config (an experiment) that sets hydra.mode."""
-    if "-m" in flags or "--multirun" in flags:
-        return True
+def _sweep_hydra(flags: List[str], overrides: List[str]):
+    """The first job's ``hydra`` config node when `svflash run` sweeps (``-m``, or a config such
+    as an experiment that sets hydra.mode), else None; composed once, for the mode, the sweep folder
+    and the launcher. Several values without a sweep, or a ``hydra.*`` override Hydra cannot
+    apply, are refused (``UserError``)."""
     from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException
 
     variants = sweep_variants(overrides)
     try:
-        mode = compose_run(variants[0], with_hydra=True).hydra.mode  # a RunMode (str() of it: "RunMode.MULTIRUN")
+        node = compose_run(variants[0], with_hydra=True).hydra
     except (HydraException, OmegaConfBaseException) as error:  # a hydra.* override the run's own check let by
         raise UserError(f"hydra config: {' '.join(str(error).split())[:400]}") from None
-    if getattr(mode, "name", str(mode)) == "MULTIRUN":
-        return True
+    mode = node.mode  # a RunMode (str() of it: "RunMode.MULTIRUN")
+    if "-m" in flags or "--multirun" in flags or getattr(mode, "name", str(mode)) == "MULTIRUN":
+        return node
     if len(variants) > 1:
         swept = [o for o in overrides if o not in variants[0]]
         raise UserError(f"{swept[0]}: several values sweep; add -m (svflash run -m ...) to run one job per value, "
                         "or quote the value (key='a,b') to mean one string")
-    return False
+    return None
 
 
 def _run_job(cfg) -> Optional[float]:
@@ -167,6 +169,10 @@ def quoted_override(key: str, text: str) -> str:
     return f"{key}={quote}{text}{quote}"
 
 
+def _is_ray(launcher) -> bool:
+    return str(launcher.get("_target_", "")).endswith("ray_launcher.RayLauncher")
+
+
 def ray_needs_no_store_size(launcher) -> bool:
     """Whether the sweep's ``launcher`` config (``hydra/launcher=ray``) connects to a running Ray
     cluster (``ray.init.address`` or ``RAY_ADDRESS``) without its own ``object_store_memory``:
@@ -174,7 +180,7 @@ def ray_needs_no_store_size(launcher) -> bool:
     refuses for an existing cluster."""
     import os
 
-    if not str(launcher.get("_target_", "")).endswith("ray_launcher.RayLauncher"):
+    if not _is_ray(launcher):
         return False
     init = launcher.ray.init
     if init.get("object_store_memory") is not None:
@@ -189,7 +195,7 @@ def ray_head_problem(launcher) -> Optional[str]:
     import os
     import socket
 
-    if not str(launcher.get("_target_", "")).endswith("ray_launcher.RayLauncher"):
+    if not _is_ray(launcher):
         return None
     given = launcher.ray.init.get("address")
     address = str(given if given is not None else os.environ.get("RAY_ADDRESS", ""))
@@ -232,11 +238,12 @@ def command_run(arguments: List[str]) -> int:
 
     arguments = [hydra_override(a) for a in arguments]
     flags, overrides = _split_run_arguments(arguments)
-    multirun, summary_file = False, ""
+    multirun, summary_file, hydra_node = False, "", None
     if "--help" not in flags and "-h" not in flags and "--cfg" not in flags:
         composed = validate_run_overrides(overrides)
         summary_file = str(composed[0].json)
-        multirun = _is_multirun(flags, overrides)
+        hydra_node = _sweep_hydra(flags, overrides)
+        multirun = hydra_node is not None
         if multirun:
             from svflash.io.capture import plan_capture
             for capture in dict.fromkeys(str(cfg.capture) for cfg in composed):
@@ -258,7 +265,6 @@ def command_run(arguments: List[str]) -> int:
     failures = None
     if multirun:
         token = secrets.token_hex(8)
-        hydra_node = compose_run(sweep_variants(overrides)[0], with_hydra=True).hydra  # the first job's
         failures = Path(str(hydra_node.sweep.dir)).resolve() / FAILURES_DIR / token
         launcher = hydra_node.launcher
         problem = ray_head_problem(launcher)

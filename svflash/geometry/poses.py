@@ -20,7 +20,7 @@ from svflash.geometry.sfm import MIN_RECOMMENDED, SfMError, intrinsics_source, r
 from svflash.geometry.similarity import scale_to_camera_distance
 from svflash.geometry.undistort import has_distortion, undistort_to_pinhole
 
-__all__ = ["ensure_poses", "sfm_report"]
+__all__ = ["ensure_poses", "sfm_report", "replace_with_link"]
 
 log = logging.getLogger(__name__)
 
@@ -34,7 +34,8 @@ def sfm_report(capture_dir: str | Path | None) -> Optional[Path]:
     return report if report.is_file() else None
 
 
-def _link(source: Path, target: Path) -> None:
+def replace_with_link(source: Path, target: Path) -> None:
+    """``target`` (a file, link or folder, removed first if there) becomes a link to ``source`` (resolved)."""
     if target.exists() or target.is_symlink():
         if target.is_dir() and not target.is_symlink():
             shutil.rmtree(target)
@@ -120,23 +121,23 @@ def ensure_poses(capture_dir: str | Path, output_dir: str | Path, min_registered
                                            mask_dir=capture_dir / "masks", image_names=registered)
         for name in keep:
             source = Path(undistorted["image_dir"]) / name
-            _link(source if source.exists() else capture_dir / "images" / name, out / "images" / name)
+            replace_with_link(source if source.exists() else capture_dir / "images" / name, out / "images" / name)
         (out / "sparse").mkdir()
-        _link(Path(undistorted["model_dir"]), out / "sparse" / "0")
+        replace_with_link(Path(undistorted["model_dir"]), out / "sparse" / "0")
         if undistorted["mask_dir"]:
-            _link(Path(undistorted["mask_dir"]), out / "masks")
+            replace_with_link(Path(undistorted["mask_dir"]), out / "masks")
         info["undistorted"] = True
     else:
         for name in keep:
-            _link(capture_dir / "images" / name, out / "images" / name)
+            replace_with_link(capture_dir / "images" / name, out / "images" / name)
         (out / "sparse").mkdir()
-        _link(model_dir, out / "sparse" / "0")
+        replace_with_link(model_dir, out / "sparse" / "0")
         if (capture_dir / "masks").is_dir():
-            _link(capture_dir / "masks", out / "masks")
+            replace_with_link(capture_dir / "masks", out / "masks")
         info["undistorted"] = False
     for name in ("flash.yaml", "capture.yaml", "mesh.ply", "mesh.obj"):
         if (capture_dir / name).is_file():
-            _link(capture_dir / name, out / name)
+            replace_with_link(capture_dir / name, out / name)
     (work / "sfm.json").write_text(json.dumps(info, indent=1))   # found again by sfm_report(out)
     log.info("SfM registered %d of %d photos; unregistered (left out): %s", len(registered), result["num_images"],
              ", ".join(unregistered) or "none")

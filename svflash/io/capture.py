@@ -479,6 +479,7 @@ class _PhotoStack:
         height, width, channels = first_shape
         self.gigabytes = count * (channels + 1) * height * width * torch.finfo(dtype).bits / 8 / 2 ** 30
         self.folder: Optional[Path] = None
+        self.grey: List[bool] = []  # per stored photo: is_grey
         if math.isfinite(max_memory_gb) and self.gigabytes > max_memory_gb:
             if cache_dir is not None:
                 Path(cache_dir).mkdir(parents=True, exist_ok=True)
@@ -493,6 +494,7 @@ class _PhotoStack:
 
     def put(self, index: int, radiance: np.ndarray, confidence: np.ndarray, source: Path) -> None:
         """Store photo ``index`` (read from ``source``): ``radiance`` ``(H, W, C)``, ``confidence`` ``(H, W)``."""
+        self.grey.append(radiance.shape[2] == 3 and is_grey(radiance))  # here, not again from a file later
         if radiance.shape[:2] != tuple(self.photos.shape[2:]):
             return
         if radiance.shape[2] != self.photos.shape[1]:
@@ -575,7 +577,7 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
     if mask_errors:
         raise CaptureError(mask_errors[0])
     assert stack is not None  # plan_capture refuses a capture without photos
-    for note in mask_notes(names, masks, root / "masks") + grey_notes(names, stack.photos):
+    for note in mask_notes(names, masks, root / "masks") + grey_notes(names, stack.grey):
         plan.notes.append(note)
         _warn(note)
     for name, (first, pose_size) in pose_sizes.items():
@@ -635,15 +637,19 @@ def mask_notes(names: List[str], masks: List[torch.Tensor], masks_dir: Path) -> 
             "remove the photo"]
 
 
-def grey_notes(names: List[str], photos: torch.Tensor) -> List[str]:
-    """A warning when some photos (``(K, C, H, W)``, or K ``(C, H, W)``) are grey (one channel, or
-    three equal ones) and others colour."""
-    grey = [name for name, photo in zip(names, photos)
-            if torch.equal(photo[0], photo[1]) and torch.equal(photo[1], photo[2])]
-    if not grey or len(grey) == len(names):
+def is_grey(radiance: np.ndarray) -> bool:
+    """Whether a photo ``(H, W, 3)`` has three equal channels (a single-channel image read as RGB)."""
+    first, second, third = radiance[..., 0], radiance[..., 1], radiance[..., 2]
+    return bool(np.array_equal(first, second) and np.array_equal(second, third))
+
+
+def grey_notes(names: List[str], grey: List[bool]) -> List[str]:
+    """A warning when some photos are grey (``grey[k]``: ``is_grey`` of photo k) and others colour."""
+    greys = [name for name, flag in zip(names, grey) if flag]
+    if not greys or len(greys) == len(names):
         return []
-    return [f"{some_of(grey)}: grey (a single-channel image, or three equal channels) among "
-            f"{len(names) - len(grey)} colour photos; it is used as the same value in R, G and B: "
+    return [f"{some_of(greys)}: grey (a single-channel image, or three equal channels) among "
+            f"{len(names) - len(greys)} colour photos; it is used as the same value in R, G and B: "
             "re-export it in colour"]
 
 
