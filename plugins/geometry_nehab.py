@@ -264,6 +264,12 @@ def nehab_positions(vertices, faces, target_normals, position_weight: float = DE
                        motion)[0]
 
 
+def _ring_rounds(default: int, help: str):
+    """An option counting rounds (0 to 20) of a 1-ring mean over the mesh's edges (the photometric
+    search's ``aggregate_costs`` and ``smooth_offsets``); 0 turns the mean off."""
+    return value_range(default, 0, 20, help=help)
+
+
 @register("geometry", "nehab")
 class NehabGeometry(Stage):
     """Vertices moved to follow the shading normals (Nehab et al. 2005): one sparse least squares, same faces."""
@@ -316,10 +322,10 @@ class NehabGeometry(Stage):
                                                     "svflash.geometry.silhouette.restore_lost_coverage)")
         photometric_inward_only: bool = switch(False, help="only moves into the current mesh (the hull is an outer "
                                                "bound)")
-        photometric_aggregate: int = value_range(6, 0, 20, help="rounds of a 1-ring mean of the cost curves "
-                                                 "before each vertex's best offset is chosen (0 = each vertex alone)")
-        photometric_smooth: int = value_range(3, 0, 20, help="rounds of a gain-weighted 1-ring mean of the "
-                                              "offsets after each search level (0: each vertex on its own)")
+        photometric_aggregate: int = _ring_rounds(6, "rounds of a 1-ring mean of the cost curves before each "
+                                                    "vertex's best offset is chosen (0 = each vertex alone)")
+        photometric_smooth: int = _ring_rounds(3, "rounds of a gain-weighted 1-ring mean of the offsets after each "
+                                                 "search level (0: each vertex on its own)")
 
     # the connectivity is fixed, so faces, normals and weights carry over unchanged; the
     # observations belong to the old positions and are dropped (the next observe remakes them)

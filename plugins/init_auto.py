@@ -25,10 +25,10 @@ from pathlib import Path
 from typing import List
 
 from svflash.config import switch, value_range
-from svflash.geometry.visual_hull import MAX_REJECTIONS
 from svflash.registry import get_stage, register
 from svflash.stage import Stage
 from svflash.types import Capture, State
+from svflash_plugins.hull_options import hull_resolution_option, mask_subpixel_option, max_rejections_option
 from svflash_plugins.mesh_options import mesh_path_option, subdivisions_option
 
 __all__ = ["AutoInit", "choose_init", "auto_masks_summary"]
@@ -67,18 +67,15 @@ class AutoInit(Stage):
         subdivisions: int = subdivisions_option("init=mesh: midpoint subdivision levels")
         target_vertices: int = value_range(40000, 0, 10_000_000, help="about how many vertices for a hull or "
                                                                       "MVS start (a given mesh is kept as is)")
-        resolution: int = value_range(128, 16, 512, help="visual hull voxels along the longest side")
+        resolution: int = hull_resolution_option()
         camera_distance: float = value_range(0.0, 0.0, None, help="SfM only: typical camera-to-object distance "
                                              "in capture units, to scale the SfM model")
         camera_params: List[float] = field(default_factory=list,
                                            metadata={"help": "SfM only: known intrinsics "
                                                              "(init=colmap's camera_params)"})
         refine_intrinsics: bool = switch(True, help="SfM only: false keeps camera_params fixed")
-        mask_subpixel: float = value_range(1.0, 0.0, 4.0, help="visual hull: blur (pixels) placing the masks' "
-                                                               "outlines between pixels; 0: binary")
-        max_rejections: float = value_range(0.0, 0.0, None, below=MAX_REJECTIONS,
-                                            help="visual hull: fraction of the photos that see a voxel allowed to "
-                                                 "put it outside their masks (init=visual_hull's)")
+        mask_subpixel: float = mask_subpixel_option("visual hull")
+        max_rejections: float = max_rejections_option("visual hull")
         make_masks: bool = switch(True, help="a capture without masks/ (and without a mesh): make them from the "
                                              "flash-lit photos (svflash masks) into output/masks first")
 

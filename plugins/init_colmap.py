@@ -24,10 +24,10 @@ from svflash.errors import UserError
 from svflash.geometry.cuda_probe import cuda_mvs_available
 from svflash.geometry.poses import ensure_poses, sfm_report
 from svflash.geometry.sfm import CAMERA_MODELS, MAPPERS
-from svflash.geometry.visual_hull import MAX_REJECTIONS
 from svflash.registry import register
 from svflash.stage import Stage
 from svflash.types import Capture, State
+from svflash_plugins.hull_options import hull_resolution_option, mask_subpixel_option, max_rejections_option
 
 __all__ = ["ColmapInit"]
 
@@ -57,13 +57,10 @@ class ColmapInit(Stage):
         camera_distance: float = value_range(0.0, 0.0, None, help="typical camera-to-object distance in capture "
                                              "units: scales the SfM model to them (0: SfM's own unit, warned)")
         seed: int = field(default=0, metadata={"help": "random seed of SfM (pycolmap)"})
-        resolution: int = value_range(128, 16, 512, help="visual hull voxels along the longest side")
+        resolution: int = hull_resolution_option()
         target_vertices: int = value_range(40000, 0, 10_000_000, help="about how many vertices")
-        mask_subpixel: float = value_range(1.0, 0.0, 4.0, help="visual hull fallback: blur (pixels) placing the "
-                                                               "masks' outlines between pixels; 0: binary")
-        max_rejections: float = value_range(0.0, 0.0, None, below=MAX_REJECTIONS,
-                                            help="visual hull fallback: fraction of the photos that see a voxel "
-                                                 "allowed to put it outside their masks (init=visual_hull's)")
+        mask_subpixel: float = mask_subpixel_option("visual hull fallback")
+        max_rejections: float = max_rejections_option("visual hull fallback")
         mvs: bool = switch(True, help="dense MVS + Poisson where pycolmap has CUDA and a GPU (else the visual "
                                           "hull)")
         mvs_depth: int = value_range(7, 4, 12, help="screened Poisson depth of the MVS points")

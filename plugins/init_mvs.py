@@ -120,6 +120,12 @@ def field_values(grid: HullGrid, points: torch.Tensor) -> torch.Tensor:
     return values.view(-1).to(points.dtype)
 
 
+def _diagonal_fraction(default: float, help: str, high: float = 1.0):
+    """A length option of init=mvs given as a fraction (0 to ``high``) of the visual hull's
+    bounding-box diagonal, the scale the stage multiplies it by (so it means the same in any units)."""
+    return value_range(default, 0.0, high, help=help)
+
+
 def _resized(capture: Capture, scale: float):
     """Photos ``(K, C, h, w)``, masks ``(K, h, w)`` and intrinsics ``(K, 3, 3)`` at ``scale``."""
     if scale == 1.0:
@@ -152,19 +158,19 @@ class MvsInit(Stage):
         neighbours: int = value_range(4, 1, 16, help="views each depth map is matched against")
         best_of: int = value_range(2, 1, 16, help="a candidate's score: mean of its best neighbours' NCC")
         steps: int = value_range(48, 4, 512, help="candidate depths per pixel")
-        search_depth: float = value_range(0.2, 0.0, 1.0, help="how deep inside the hull to search, as a fraction "
-                                          "of the hull's bounding-box diagonal")
-        front_margin: float = value_range(0.005, 0.0, 0.2, help="how far outside the hull to search (same units)")
+        search_depth: float = _diagonal_fraction(0.2, "how deep inside the hull to search, as a fraction of the "
+                                                "hull's bounding-box diagonal")
+        front_margin: float = _diagonal_fraction(0.005, "how far outside the hull to search (same units)", high=0.2)
         min_ncc: float = value_range(0.6, -1.0, 1.0, help="lowest accepted score")
         consistency: float = value_range(0.005, 0.0, 0.5, help="relative depth agreement between views")
         min_consistent: int = value_range(2, 0, 16, help="views that must confirm a depth")
-        min_inside: float = value_range(0.004, 0.0, 1.0, help="stereo points count where they lie deeper inside "
-                                        "the hull than this (fraction of the hull's diagonal)")
-        bridge_radius: float = value_range(0.02, 0.0, 1.0, help="hull points within this distance of a counted "
-                                           "stereo point are dropped (fraction of the diagonal)")
+        min_inside: float = _diagonal_fraction(0.004, "stereo points count where they lie deeper inside the hull "
+                                              "than this (fraction of the hull's diagonal)")
+        bridge_radius: float = _diagonal_fraction(0.02, "hull points within this distance of a counted stereo point "
+                                                 "are dropped (fraction of the diagonal)")
         mvs_poisson_depth: int = value_range(8, 5, 12, help="octree depth of the Poisson surface of the points")
-        min_depth: float = value_range(0.01, 0.0, 1.0, help="a hull vertex moves in only where the stereo surface "
-                                       "lies deeper than this below it (fraction of the diagonal)")
+        min_depth: float = _diagonal_fraction(0.01, "a hull vertex moves in only where the stereo surface lies "
+                                             "deeper than this below it (fraction of the diagonal)")
 
     outputs = ("vertices", "faces", "normals", "basis", "weights", "observations", "iteration", "info")
 

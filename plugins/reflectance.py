@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import ClassVar, Tuple
 
 import torch
 from torch import Tensor
@@ -33,15 +34,34 @@ class RowWeighting:
     min_sin_half: float = value_range(0.0, 0.0, 1.0, help="floor of sin(theta_h) in the row weights")
 
 
-def _require_observations(stage: Stage, state: State) -> None:
-    if state.observations is None or len(state.observations) == 0:
+class ReflectanceStage(Stage):
+    """A stage that fits to the state's observations (``brdf=basis``, ``brdf=free_diffuse``,
+    ``weights=qp``, ``normals=lsq``), their rows weighted as its Config's ``RowWeighting`` keys say.
+
+    ``needs``: the ``State`` fields besides the observations that it reads, and the error that
+    ``check_inputs`` raises (a ``UserError``) when one of them is None."""
+    needs: ClassVar[Tuple[Tuple[str, ...], str]] = ((), "")
+
+    def check_inputs(self, state: State) -> None:
+        """Raise a ``UserError`` unless ``state`` has observations and the fields ``needs`` names."""
         from svflash.errors import UserError
-        raise UserError(f"{stage.kind}={stage.name} needs observations: run an observe stage before it "
-                        "(pipeline.stages must list observe first)")
+
+        if state.observations is None or len(state.observations) == 0:
+            raise UserError(f"{self.kind}={self.name} needs observations: run an observe stage before it "
+                            "(pipeline.stages must list observe first)")
+        fields, message = self.needs
+        if any(getattr(state, name) is None for name in fields):
+            raise UserError(message)
+
+    def rows(self, state: State, model: BrdfModel):
+        """The rows of the state's observations under ``model`` (``reflectance_rows``), weighted
+        as the config's ``row_weighting`` and ``min_sin_half`` say."""
+        return reflectance_rows(state.observations, state.shading_normals(), model, self.cfg.row_weighting,
+                                self.cfg.min_sin_half)
 
 
 @register("brdf", "basis")
-class BasisBrdf(Stage):
+class BasisBrdf(ReflectanceStage):
     """Basis BRDFs (tabulated-NDF Cook-Torrance) by a per-channel QP over all observations."""
 
     @dataclass
@@ -62,10 +82,9 @@ class BasisBrdf(Stage):
                          ior=self.cfg.ior)
 
     def __call__(self, capture: Capture, state: State) -> State:
-        _require_observations(self, state)
+        self.check_inputs(state)
         observations = state.observations
-        rows = reflectance_rows(observations, state.shading_normals(), self.model(), self.cfg.row_weighting,
-                                self.cfg.min_sin_half)
+        rows = self.rows(state, self.model())
         weights = state.weights
         info = {}
         if weights is None or weights.shape[1] != self.cfg.num_basis:
@@ -88,7 +107,7 @@ PROXIMAL = 0.01   # trust region of the lobe refits (svflash.reflectance.fit_bas
 
 
 @register("brdf", "free_diffuse")
-class FreeDiffuseBrdf(Stage):
+class FreeDiffuseBrdf(ReflectanceStage):
     """Colour apart from gloss: a free diffuse albedo per vertex plus a blend of specular
     lobes (tabulated-NDF Cook-Torrance bases without a diffuse term).
 
@@ -120,7 +139,7 @@ class FreeDiffuseBrdf(Stage):
         return dataclasses.replace(BasisBrdf.model(self), diffuse_bases=diffuse_bases, retro=tuple(retro))
 
     def __call__(self, capture: Capture, state: State) -> State:
-        _require_observations(self, state)
+        self.check_inputs(state)
         observations = state.observations
         channels = observations.radiance.shape[1]
         size = self.cfg.num_basis + channels
@@ -140,8 +159,7 @@ class FreeDiffuseBrdf(Stage):
             info = {**coupled.info, "initialised_from_coupled": True}
         else:
             model = self.model(retro)
-            rows = reflectance_rows(observations, state.shading_normals(), model, self.cfg.row_weighting,
-                                    self.cfg.min_sin_half)
+            rows = self.rows(state, model)
             weights = state.weights
             basis, result = fit_basis(rows, observations.vertex, weights.to(rows.target), model, state.basis,
                                       tol=self.cfg.tol, ridge=self.cfg.ridge, fixed=state.basis[-channels:],
@@ -168,8 +186,9 @@ def fill_weights(result, state: State) -> Tensor:
 
 
 @register("weights", "qp")
-class QpWeights(Stage):
+class QpWeights(ReflectanceStage):
     """Per-vertex blending weights on the simplex by a batched QP (one weight per basis)."""
+    needs = ("basis",), "weights=qp needs basis BRDFs: put brdf (e.g. brdf=basis) before weights in pipeline.stages"
 
     @dataclass
     class Config(RowWeighting):
@@ -195,14 +214,9 @@ class QpWeights(Stage):
         return albedo_clusters(state.weights[:, -options.diffuse_bases:], self.cfg.prior_groups)
 
     def __call__(self, capture: Capture, state: State) -> State:
-        _require_observations(self, state)
-        if state.basis is None:
-            from svflash.errors import UserError
-            raise UserError("weights=qp needs basis BRDFs: put brdf (e.g. brdf=basis) before weights in "
-                            "pipeline.stages")
+        self.check_inputs(state)
         options = BrdfModel.of(state)
-        rows = reflectance_rows(state.observations, state.shading_normals(), options, self.cfg.row_weighting,
-                                self.cfg.min_sin_half)
+        rows = self.rows(state, options)
         weights, result = fit_weights(rows, state.observations.vertex, state.basis, state.num_vertices,
                                       state.weights, method=self.cfg.solver, tol=self.cfg.tol,
                                       max_iter=self.cfg.max_iter, diffuse_bases=options.diffuse_bases,
@@ -226,8 +240,9 @@ def albedo_clusters(albedo: Tensor, count: int, seed: int = 0) -> Tensor:
 
 
 @register("normals", "lsq")
-class LsqNormals(Stage):
+class LsqNormals(ReflectanceStage):
     """Per-vertex shading normals by weighted least squares from the geometric normal."""
+    needs = ("basis", "weights"), "normals=lsq needs basis BRDFs and weights: put brdf and weights before normals"
 
     @dataclass
     class Config(RowWeighting):
@@ -238,10 +253,7 @@ class LsqNormals(Stage):
     outputs = ("normals", "info")
 
     def __call__(self, capture: Capture, state: State) -> State:
-        _require_observations(self, state)
-        if state.basis is None or state.weights is None:
-            from svflash.errors import UserError
-            raise UserError("normals=lsq needs basis BRDFs and weights: put brdf and weights before normals")
+        self.check_inputs(state)
         normals, facts = fit_normals(state.observations, state.geometric_normals(), state.basis, state.weights,
                                      BrdfModel.of(state), self.cfg.row_weighting, self.cfg.min_sin_half,
                                      self.cfg.min_observations, self.cfg.max_angle_degrees, self.cfg.iterations)

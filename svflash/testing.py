@@ -115,6 +115,17 @@ def _tensors(value) -> List[torch.Tensor]:
     return []
 
 
+def _cloned(value):
+    """``value`` with every tensor in it (a tensor, or a dataclass's fields, nested) cloned, so
+    that a stage under test cannot change the caller's scene, even in place."""
+    if isinstance(value, torch.Tensor):
+        return value.detach().clone()
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return dataclasses.replace(value, **{f.name: _cloned(getattr(value, f.name))
+                                             for f in dataclasses.fields(value) if f.init})
+    return value
+
+
 def _snapshot(*objects) -> List[torch.Tensor]:
     return [t.detach().clone() for obj in objects for t in _tensors(obj)]
 
@@ -308,8 +319,8 @@ def _run_checks(stage_cls, config, scene: tuple, skip: tuple) -> Dict[str, str]:
         if name in skip:
             report[name] = "skipped"
             continue
-        try:
-            check(stage_cls, config, capture, state)
+        try:                                        # each check on its own copy: the caller's scene stays as it was
+            check(stage_cls, config, _cloned(capture), _cloned(state))
         except AssertionError as error:
             label = _label(stage_cls)
             raise StageContractError(f"{label} failed check {name!r}: {error}", label, name,

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Dict, Optional, Sequence, Union
+from typing import ClassVar, Dict, Optional, Sequence, Union
 
 import torch
 from torch import Tensor
@@ -206,8 +206,22 @@ def reordered(rows, order: list):
     return permute_rows_in_place(rows, order)
 
 
+class _DeviceOfField:
+    """``device`` and ``dtype`` of ``Capture`` and ``State``: those of the field that the class
+    names in ``_device_field`` (``photos``, ``vertices``)."""
+    _device_field: ClassVar[str]
+
+    @property
+    def device(self) -> torch.device:
+        return getattr(self, self._device_field).device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return getattr(self, self._device_field).dtype
+
+
 @dataclass(frozen=True)
-class Capture:
+class Capture(_DeviceOfField):
     """K flash photos of one object as linear radiance, with cameras, flash, masks and split.
 
     Attributes:
@@ -232,6 +246,7 @@ class Capture:
     confidence: Optional[Union[Tensor, PhotoStore]] = None
     units: str = "unit"
     source: str = ""
+    _device_field = "photos"
 
     def __post_init__(self):
         object.__setattr__(self, "names", tuple(self.names))
@@ -256,14 +271,6 @@ class Capture:
 
     def __len__(self) -> int:
         return len(self.names)
-
-    @property
-    def device(self) -> torch.device:
-        return self.photos.device
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self.photos.dtype
 
     @property
     def test(self) -> Tensor:
@@ -386,7 +393,7 @@ class Observations:
 
 
 @dataclass(frozen=True)
-class State:
+class State(_DeviceOfField):
     """What the pipeline estimates. Replaced, never mutated.
 
     Attributes:
@@ -415,6 +422,7 @@ class State:
     iteration: int = 0
     brdf_model: dict = field(default_factory=dict)
     info: dict = field(default_factory=dict)
+    _device_field = "vertices"
 
     def __post_init__(self):
         dims = _merge_dims(
@@ -435,14 +443,6 @@ class State:
     @property
     def num_vertices(self) -> int:
         return self.vertices.shape[0]
-
-    @property
-    def device(self) -> torch.device:
-        return self.vertices.device
-
-    @property
-    def dtype(self) -> torch.dtype:
-        return self.vertices.dtype
 
     def geometric_normals(self) -> Tensor:
         """``(P, 3)`` area-weighted unit vertex normals of the mesh."""

@@ -25,6 +25,24 @@ def test_catches_in_place_modification(small_scene):
         check_stage(stage(body), scene=small_scene)
 
 
+def test_a_stage_that_modifies_its_inputs_leaves_the_callers_scene_as_it_was(small_scene):
+    # the checks run on copies: a faulty plugin must not change the scene its author passed in
+    # (a session fixture, shared with later tests)
+    capture, state = small_scene
+    before = [state.vertices.clone(), capture.photos.clone(), state.observations.radiance.clone()]
+
+    def body(capture, state):
+        state.vertices.mul_(1.0 + 1e-3)
+        capture.photos.mul_(2.0)
+        state.observations.radiance.zero_()
+        return state
+    with pytest.raises(AssertionError, match="inputs_untouched"):
+        check_stage(stage(body), scene=small_scene)
+    assert torch.equal(state.vertices, before[0])
+    assert torch.equal(capture.photos, before[1])
+    assert torch.equal(state.observations.radiance, before[2])
+
+
 def test_catches_undeclared_outputs(small_scene):
     def body(capture, state):
         return state.replace(weights=state.weights.flip(1))

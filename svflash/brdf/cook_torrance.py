@@ -330,14 +330,12 @@ def shade(
     ior: float = 1.5,
     retro=(0.0, 0.0),
 ) -> Tensor:
-    """Reflected radiance ``f(i, o) · E · max(n·i, 0)``.
+    """Reflected radiance ``f(i, o) · E · max(n·i, 0)``, with ``f`` the blended BRDF value of
+    :func:`evaluate_brdf`.
 
     Args:
-        basis: ``(B, C, M+1)`` basis coefficients.
-        weights: ``(N, B)`` blending weights.
-        light: ``(N, 3)`` unit directions toward the light.
-        view: ``(N, 3)`` unit directions toward the camera.
-        normal: ``(N, 3)`` unit normals.
+        basis, weights, light, view, normal: the basis, blending weights and unit directions,
+            as in :func:`evaluate_brdf`.
         irradiance: ``(N, C)`` or ``(N, 1)`` irradiance at the surface (e.g. E/d²).
         cutoff, fresnel, ior, retro: model options as in :func:`evaluate_brdf`.
 
