@@ -375,7 +375,21 @@ def _finished_metrics(output: Path, max_iterations: int) -> Optional[dict]:
         raise RunError(_too_many_iterations(output, done, max_iterations))
     if metrics["stopped"].get("reason") == "max_iterations" and done < max_iterations:
         return None
+    missing = _missing_result_files(output, metrics)
+    if missing:
+        log.warning("%s: its metrics.json says the run finished, but %s %s missing; running it again",
+                    output, " and ".join(missing), "is" if len(missing) == 1 else "are")
+        return None
     return metrics
+
+
+def _missing_result_files(output: Path, metrics: dict) -> list:
+    """The result files of a finished run (``mesh.ply``; ``basis.json`` when a brdf stage ran,
+    by ``metrics``' per-iteration seconds) that ``output`` lacks."""
+    fitted = any("brdf" in (record.get("seconds") or {}) for record in metrics.get("iterations") or []
+                 if isinstance(record, dict))
+    wanted = ["mesh.ply"] + (["basis.json"] if fitted else [])
+    return [name for name in wanted if not (output / name).is_file()]
 
 
 def mean_normal_angle(state: State) -> float:

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 import yaml
 
-from svflash.config import CommandOptions, choices, output_path, value_range
+from svflash.config import CommandOptions, choices, output_path, switch, value_range
 from svflash.geometry.mesh import vertex_normals
 from svflash.types import Cameras, Capture, Flash, State
 
@@ -47,6 +47,10 @@ class SynthOptions(CommandOptions):
     subdivisions: int = value_range(5, 0, 7)
     seed: int = 0
     half: bool = False
+    overwrite: bool = switch(False, help="replace the capture or result already in out= (its images/, masks/, "
+                                         "sparse/, ground_truth/ and mesh.ply); else refuse, and write nothing")
+
+SYNTH_OUTPUTS = ("images", "masks", "sparse", "ground_truth", "mesh.ply", "flash.yaml", "capture.yaml")
 
 
 def procedural_mesh(shape: str, subdivisions: int = 5) -> tuple[np.ndarray, np.ndarray]:
@@ -159,6 +163,27 @@ def view_names(count: int) -> List[str]:
     return [f"view_{k:03d}" for k in range(count)]
 
 
+def _make_room(out: Path, overwrite: bool) -> None:
+    """Refuse an ``out`` that holds a capture or a result (a mix of old and new photos would
+    follow), unless ``overwrite``: then remove what a synthetic capture writes (``SYNTH_OUTPUTS``)."""
+    import shutil
+
+    from svflash.io.outputs import capture_folder_around, inputs_held_by, refuse_writing_over_inputs
+
+    if not overwrite or capture_folder_around(out) is not None:      # never into a capture's images/ etc.
+        refuse_writing_over_inputs(out, "out", or_else="pass overwrite=true to replace it" if overwrite is False
+                                   and capture_folder_around(out) is None else "")
+        return
+    if inputs_held_by(out) is None:
+        return
+    for name in SYNTH_OUTPUTS:
+        target = out / name
+        if target.is_dir() and not target.is_symlink():
+            shutil.rmtree(target)
+        elif target.exists() or target.is_symlink():
+            target.unlink()
+
+
 def make_capture(options: SynthOptions, progress: bool = True) -> dict:
     """Write a synthetic capture to ``options.out``; returns a summary dict."""
     from svflash.config import validate_fields
@@ -172,6 +197,7 @@ def make_capture(options: SynthOptions, progress: bool = True) -> dict:
 
     validate_fields(options)
     out = Path(options.out)
+    _make_room(out, options.overwrite)
     vertices, faces = load_synth_mesh(options.mesh, options.size, options.subdivisions)
     state = ground_truth_state(vertices, faces, options.num_basis, options.seed)
     cameras = orbit_cameras(options.num_photos, options.distance, options.resolution, options.fov_degrees,

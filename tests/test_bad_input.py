@@ -183,10 +183,15 @@ def _(p):
     return ["synth", f"out={p.tmp / 's'}", "noise=-1"], ["noise=-1"]
 
 
+def run_with_capture_yaml(p, extra: str) -> list:
+    """A fresh run of the capture whose capture.yaml is metres, linear, and the ``extra`` lines."""
+    (p.capture / "capture.yaml").write_text("units: m\ncolour_space: linear\n" + extra)
+    return run_args(p.capture, p.out, "pipeline.resume=false")
+
+
 @case("3 saturation 2.5")
 def _(p):
-    (p.capture / "capture.yaml").write_text("units: m\ncolour_space: linear\nsaturation: 2.5\n")
-    return run_args(p.capture, p.out, "pipeline.resume=false"), ["capture.yaml", "saturation=2.5"]
+    return run_with_capture_yaml(p, "saturation: 2.5\n"), ["capture.yaml", "saturation=2.5"]
 
 
 # --- 5. crashes after work had begun -----------------------------------------------------
@@ -419,6 +424,99 @@ def _(p):
     return ["check", f"capture={raw}"], ["flash.yaml: missing"]
 
 
+# --- 9. found by the reliability audit (stop 26): exit 0 with a wrong result, or a traceback ---
+
+def capture_listing(capture: Path) -> dict:
+    return {str(path.relative_to(capture)): path.read_bytes() for path in sorted(capture.rglob("*")) if path.is_file()}
+
+
+@case("9 render into the capture's photo folder")
+def _(p):
+    return ["render", f"result={p.out}", f"cameras={p.capture / 'sparse' / '0'}", f"out={p.capture / 'images'}",
+            "png=false"], ["out=", "images/ folder", "choose a new folder"]
+
+
+@case("9 export into the run's own folder")
+def _(p):   # mesh.ply would be replaced by the y-up export (the table checks that OUT is unchanged)
+    return ["export", f"result={p.out}", f"out={p.out}", "format=ply"], ["out=", "the result of a run"]
+
+
+@case("9 export into a capture")
+def _(p):
+    return ["export", f"result={p.out}", f"out={p.capture}", "format=ply"], ["out=", "is a capture"]
+
+
+@case("9 synth into a capture")
+def _(p):
+    return ["synth", f"out={p.capture}", "num_photos=2", "resolution=16", "subdivisions=1"], \
+        ["out=", "is a capture", "overwrite=true"]
+
+
+@case("9 an empty value in capture.yaml")
+def _(p):
+    return run_with_capture_yaml(p, "saturation:\n"), ["capture.yaml", "`saturation` has no value"]
+
+
+@case("9 flash_ev far beyond a camera's range")
+def _(p):
+    return run_with_capture_yaml(p, "tags: {view_000.exr: {flash_ev: 1000}}\n"), \
+        ["view_000.exr", "flash_ev=1000", "out of range"]
+
+
+def flash_in_millimetres(p) -> Path:
+    """The capture's flash.yaml with its position written in millimetres (the poses are in metres)."""
+    flash = yaml.safe_load((p.capture / "flash.yaml").read_text())
+    (p.capture / "flash.yaml").write_text(yaml.safe_dump({**flash, "position": [1000 * v for v in flash["position"]]}))
+    return p.capture
+
+
+@case("9 flash position in millimetres")
+def _(p):
+    return run_args(flash_in_millimetres(p), p.out, "pipeline.resume=false"), ["flash.yaml", "from the lens", "units"]
+
+
+@case("9 flash position in millimetres, check", code=1)
+def _(p):
+    return ["check", f"capture={flash_in_millimetres(p)}"], ["flash.yaml", "from the lens"]
+
+
+def test_refused_writes_leave_the_capture_as_it_was(paths):
+    before = capture_listing(paths.capture)
+    assert main(["render", f"result={paths.out}", f"cameras={paths.capture / 'sparse' / '0'}",
+                 f"out={paths.capture / 'images'}", "png=false"]) == 2
+    assert main(["synth", f"out={paths.capture}", "num_photos=2", "resolution=16", "subdivisions=1"]) == 2
+    assert main(["export", f"result={paths.out}", f"out={paths.capture}", "format=ply"]) == 2
+    assert capture_listing(paths.capture) == before
+
+
+def test_synth_overwrite_replaces_a_capture_whole(tmp_path):
+    """overwrite=true leaves no photo of the old capture beside the new ones."""
+    first, second = ["num_photos=3", "resolution=16", "subdivisions=1"], ["num_photos=2", "resolution=24",
+                                                                          "subdivisions=1"]
+    assert main(["synth", f"out={tmp_path / 's'}", *first, "progress=false"]) == 0
+    assert main(["synth", f"out={tmp_path / 's'}", *second, "overwrite=true", "progress=false"]) == 0
+    photos = sorted(path.name for path in (tmp_path / "s" / "images").iterdir())
+    assert photos == ["view_000.exr", "view_001.exr"]
+    assert read_image(tmp_path / "s" / "images" / "view_000.exr").shape[:2] == (24, 24)
+    assert len(list((tmp_path / "s" / "masks").iterdir())) == 2
+
+
+def test_flash_distance_check_against_the_object_distance():
+    from svflash.io.capture import flash_distance_problem, object_distance
+    from svflash.synth import orbit_cameras
+
+    cameras = orbit_cameras(12, 0.35, 64, 30.0, 0)
+    poses = cameras.world_to_camera.numpy()
+    assert abs(object_distance(poses) - 0.35) < 0.01            # every axis passes through the object
+    assert flash_distance_problem(np.array([0.02, 0.0, 0.0]), poses) is None
+    assert flash_distance_problem(np.array([0.15, 0.1, 0.0]), poses) is None   # a flash on a bracket
+    assert "57x" in flash_distance_problem(np.array([20.0, 0.0, 0.0]), poses)  # millimetres in metres
+    parallel = np.repeat(np.eye(4)[None], 5, axis=0)
+    parallel[:, 0, 3] = np.linspace(-0.05, 0.05, 5)             # a flat scan: parallel axes, no convergence
+    assert object_distance(parallel) > 0 and flash_distance_problem(np.array([0.0, 0.001, 0.0]), parallel) is None
+    assert object_distance(poses[:2]) == 0.0 and flash_distance_problem(np.array([99.0, 0, 0]), poses[:2]) is None
+
+
 # --- cases that already worked -----------------------------------------------------------
 
 @case("works: missing images/")
@@ -622,7 +720,7 @@ def test_bad_input_stops_in_one_line_and_leaves_the_output(name, paths, capsys):
 
 def test_every_issue_item_has_a_case():
     items = {name.split()[0] for name in CASES}
-    assert {"1", "2", "3", "5", "6", "7", "8", "works:", "new"} <= items
+    assert {"1", "2", "3", "5", "6", "7", "8", "9", "works:", "new"} <= items
 
 
 # --- what is not a refusal -----------------------------------------------------------------
@@ -755,12 +853,19 @@ def test_a_resume_may_raise_max_iterations_but_not_cut_a_run_back(tmp_path):
 
     records = [{"iteration": 1}, {"iteration": 2}]
     (tmp_path / "metrics.json").write_text(json.dumps({"iterations": records, "stopped": {"reason": "max_iterations"}}))
+    assert _finished_metrics(tmp_path, 2) is None                    # its mesh.ply is missing: run again
+    (tmp_path / "mesh.ply").write_text("ply")
     assert _finished_metrics(tmp_path, 2)["iterations"] == records  # finished: nothing to do
     assert _finished_metrics(tmp_path, 3) is None                    # goes on from its checkpoint
     with pytest.raises(UserError, match="holds a run of 2 iterations, more than pipeline.max_iterations=1"):
         _finished_metrics(tmp_path, 1)
     (tmp_path / "metrics.json").write_text(json.dumps({"iterations": records, "stopped": {"reason": "test RMSE rose"}}))
     assert _finished_metrics(tmp_path, 5)["iterations"] == records  # stopped by the rule: more would not run
+    fitted = [{"iteration": 1, "seconds": {"brdf": 1.0}}]
+    (tmp_path / "metrics.json").write_text(json.dumps({"iterations": fitted, "stopped": {"reason": "test RMSE rose"}}))
+    assert _finished_metrics(tmp_path, 5) is None                    # a brdf stage ran, and basis.json is missing
+    (tmp_path / "basis.json").write_text("{}")
+    assert _finished_metrics(tmp_path, 5)["iterations"] == fitted
 
 
 def test_a_checkpoint_on_a_full_disk_is_one_line_and_leaves_nothing(tmp_path, small_scene, monkeypatch):

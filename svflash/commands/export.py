@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from typing import List
 
 from svflash.config import CommandOptions, choices, output_path, parse_options, value_range
-from svflash.io.outputs import write_json_summary
+from svflash.io.outputs import refuse_writing_over_inputs, write_json_summary
 
 __all__ = ["ExportOptions", "command_export"]
 
@@ -33,6 +33,7 @@ def command_export(arguments: List[str]) -> int:
     from svflash.export.writer import export_result  # after the options are checked: it imports torch
 
     options = parse_options(ExportOptions, arguments, "export")
+    refuse_writing_over_inputs(options.out, "out")     # mesh.ply and the textures would replace a run's or a capture's
     summary = export_result(options.result, options.out, _formats(options.format), options.resolution,
                             progress=options.progress, up=options.up)
     write_json_summary(options.json, summary)

@@ -98,6 +98,7 @@ def command_render(arguments: List[str]) -> int:
     from svflash.io.capture import read_flash
     from svflash.io.colmap import read_model
     from svflash.io.images import write_exr, write_png
+    from svflash.io.outputs import refuse_writing_over_inputs
     from svflash.io.result import load_result
     from svflash.pipeline import resolve_device
     from svflash.progress import progress_bar
@@ -110,6 +111,7 @@ def command_render(arguments: List[str]) -> int:
     from svflash.render.turntable import turntable_views, write_gif
 
     options = parse_options(RenderOptions, arguments, "render")
+    refuse_writing_over_inputs(options.out, "out", results=False)   # its frames are named after the photos
     if not any(options.up):  # its length: validate_fields
         raise ConfigError(f"up={options.up}: give a non-zero axis [x, y, z]")
     if bool(options.cameras) == bool(options.turntable):

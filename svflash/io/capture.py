@@ -13,6 +13,7 @@ their tags (svflash.io.exif) unless ``exposures`` gives relative exposures expli
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -151,6 +152,12 @@ def _numbers(value) -> Optional[np.ndarray]:
     return np.asarray(value, dtype=np.float64)
 
 
+def _default_of(key: str):
+    """The default of ``CaptureOptions``' field ``key``."""
+    spec = CaptureOptions.__dataclass_fields__[key]
+    return spec.default_factory() if spec.default_factory is not dataclasses.MISSING else spec.default
+
+
 def read_capture_options(path: Path) -> CaptureOptions:
     """``capture.yaml`` (defaults when it is absent); a wrong key, type or value is an error
     naming the file, the key and what is allowed."""
@@ -163,6 +170,10 @@ def read_capture_options(path: Path) -> CaptureOptions:
     unknown = set(data) - known
     if unknown:
         raise CaptureError(f"{path}: unknown keys {sorted(unknown)}; allowed: {', '.join(sorted(known))}")
+    empty = [key for key, value in data.items() if value is None and _default_of(key) is not None]
+    if empty:
+        raise CaptureError(f"{path}: `{empty[0]}` has no value (an empty line in YAML is null); give it a value or "
+                           f"remove the line for the default ({_default_of(empty[0])!r})")
     options = CaptureOptions(**data)
     for key in ("exposures", "tags"):
         if not isinstance(getattr(options, key), dict):
@@ -532,6 +543,11 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
     except ColmapError as error:
         raise CaptureError(str(error)) from error
 
+    flash_problem = flash_distance_problem(np.asarray(flash["position"], np.float64),
+                                           np.stack([pose.world_to_camera for pose in poses.values()]))
+    if flash_problem:
+        units = "" if options.units == "unit" else f" (capture.yaml: units {options.units})"
+        raise CaptureError(f"{root / 'flash.yaml'}: {flash_problem}{units}")
     names, masks, intrinsics, extrinsics, gains = [], [], [], [], []
     stack: Optional[_PhotoStack] = None
     sizes: Dict[str, tuple] = {}
@@ -596,6 +612,41 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
                       cameras=cameras, flash=flash_model, train=torch.ones(count, dtype=torch.bool),
                       confidence=stack.confidence, units=options.units, source=str(root))
     return capture.to(device=device)
+
+
+FLASH_DISTANCE_LIMIT = 3.0   # a flash further from the lens than 3x the object is not a flash capture
+
+
+def object_distance(world_to_camera: np.ndarray) -> float:
+    """The cameras' median distance to the point nearest all their optical axes (least squares;
+    the object they look at), or, where the axes are nearly parallel, to the centres' mean;
+    0 with fewer than 3 cameras. ``world_to_camera`` ``(K, 4, 4)`` OpenCV poses."""
+    from svflash.types import camera_centres
+
+    if len(world_to_camera) < 3:
+        return 0.0
+    centres = camera_centres(world_to_camera)                                   # (K, 3)
+    axes = world_to_camera[:, 2, :3]                                            # (K, 3): R^T e_z, unit
+    projector = np.eye(3)[None] - axes[:, :, None] * axes[:, None, :]           # (K, 3, 3)
+    normal = projector.sum(0)
+    if np.linalg.cond(normal) < 1e6:
+        target = np.linalg.solve(normal, np.einsum("kij,kj->i", projector, centres))
+    else:
+        target = centres.mean(0)
+    return float(np.median(np.linalg.norm(centres - target, axis=1)))
+
+
+def flash_distance_problem(position: np.ndarray, world_to_camera: np.ndarray) -> Optional[str]:
+    """Why flash.yaml's ``position`` ``(3,)`` or ``(K, 3)`` (camera frame) cannot be in the poses'
+    units, or None: it lies more than ``FLASH_DISTANCE_LIMIT`` times the object's distance
+    (:func:`object_distance`) from the lens, as millimetres in a capture in metres do."""
+    offset = float(np.linalg.norm(np.reshape(position, (-1, 3)), axis=1).max())
+    distance = object_distance(world_to_camera)
+    if distance <= 0 or offset <= FLASH_DISTANCE_LIMIT * distance:
+        return None
+    return (f"the flash is {offset:.4g} from the lens, {offset / distance:.0f}x the cameras' distance to the object "
+            f"({distance:.3g}); give its position in the units of the poses (sparse/), not millimetres or "
+            "centimetres")
 
 
 NEGATIVE_TOLERANCE = 0.01  # negatives down to 1% of a photo's peak pass: noise around a subtracted black level

@@ -114,6 +114,9 @@ def read_tags(path: str | Path) -> PhotoTags:
                      flash_fired=fired, timestamp=_timestamp(tags))
 
 
+MAX_FLASH_EV = 10.0     # stops; cameras offer about +-3, and 2^1000 overflows to an infinite flash
+
+
 def _parse_value(source: str, name: str, key: str, value) -> object:
     if key == "flash_fired":
         text = str(value).strip().lower()
@@ -129,6 +132,10 @@ def _parse_value(source: str, name: str, key: str, value) -> object:
     if not math.isfinite(number) or (key != "flash_ev" and number <= 0):
         kind = "a finite number" if key == "flash_ev" else "a positive number"
         raise TagError(f"{source}: {name}: {key}={value!r} must be {kind}")
+    if key == "flash_ev" and abs(number) > MAX_FLASH_EV:
+        raise TagError(f"{source}: {name}: flash_ev={value!r} is out of range; it must be between -{MAX_FLASH_EV} "
+                       f"and {MAX_FLASH_EV} (flash exposure compensation in stops: the flash's output is "
+                       "2^flash_ev times its level in flash.yaml)")
     return number
 
 

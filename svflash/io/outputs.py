@@ -22,7 +22,11 @@ from typing import Iterator, Optional
 from svflash.errors import UserError
 
 __all__ = ["OutputError", "atomic_path", "write_text_atomic", "write_bytes_atomic", "check_output_path",
-           "describe_os_error", "is_temporary", "json_ready", "write_json_summary"]
+           "describe_os_error", "is_temporary", "json_ready", "write_json_summary", "inputs_held_by",
+           "refuse_writing_over_inputs", "capture_folder_around"]
+
+CAPTURE_FOLDERS = ("images", "masks", "sparse")       # a capture's inputs (README: the capture format)
+RESULT_FILES = ("mesh.ply", "basis.json")             # what `svflash run` leaves (with metrics.json)
 
 TEMPORARY_MARK = ".partial"
 
@@ -108,6 +112,42 @@ def check_output_path(path: str | Path, kind: str, key: str) -> Optional[str]:
     if not os.access(ancestor, os.W_OK | os.X_OK):
         return f"{key}={path}: {ancestor} is not writable (read-only or no permission); choose another {key}="
     return None
+
+
+def capture_folder_around(folder: str | Path) -> Optional[Path]:
+    """The capture input folder (``images/``, ``masks/`` or ``sparse/`` beside a capture's
+    ``images/``) that ``folder`` is or lies in, or None."""
+    for inner in [Path(folder).resolve(), *Path(folder).resolve().parents]:
+        if inner.name in CAPTURE_FOLDERS and (inner.parent / "images").is_dir():
+            return inner
+    return None
+
+
+def inputs_held_by(folder: str | Path, results: bool = True) -> Optional[str]:
+    """What ``folder`` holds that a command writing into it would replace, in words, or None:
+    a capture (it has ``images/``), one of a capture's input folders (``images/``, ``masks/``,
+    ``sparse/`` or below: :func:`capture_folder_around`), or, with ``results``, the result of
+    ``svflash run`` (``mesh.ply`` with ``basis.json`` or ``metrics.json``). Only names are looked at."""
+    folder = Path(folder).resolve()
+    if (folder / "images").is_dir():
+        return f"a capture (it holds {folder / 'images'})"
+    inner = capture_folder_around(folder)
+    if inner is not None:
+        return f"inside the capture {inner.parent}'s {inner.name}/ folder"
+    if results and (folder / "mesh.ply").is_file() and any((folder / name).is_file()
+                                                           for name in ("basis.json", "metrics.json")):
+        return f"the result of a run (it holds {folder / 'mesh.ply'})"
+    return None
+
+
+def refuse_writing_over_inputs(folder: str | Path, key: str, results: bool = True, or_else: str = "") -> None:
+    """Raise ``OutputError`` (one line: the ``key=``, what the folder holds and the fix, with
+    ``or_else`` as a second fix) when ``folder`` is a capture, in one of its input folders or
+    (``results``) a run's result."""
+    held = inputs_held_by(folder, results)
+    if held is not None:
+        raise OutputError(f"{key}={folder}: is {held}; writing there would replace those files: choose a new "
+                          f"folder for {key}={'' if not or_else else ', or ' + or_else} (nothing was written)")
 
 
 def describe_os_error(error: OSError) -> str:
