@@ -480,6 +480,27 @@ def _(p):
     return ["check", f"capture={flash_in_millimetres(p)}"], ["flash.yaml", "from the lens"]
 
 
+@case("9 a key written twice in capture.yaml")
+def _(p):
+    return run_with_capture_yaml(p, "units: mm\n"), ["capture.yaml", "`units` is written twice"]
+
+
+@case("9 a scene lights file with no lights")
+def _(p):
+    return render_args(p, f"lights={lights_file(p.tmp, {'lights': []})}"), ["lights=", "list is empty"]
+
+
+@case("9 per-image lights that name no camera's image")
+def _(p):
+    lights = lights_file(p.tmp, {"view_00.exr": {"position": [0, 0, 1], "intensity": [1, 1, 1]}})
+    return render_args(p, f"lights={lights}"), [str(lights), "view_00.exr", "name the lights after the images"]
+
+
+@case("9 check with a no_flash folder that is not there")
+def _(p):
+    return ["check", f"capture={p.capture}", f"no_flash={p.tmp / 'no_flsh'}"], ["no_flash=", "no such folder"]
+
+
 def test_refused_writes_leave_the_capture_as_it_was(paths):
     before = capture_listing(paths.capture)
     assert main(["render", f"result={paths.out}", f"cameras={paths.capture / 'sparse' / '0'}",

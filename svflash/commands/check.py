@@ -2,10 +2,11 @@
 what it lacks (the checks: ``svflash.check``). Exit status 1 when the report lists errors."""
 from __future__ import annotations
 
+from pathlib import Path
 from typing import List
 
 from svflash.check import CheckOptions, check_capture
-from svflash.config import parse_options
+from svflash.config import ConfigError, parse_options
 from svflash.io.outputs import write_json_summary
 
 __all__ = ["command_check"]
@@ -13,6 +14,9 @@ __all__ = ["command_check"]
 
 def command_check(arguments: List[str]) -> int:
     options = parse_options(CheckOptions, arguments, "check")
+    if options.no_flash and not Path(options.no_flash).is_dir():
+        raise ConfigError(f"no_flash={options.no_flash}: no such folder; give the folder of the photos taken "
+                          "without the flash (or leave no_flash= out for DIR/no_flash)")
     report, _ = check_capture(options)
     _print_report(report)
     write_json_summary(options.json, report)

@@ -68,6 +68,9 @@ def _read_lights(path: str, dtype, device) -> tuple[dict, list]:
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise ConfigError(f"lights={path}: not valid JSON ({error})") from None
     if isinstance(data, dict) and isinstance(data.get("lights"), list):
+        if not data["lights"]:
+            raise ConfigError(f"lights={path}: its \"lights\" list is empty; add lights, or leave lights= out to "
+                              "render with the flash")
         return {}, data["lights"]
     if not isinstance(data, dict):
         raise ConfigError(f"lights={path}: must map image names to {{\"position\": [x,y,z], \"intensity\": [r,g,b]}} "
@@ -133,6 +136,9 @@ def command_render(arguments: List[str]) -> int:
                  for name, pose in sorted(read_model(model_dir).items())]
     per_image, scene = _read_lights(options.lights, dtype, device) if options.lights else ({}, [])
     unmatched = _unmatched_lights(per_image, [name for name, *_ in views])
+    if per_image and len(unmatched) == len(per_image):
+        raise ConfigError(f"lights={options.lights}: none of its {len(per_image)} image names ({some_of(unmatched)}) "
+                          f"is a camera's image name (such as {views[0][0]}); name the lights after the images")
     if unmatched:
         log.warning("lights=%s: %s match no camera's image name; those lights are not used", options.lights,
                     some_of(unmatched))

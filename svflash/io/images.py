@@ -138,7 +138,8 @@ def read_photo(path: str | Path, colour_space: str = "srgb", white_balance: Opti
 
 
 def read_mask(path: str | Path) -> np.ndarray:
-    """Read a mask image as bool ``(H, W)`` (nonzero = object).
+    """Read a mask image as bool ``(H, W)`` (nonzero = object; for a JPEG, whose compression
+    leaves faint values around the outline, above half of white).
 
     A grey or colour image: nonzero in any channel is object. An image with an alpha channel
     (RGBA or grey + alpha PNG/TIFF, as cut-out tools write them): its alpha is the mask (nonzero =
@@ -158,7 +159,12 @@ def read_mask(path: str | Path) -> np.ndarray:
         data = data[..., :-1]
     if data.ndim == 3:
         data = data.max(axis=-1)
+    if path.suffix.lower() in LOSSY_SUFFIXES:      # compression rings around the outline: half the top value
+        return data > 0.5 * float(np.iinfo(data.dtype).max if np.issubdtype(data.dtype, np.integer) else 1.0)
     return data > 0
+
+
+LOSSY_SUFFIXES = (".jpg", ".jpeg")
 
 
 def write_exr(path: str | Path, image: np.ndarray) -> None:

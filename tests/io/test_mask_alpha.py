@@ -92,3 +92,12 @@ def test_rgba_mask_with_other_suffixes(tmp_path, suffix):
     rgba[..., 3] = np.where(inside, 255, 0)
     write(tmp_path / f"m{suffix}", rgba)
     assert np.array_equal(read_mask(tmp_path / f"m{suffix}"), inside)
+
+
+def test_a_jpeg_mask_is_read_without_its_compression_ringing(tmp_path):
+    # "nonzero = object" took the faint values JPEG leaves around an outline for object (+13 % here)
+    rows, columns = np.mgrid[:96, :96]
+    truth = ((columns - 47.3) ** 2 + (rows - 45.1) ** 2) < 30 ** 2
+    cv2.imwrite(str(tmp_path / "m.jpg"), truth.astype(np.uint8) * 255, [cv2.IMWRITE_JPEG_QUALITY, 75])
+    assert (cv2.imread(str(tmp_path / "m.jpg"), -1) > 0).sum() > 1.1 * truth.sum()   # the ringing is there
+    assert np.array_equal(read_mask(tmp_path / "m.jpg"), truth)
