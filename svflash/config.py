@@ -353,6 +353,9 @@ def sweep_variants(overrides: List[str]) -> List[List[str]]:
     return variants
 
 
+OUTPUT_FOLDER_KEYS = ("hydra.run.dir", "hydra.sweep.dir")   # both are ${output} (configs/config.yaml)
+
+
 def validate_run_overrides(overrides: List[str]) -> list:
     """Compose and check the run config for every sweep value, before any work; the composed
     configs, one per variant (the first is the single run's)."""
@@ -362,6 +365,11 @@ def validate_run_overrides(overrides: List[str]) -> list:
 
 
     register_configs()
+    for override in overrides:
+        key = override.lstrip("+~").split("=", 1)[0].strip()
+        if key in OUTPUT_FOLDER_KEYS:
+            raise ConfigError(f"{key}: svflash writes a run into output= (and a sweep's jobs into folders under it), "
+                              f"and checks that folder before any work; set output= instead of {key}")
     plain = [o for o in overrides if not o.lstrip("+~").startswith("hydra")]
     try:
         variants = sweep_variants(plain)

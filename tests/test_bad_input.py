@@ -501,6 +501,11 @@ def _(p):
     return ["check", f"capture={p.capture}", f"no_flash={p.tmp / 'no_flsh'}"], ["no_flash=", "no such folder"]
 
 
+@case("9 hydra.run.dir instead of output=")
+def _(p):   # the result went to hydra.run.dir, while output= was checked (and stayed empty)
+    return run_args(p.clean, p.tmp / "A", f"hydra.run.dir={p.tmp / 'B'}"), ["hydra.run.dir", "set output="]
+
+
 def test_refused_writes_leave_the_capture_as_it_was(paths):
     before = capture_listing(paths.capture)
     assert main(["render", f"result={paths.out}", f"cameras={paths.capture / 'sparse' / '0'}",
