@@ -506,6 +506,27 @@ def _(p):   # the result went to hydra.run.dir, while output= was checked (and s
     return run_args(p.clean, p.tmp / "A", f"hydra.run.dir={p.tmp / 'B'}"), ["hydra.run.dir", "set output="]
 
 
+@case("9 a COLMAP model in both text and binary")
+def _(p):   # COLMAP reads the .bin: an edited .txt beside it was silently ignored
+    import pycolmap
+
+    model = p.capture / "sparse" / "0"
+    pycolmap.Reconstruction(str(model)).write_binary(str(model))
+    return run_args(p.capture, p.out, "pipeline.resume=false"), ["sparse/0", "both cameras.bin and cameras.txt"]
+
+
+@case("9 a photo listed twice in images.txt")
+def _(p):   # one of the two poses was used, silently
+    model = p.capture / "sparse" / "0"
+    for name in ("frames.txt", "rigs.txt"):
+        (model / name).unlink(missing_ok=True)
+    lines = (model / "images.txt").read_text().splitlines()
+    second = next(line for line in lines if line.endswith("view_001.exr")).split()
+    second[0], second[9] = "99", "view_000.exr"
+    (model / "images.txt").write_text("\n".join(lines + [" ".join(second), ""]) + "\n")
+    return run_args(p.capture, p.out, "pipeline.resume=false"), ["sparse/0", "view_000.exr twice"]
+
+
 def test_refused_writes_leave_the_capture_as_it_was(paths):
     before = capture_listing(paths.capture)
     assert main(["render", f"result={paths.out}", f"cameras={paths.capture / 'sparse' / '0'}",

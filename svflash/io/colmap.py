@@ -196,6 +196,11 @@ def _read_reconstruction(model_dir: Path):
     import pycolmap
 
     check_binary_model(model_dir)
+    both = [name for name in ("cameras", "images", "points3D")
+            if (model_dir / f"{name}.bin").is_file() and (model_dir / f"{name}.txt").is_file()]
+    if both:
+        raise ColmapError(f"{model_dir}: holds both {both[0]}.bin and {both[0]}.txt; COLMAP reads the .bin and "
+                          "ignores the text (an edit there would be lost): keep one form, remove the other")
     try:
         return pycolmap.Reconstruction(str(model_dir))
     except Exception as error:
@@ -211,6 +216,8 @@ def read_model(model_dir: str | Path) -> Dict[str, CameraPose]:
     for image in reconstruction.images.values():
         if hasattr(image, "has_pose") and not image.has_pose:
             continue
+        if image.name in poses:
+            raise ColmapError(f"{model_dir}: lists {image.name} twice, with two poses; keep one entry per photo")
         camera = reconstruction.cameras[image.camera_id]
         pose = image.cam_from_world()
         _check_pose(model_dir, image.name, np.asarray(pose.rotation.quat, dtype=np.float64),
