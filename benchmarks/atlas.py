@@ -12,7 +12,8 @@ For each mesh, two atlases at ``--resolution``:
   by ``pack_charts`` with ``--padding`` free texels between charts (default ``PADDING``).
 
 Reported per atlas: ``charts`` (xatlas's; ``pieces``/``cuts``: what the new packer placed and
-how many cuts it made), ``coverage`` (the fraction of texels whose centre lies in a triangle:
+how many cuts it made; ``target``, and ``tried``: the density search's (target, fitted) in turn,
+``packs`` in the table), ``coverage`` (the fraction of texels whose centre lies in a triangle:
 ``bake.rasterize_uv``, the export summary's ``atlas.coverage``), ``gap_texels`` (the fewest free
 texels between two charts' texels, chessboard distance), two distortion measures,
 ``seconds`` (wall clock; ``chart_seconds`` + ``pack_seconds`` for the new one):
@@ -24,10 +25,13 @@ texels between two charts' texels, chessboard distance), two distortion measures
   normalised by the mean density: 1 for an isometry up to scale, above 1 for any distortion,
   anisotropic ones included (an atlas squashed into the square raises it, not the spread).
 
-Meshes (``--meshes``; ``TUNED`` chose ``CHART_OPTIONS``, ``COVERAGE_TARGETS``, ``MAX_CUTS`` and
-the packer; ``HELD_OUT`` were not tuned on, but their results were seen once before the last
-two changes (xatlas's default ChartOptions again, a cut budget growing with the charts);
-``FRESH`` were first run with the final code; each set is reported apart):
+Meshes (``--meshes``; ``TUNED`` chose ``CHART_OPTIONS``, ``COVERAGE_TARGETS``, ``MAX_CUTS``, the
+packer and the density search's ``COVERAGE_STEP``; ``ridged_torus``, held out before, was looked
+at for the search (its xatlas chart options, placement, rotations and cuts, none of which
+helped); ``HELD_OUT`` were not tuned on, but their results were seen before the search (the first
+eight before the last two changes before it: xatlas's default ChartOptions again, a cut budget
+growing with the charts); ``FRESH`` were first run with the search final; each set is reported
+apart):
 
 - ``example``: the bundled example's mesh (``tests/data/bumpy_sphere/mesh.ply``, 2,562
   vertices: the size of the bundled run's result); ``--result RUN`` adds ``example_run``, the
@@ -41,7 +45,10 @@ two changes (xatlas's default ChartOptions again, a cut budget growing with the 
 - ``bunny_raw``, ``nefertiti_raw``: the shared files made watertight but not remeshed (34,834 and
   49,971 vertices, the scans' own triangles); ``bunny_20k``, ``nefertiti_80k``: remeshed to 20,000
   and 80,000 vertices;
-- ``blob``: a sphere (40,962 vertices) pushed in and out by smooth waves, lobes and dents.
+- ``blob``: a sphere (40,962 vertices) pushed in and out by smooth waves, lobes and dents;
+- fresh: ``capsule``, ``annulus`` (a washer with sharp rims), ``trefoil`` (a tube along the
+  trefoil knot), remeshed to ``--vertices``; ``lumpy_sphere``: the 40,962-vertex sphere with 60
+  seeded bumps and dents (``fresh_shape``, ``load_mesh``).
 
 Times are wall-clock on whatever else the machine runs (its load average is in the JSON);
 xatlas and OpenCV use all cores.
@@ -62,9 +69,10 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 sys.path.insert(0, str(HERE))
 
-TUNED = ("example", "example_run", "spot")
-HELD_OUT = ("bunny", "nefertiti", "sphere", "torus", "twisted_box", "bumpy_sphere", "ridged_torus", "bunny_raw")
-FRESH = ("nefertiti_raw", "blob", "bunny_20k", "nefertiti_80k")
+TUNED = ("example", "example_run", "spot", "ridged_torus")
+HELD_OUT = ("bunny", "nefertiti", "sphere", "torus", "twisted_box", "bumpy_sphere", "bunny_raw", "nefertiti_raw",
+            "blob", "bunny_20k", "nefertiti_80k")
+FRESH = ("capsule", "annulus", "lumpy_sphere", "trefoil")
 FILE_MESHES = ("spot", "bunny", "nefertiti")
 OLD_PADDING = 4
 
@@ -85,11 +93,20 @@ def load_mesh(name: str, vertices: int, result: Optional[str]):
 
     from svflash.geometry.surface import remesh
 
-    if name == "blob":
+    if name in ("blob", "lumpy_sphere"):
         sphere = trimesh.creation.icosphere(subdivisions=6)
         d = np.asarray(sphere.vertices, np.float64)
-        radius = 1 + 0.3 * np.sin(3 * d[:, 0] + 1) * np.sin(2 * d[:, 1]) + 0.25 * np.cos(4 * d[:, 2] + 2 * d[:, 0])
+        if name == "blob":
+            radius = 1 + 0.3 * np.sin(3 * d[:, 0] + 1) * np.sin(2 * d[:, 1]) + 0.25 * np.cos(4 * d[:, 2] + 2 * d[:, 0])
+        else:   # 60 bumps and dents of random size, seeded
+            rng = np.random.default_rng(16)
+            centres = rng.normal(size=(60, 3))
+            centres /= np.linalg.norm(centres, axis=1, keepdims=True)
+            heights, widths = rng.uniform(-0.15, 0.25, 60), rng.uniform(0.15, 0.5, 60)
+            radius = 1 + (heights * np.exp(-((1 - d @ centres.T) / widths ** 2))).sum(1)
         return d * radius[:, None], np.asarray(sphere.faces, np.int64)
+    if name in ("capsule", "annulus", "trefoil"):
+        return remesh(*fresh_shape(name), vertices, "isotropic")
     if name.endswith("_raw"):
         return load_shape(name[:-len("_raw")])
     shape, _, thousands = name.partition("_")
@@ -97,6 +114,36 @@ def load_mesh(name: str, vertices: int, result: Optional[str]):
         name, vertices = shape, 1000 * int(thousands[:-1])
     positions, faces = load_shape(name)
     return remesh(positions, faces, vertices, "isotropic")
+
+
+def fresh_shape(name: str):
+    """``capsule`` (trimesh's, 2 long, radius 0.5), ``annulus`` (a washer: radii 0.5 and 1,
+    0.3 thick, sharp rims) or ``trefoil`` (a tube of radius 0.35 along the (2, 3) torus knot):
+    ``(P, 3)`` positions, ``(F, 3)`` faces, before remeshing."""
+    import trimesh
+
+    if name == "capsule":
+        mesh = trimesh.creation.capsule(height=2.0, radius=0.5, count=[64, 64])
+        return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+    if name == "annulus":
+        mesh = trimesh.creation.annulus(r_min=0.5, r_max=1.0, height=0.3, sections=256)
+        return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+    along, around = 720, 48          # a tube along the knot, frames carried along the curve
+    t = np.linspace(0, 2 * np.pi, along, endpoint=False)
+    curve = np.stack([(2 + np.cos(3 * t)) * np.cos(2 * t), (2 + np.cos(3 * t)) * np.sin(2 * t), np.sin(3 * t)], -1)
+    tangent = np.roll(curve, -1, 0) - np.roll(curve, 1, 0)
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)
+    normal = np.cross(tangent, [0.0, 0.0, 1.0])
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    binormal = np.cross(tangent, normal)
+    angle = np.linspace(0, 2 * np.pi, around, endpoint=False)
+    ring = np.cos(angle)[None, :, None] * normal[:, None] + np.sin(angle)[None, :, None] * binormal[:, None]
+    positions = (curve[:, None] + 0.35 * ring).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(along), np.arange(around), indexing="ij")
+    a, b = i * around + j, ((i + 1) % along) * around + j
+    c, d = ((i + 1) % along) * around + (j + 1) % around, i * around + (j + 1) % around
+    faces = np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3), np.stack([a, d, c], -1).reshape(-1, 3)])
+    return positions, faces
 
 
 def distortion(positions: np.ndarray, faces: np.ndarray, uvs: np.ndarray) -> Dict[str, float]:
@@ -175,15 +222,15 @@ def new_atlas(positions: np.ndarray, faces: np.ndarray, resolution: int, padding
     layout = pack_charts(charts, resolution, PADDING if padding is None else padding)
     finished = time.perf_counter()
     return {"chart_options": chart_options, "charts": charts.count, "pieces": layout.pieces, "cuts": layout.cuts,
-            "target": layout.target, "vertices": len(layout.source),
+            "target": layout.target, "tried": layout.tried, "vertices": len(layout.source),
             **texel_use(layout.uvs, layout.faces, resolution),
             **distortion(positions[layout.source], layout.faces, layout.uvs),
             "chart_seconds": charted - started, "pack_seconds": finished - charted, "seconds": finished - started}
 
 
 def print_table(rows: List[dict]) -> None:
-    header = (f"{'mesh':<14}{'set':<9}{'vertices':>9} {'atlas':<20}{'charts':>7}{'pieces':>7}{'coverage':>9}"
-              f"{'gap':>5}{'spread':>8}{'L2':>8}{'seconds':>9}")
+    header = (f"{'mesh':<14}{'set':<9}{'vertices':>9} {'atlas':<20}{'charts':>7}{'pieces':>7}{'packs':>6}"
+              f"{'coverage':>9}{'gap':>5}{'spread':>8}{'L2':>8}{'seconds':>9}")
     print(header)
     print("-" * len(header))
     for group in ("tuned", "held_out", "fresh"):
@@ -197,7 +244,8 @@ def print_table(rows: List[dict]) -> None:
                     f"{seconds:9.1f} ({result['chart_seconds']:.1f} + {result['pack_seconds']:.1f})"
                 print(f"{(row['mesh'] if k == 0 else ''):<14}{(group if k == 0 else ''):<9}"
                       f"{(row['input_vertices'] if k == 0 else ''):>9} {label[:19]:<20}{result['charts']:>7}"
-                      f"{result.get('pieces', ''):>7}{result['coverage']:>9.3f}{result['gap_texels']:>5}"
+                      f"{result.get('pieces', ''):>7}{len(result.get('tried', ())) or '':>6}"
+                      f"{result['coverage']:>9.3f}{result['gap_texels']:>5}"
                       f"{result['density_spread']:>8.3f}{result['l2_stretch']:>8.4f}{timing}")
         print()
 
@@ -217,14 +265,16 @@ def main(argv=None) -> int:
     parser.add_argument("--skip-old", action="store_true", help="only the new atlas")
     parser.add_argument("--json", help="file to write the results to")
     args = parser.parse_args(argv)
-    from svflash.export.atlas import CHART_OPTIONS, CHARTS_PER_CUT, COVERAGE_TARGETS, MAX_CUTS, MIN_PIECE_FACES, PADDING
+    from svflash.export import atlas
+
 
     names = args.meshes.split(",") + (["example_run"] if args.result and "example_run" not in args.meshes else [])
     results = {"machine": {"cpus": os.cpu_count(), "load_average_before": load_average()},
                "arguments": vars(args),
-               "svflash": {"chart_options": CHART_OPTIONS, "coverage_targets": COVERAGE_TARGETS,
-                           "max_cuts": MAX_CUTS, "charts_per_cut": CHARTS_PER_CUT,
-                           "min_piece_faces": MIN_PIECE_FACES, "padding": PADDING},
+               "svflash": {"chart_options": atlas.CHART_OPTIONS, "coverage_targets": atlas.COVERAGE_TARGETS,
+                           "coverage_step": atlas.COVERAGE_STEP, "max_cuts": atlas.MAX_CUTS,
+                           "charts_per_cut": atlas.CHARTS_PER_CUT, "min_piece_faces": atlas.MIN_PIECE_FACES,
+                           "padding": atlas.PADDING},
                "meshes": []}
     for name in names:
         positions, faces = load_mesh(name, args.vertices, args.result)

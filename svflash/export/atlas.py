@@ -19,9 +19,14 @@ turns: "bottom-left fill" on a bitmap of the texture, each position tested exact
 their bounding box with a summed-area table). A chart that fits nowhere is cut in two across
 its long axis (both halves keep their UVs: no distortion, one seam more), at most
 ``MAX_CUTS`` + charts / ``CHARTS_PER_CUT`` times, never into pieces under ``MIN_PIECE_FACES``
-faces. The texel density is that of the first of ``COVERAGE_TARGETS`` at which every piece
-fits: at target t the charts' area is t·resolution² texels, and t is about the coverage the
-bake then measures.
+faces. The texel density is searched for: at coverage target t the charts' area is
+t·resolution² texels (t is about the coverage the bake then measures); the targets of
+``COVERAGE_TARGETS`` are tried in turn, highest first, until every piece fits at one, and then the
+interval up to the one above it that failed is halved, keeping the highest target that fitted,
+until it is at most ``COVERAGE_STEP`` wide (a mesh that fits at 0.70 but not at 0.71 gets
+0.70-0.705, not the next target down). Whether everything fits is not strictly monotonic in t
+(the packing is greedy), so this finds a target that fits with one that fails within
+``COVERAGE_STEP`` above it, not always the highest that fits.
 
 Padding (``PADDING``). A chart owns the texels within ``ceil(padding / 2)`` rings of the texels
 its triangles touch, and no texel has two owners, so between the texel centres of two charts
@@ -44,7 +49,8 @@ import numpy as np
 
 from svflash.errors import UserError
 
-__all__ = ["UvMesh", "ATLAS_DIAGONAL", "PADDING", "CHART_OPTIONS", "COVERAGE_TARGETS", "MAX_CUTS", "CHARTS_PER_CUT",
+__all__ = ["UvMesh", "ATLAS_DIAGONAL", "PADDING", "CHART_OPTIONS", "COVERAGE_TARGETS", "COVERAGE_STEP", "MAX_CUTS",
+           "CHARTS_PER_CUT",
            "MIN_PIECE_FACES", "Charts", "Layout", "build_atlas", "atlas_coordinates", "xatlas_charts", "pack_charts"]
 
 ATLAS_DIAGONAL = 10.0
@@ -53,8 +59,10 @@ PADDING = 4
 # measured the alternatives: none packs reliably better, and max_iterations=2, the best on the
 # tuning meshes, made 4x more charts on a held-out one).
 CHART_OPTIONS: Dict[str, float] = {}
-# the first fits the tuning meshes of benchmarks/atlas.py; 0.77 fits two of three, with ~3x the cuts
+# the first (the most tried) fits the tuning meshes of benchmarks/atlas.py; 0.77 fits two of three,
+# with ~3x the cuts; below the first that fits, the search halves the interval to the one above it
 COVERAGE_TARGETS = (0.74, 0.71, 0.68, 0.65, 0.62, 0.58, 0.54, 0.50, 0.40, 0.30, 0.20, 0.10, 0.05)
+COVERAGE_STEP = 0.005  # the search stops where a target that fits is at most this below one that fails
 MAX_CUTS = 16          # cuts allowed: this many, plus one per CHARTS_PER_CUT charts xatlas made
 CHARTS_PER_CUT = 4
 MIN_PIECE_FACES = 16
@@ -283,15 +291,24 @@ class _Canvas:
         value, _, (x, y), _ = cv2.minMaxLoc(self.score[:h, :w], mask=free.view(np.uint8))
         return None if x < 0 else (value, y, x)
 
-    def find_exact(self, mask: np.ndarray) -> Optional[Tuple[float, int, int]]:
-        """The least-score position of ``mask`` on free texels only, or None."""
+    def find_exact(self, mask: np.ndarray, below: float = math.inf) -> Optional[Tuple[float, int, int]]:
+        """The least-score position of ``mask`` on free texels only, if its score is under
+        ``below`` (such positions lie in rows and columns under ``below``: only that corner of
+        the texture is searched), else None."""
         import cv2
 
         h, w = mask.shape
         if h > self.size or w > self.size:
             return None
-        overlap = cv2.matchTemplate(self.occupied, np.ascontiguousarray(mask, np.float32), cv2.TM_CCORR)
-        return self._least(overlap < 0.5)
+        rows, columns = self.size - h + 1, self.size - w + 1
+        if below < math.inf:
+            rows, columns = min(rows, math.ceil(below)), min(columns, math.ceil(below))
+            if rows < 1 or columns < 1:
+                return None
+        overlap = cv2.matchTemplate(self.occupied[:rows + h - 1, :columns + w - 1],
+                                    np.ascontiguousarray(mask, np.float32), cv2.TM_CCORR)
+        found = self._least(overlap < 0.5)
+        return found if found is not None and found[0] < below else None
 
     def find_box(self, h: int, w: int) -> Optional[Tuple[float, int, int]]:
         """The least-score position of an all-free ``h`` x ``w`` box, or None. The free positions
@@ -326,9 +343,10 @@ def _place(canvas: _Canvas, piece: _Piece) -> Optional[Tuple[int, int, int]]:
         if not (exact or small):
             continue
         best: Optional[Tuple[float, int, int, int]] = None
-        for turn in turns:
+        for turn in turns:   # a later turn is searched for a lower score only
             mask = np.rot90(piece.owned, turn)
-            found = canvas.find_exact(mask) if exact else canvas.find_box(*mask.shape)
+            found = canvas.find_exact(mask, math.inf if best is None else best[0]) if exact else \
+                canvas.find_box(*mask.shape)
             if found is not None and (best is None or found[0] < best[0]):
                 best = (found[0], turn, found[1], found[2])
         if best is not None:
@@ -374,7 +392,8 @@ def _pack_at(charts: Charts, pieces: List[_Piece], scale: float, resolution: int
 class Layout:
     """Packed charts: ``faces (F, 3)`` (input order), ``uvs (V, 2)``, ``source (V,)`` (ids of the
     input's vertices), the coverage ``target`` that fitted, ``scale`` (texels per unit of
-    ``atlas_coordinates``), ``pieces`` placed, ``cuts``: the pieces that cutting added."""
+    ``atlas_coordinates``), ``pieces`` placed, ``cuts``: the pieces that cutting added;
+    ``tried``: the density search's (target, fitted) in the order tried."""
     faces: np.ndarray
     uvs: np.ndarray
     source: np.ndarray
@@ -382,13 +401,16 @@ class Layout:
     scale: float
     pieces: int
     cuts: int
+    tried: Tuple[Tuple[float, bool], ...] = ()
 
 
 def pack_charts(charts: Charts, resolution: int, padding: int = PADDING, max_cuts: Optional[int] = None,
-                targets: Tuple[float, ...] = COVERAGE_TARGETS) -> Layout:
-    """Lay ``charts`` out in one ``resolution``² texture, at the first of ``targets`` (fractions of
-    the texture the charts' area would cover) that fits, with at most ``max_cuts`` cuts (default:
-    ``MAX_CUTS`` + charts // ``CHARTS_PER_CUT``; see the module docstring)."""
+                targets: Tuple[float, ...] = COVERAGE_TARGETS, step: float = COVERAGE_STEP) -> Layout:
+    """Lay ``charts`` out in one ``resolution``² texture at the highest coverage target (the
+    fraction of the texture the charts' area would cover) the search finds to fit: ``targets``
+    highest first until one fits, then halving the interval to the next higher target that
+    failed until it is at most ``step`` wide; at most ``max_cuts`` cuts (default: ``MAX_CUTS`` +
+    charts // ``CHARTS_PER_CUT``; see the module docstring)."""
     rings = math.ceil(padding / 2)
     if max_cuts is None:
         max_cuts = MAX_CUTS + charts.count // CHARTS_PER_CUT
@@ -396,13 +418,26 @@ def pack_charts(charts: Charts, resolution: int, padding: int = PADDING, max_cut
     bounds = np.searchsorted(charts.face_chart[order], np.arange(charts.count + 1))
     pieces = [_piece(charts, order[bounds[k]:bounds[k + 1]]) for k in range(charts.count) if bounds[k + 1] > bounds[k]]
     total = float(sum(_triangle_areas(charts.uvs[p.vertices][p.local]).sum() for p in pieces))
-    for target in targets:
+    tried: List[Tuple[float, bool]] = []
+
+    def attempt(target: float) -> Optional[Tuple[float, float, List[Tuple[_Piece, np.ndarray]]]]:
         scale = resolution * math.sqrt(target / total) if total > 0 else 1.0
-        placed = _pack_at(charts, pieces, scale, resolution, rings, max_cuts)
-        if placed is not None:
+        placed = _pack_at(charts, pieces, scale, resolution, rings, max_cuts)   # coordinates are copies: kept
+        tried.append((target, placed is not None))
+        return None if placed is None else (target, scale, placed)
+
+    fitted, failed = None, None
+    for target in sorted(targets, reverse=True):
+        fitted = attempt(target)
+        if fitted is not None:
             break
-    else:
+        failed = target
+    if fitted is None:
         raise UserError(f"the UV atlas does not fit at resolution={resolution}; raise resolution=")
+    while failed is not None and failed - fitted[0] > step * (1 + 1e-6):
+        middle = 0.5 * (fitted[0] + failed)
+        fitted, failed = (attempt(middle) or fitted), (failed if tried[-1][1] else middle)
+    target, scale, placed = fitted
     faces = np.zeros_like(charts.faces)
     offset = 0
     for piece, _ in placed:
@@ -410,7 +445,7 @@ def pack_charts(charts: Charts, resolution: int, padding: int = PADDING, max_cut
         offset += len(piece.vertices)
     return Layout(faces=faces, uvs=np.clip(np.concatenate([texels for _, texels in placed]) / resolution, 0.0, 1.0),
                   source=np.concatenate([charts.source[p.vertices] for p, _ in placed]), target=target, scale=scale,
-                  pieces=len(placed), cuts=len(placed) - len(pieces))
+                  pieces=len(placed), cuts=len(placed) - len(pieces), tried=tuple(tried))
 
 
 def build_atlas(vertices: np.ndarray, faces: np.ndarray, resolution: int, padding: int = PADDING) -> UvMesh:

@@ -1,6 +1,8 @@
 """The UV atlas (svflash.export.atlas) on the bundled example's mesh and on a 40k-vertex mesh
 (Spot, ../shared/data/meshes, remeshed as svflash's results are): the share of the texture it
-uses, the free texels between charts, and baking per-vertex colours onto it."""
+uses, the free texels between charts, and baking per-vertex colours onto it; and, on the bundled
+mesh's charts in a small texture, the packer's density search against a slow scan, and its
+charts' gaps texel by texel."""
 import sys
 from pathlib import Path
 
@@ -10,7 +12,15 @@ from scipy.ndimage import binary_dilation, map_coordinates, maximum_filter, mini
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from svflash.export.atlas import PADDING, build_atlas  # PADDING: the free texels between two charts
+from svflash.errors import UserError
+from svflash.export.atlas import (  # PADDING: the free texels between two charts
+    COVERAGE_STEP,
+    COVERAGE_TARGETS,
+    PADDING,
+    build_atlas,
+    pack_charts,
+    xatlas_charts,
+)
 from svflash.export.bake import dilate, interpolate, rasterize_uv
 
 REPO = Path(__file__).resolve().parents[2]
@@ -112,3 +122,67 @@ def test_baking_reproduces_vertex_colours(case):
     error = np.abs(looked_up - colour[atlas.source])
     print(f"{case['name']}: vertex colour error mean {error.mean():.4f}, max {error.max():.4f}")
     assert error.max() < 0.02 and error.mean() < 0.002   # charts touching (padding=0): max 0.40
+
+
+# --------------------------------------------------------------------------------- the packer alone
+
+SMALL = 256           # the bundled mesh's charts in a texture this small: a slow scan of the density is quick
+SCAN_STEP = 0.0025
+
+
+@pytest.fixture(scope="module")
+def small_charts():
+    return xatlas_charts(*bundled_mesh())
+
+
+def fits(charts, target: float, padding: int) -> bool:
+    try:
+        pack_charts(charts, SMALL, padding, targets=(target,))
+    except UserError:
+        return False
+    return True
+
+
+def test_density_search_finds_the_highest_density_that_fits(small_charts):
+    """The coverage target the search settles on is within COVERAGE_STEP of the highest that a
+    slow scan (every SCAN_STEP from 0.50 up to the first target) finds to fit, and it fits with one
+    within COVERAGE_STEP above it that does not; here that highest lies well between two of
+    COVERAGE_TARGETS (the first of them that fits, the packer's choice before the search, is more
+    than COVERAGE_STEP lower)."""
+    padding = 6
+    layout = pack_charts(small_charts, SMALL, padding)
+    scanned = np.arange(0.50, COVERAGE_TARGETS[0] + 1e-9, SCAN_STEP)
+    best = max(t for t in scanned if fits(small_charts, t, padding))
+    first = next(t for t in COVERAGE_TARGETS if fits(small_charts, t, padding))
+    print(f"search {layout.target:.4f} ({len(layout.tried)} packs), scan {best:.4f}, first target {first}")
+    assert best - COVERAGE_STEP - 1e-9 <= layout.target <= best + SCAN_STEP + 1e-9
+    assert first < best - COVERAGE_STEP
+    assert (layout.target, True) in layout.tried
+    assert any(not fitted and 0 < t - layout.target <= COVERAGE_STEP + 1e-9 for t, fitted in layout.tried)
+    face_map, _ = rasterize_uv(layout.uvs, layout.faces, SMALL, SMALL)
+    assert abs((face_map >= 0).mean() - layout.target) < 0.01   # the target is about the coverage
+
+
+@pytest.mark.parametrize("padding", sorted({PADDING, 6}))
+def test_packed_charts_never_overlap_and_keep_the_gap(small_charts, padding):
+    """Texel by texel, each piece on its own: a texel that a piece's triangles touch (found by
+    rasterising the piece alone at 4 x 4 samples per texel, so a subset of the packer's own
+    conservative set) has no texel of another piece within ``padding`` texels (chessboard), nor
+    is it shared, and lies at least ``padding // 2`` texels from the edge; at the density the
+    search chose."""
+    layout = pack_charts(small_charts, SMALL, padding)
+    piece, fine = piece_of_face(layout), 4
+    near = np.zeros((SMALL, SMALL), np.int64)   # per texel: the pieces with a touched texel within `padding`
+    touched_by = []
+    for k in range(piece.max() + 1):
+        face_map, _ = rasterize_uv(layout.uvs, layout.faces[piece == k], SMALL * fine, SMALL * fine)
+        touched = (face_map >= 0).reshape(SMALL, fine, SMALL, fine).any(axis=(1, 3))
+        assert touched.any()
+        touched_by.append(touched)
+        near += maximum_filter(touched, size=2 * padding + 1, mode="constant")
+    assert len(touched_by) == layout.pieces > 1
+    for touched in touched_by:
+        assert (near[touched] == 1).all()
+    union, edge = np.any(touched_by, axis=0), padding // 2
+    assert not union[:edge].any() and not union[-edge:].any()
+    assert not union[:, :edge].any() and not union[:, -edge:].any()
