@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import List, Optional
 
 import torch
@@ -50,7 +51,10 @@ def _check_masks(capture: Capture, min_photos: int = 3) -> dict:
     full = int(flat.all(dim=1).sum())
     empty = int((~flat.any(dim=1)).sum())
     if full == count:
-        raise VisualHullError(f"{MASKS_HINT}; every one of the {count} masks is all object (no masks/ folder?)")
+        folder = Path(capture.source) / "masks" if capture.source else None
+        why = (f"{folder} is there: is their background nonzero? it must be 0" if folder is not None
+               and folder.is_dir() else "no masks/ folder?")
+        raise VisualHullError(f"{MASKS_HINT}; every one of the {count} masks is all object ({why})")
     informative = count - full
     if informative < min_photos:
         raise VisualHullError(f"init=visual_hull needs at least {min_photos} masks that separate the object from "

@@ -384,6 +384,9 @@ def validate_run_overrides(overrides: List[str]) -> list:
         for key in ("capture", "output"):
             if OmegaConf.is_missing(cfg, key):
                 raise ConfigError(f"{key}=DIR is required (e.g. `svflash run capture=CAPTURE_DIR output=OUT_DIR`)")
+            if cfg[key] is None or not str(cfg[key]).strip():   # Path("") would be the current folder
+                raise ConfigError(f"{key}= has no value; give a folder (e.g. `svflash run capture=CAPTURE_DIR "
+                                  "output=OUT_DIR`)")
         if not Path(cfg.capture).is_dir():
             raise ConfigError(f"capture={cfg.capture}: no such directory")
         root: Any = OmegaConf.to_container(cfg, resolve=True)

@@ -87,7 +87,10 @@ def load_synth_mesh(name: str, size: float, subdivisions: int) -> tuple[np.ndarr
     if name in PROCEDURAL_SHAPES:
         vertices, faces = procedural_mesh(name, subdivisions)
     else:
+        from svflash.config import ConfigError
         from svflash.io.result import load_mesh
+        if not Path(name).exists():
+            raise ConfigError(f"mesh={name}: neither a built-in shape ({', '.join(PROCEDURAL_SHAPES)}) nor a mesh file")
         mesh = load_mesh(name)
         vertices, faces = mesh["vertices"], mesh["faces"]
     centre = 0.5 * (vertices.min(0) + vertices.max(0))

@@ -527,6 +527,32 @@ def _(p):   # one of the two poses was used, silently
     return run_args(p.capture, p.out, "pipeline.resume=false"), ["sparse/0", "view_000.exr twice"]
 
 
+@case("9 capture= with no value")
+def _(p):   # read as the current folder, so the error was about a missing flash.yaml
+    return ["run", "capture=", f"output={p.tmp / 'o'}", *RUN], ["capture= has no value"]
+
+
+@case("9 synth mesh= a misspelt built-in shape")
+def _(p):
+    return ["synth", f"out={p.tmp / 's'}", "mesh=bumpy-sphere"], ["mesh=bumpy-sphere", "bumpy_sphere", "twisted_box"]
+
+
+@case("9 inverted masks on a black background")
+def _(p):   # was reported as an all-black photo
+    from svflash.io.images import read_mask
+    for path in sorted((p.capture / "masks").glob("*.png")):
+        write_png(path, (~read_mask(path)).astype(np.float64), srgb=False)
+    return run_args(p.capture, p.out, "pipeline.resume=false"), ["view_000.exr", "is the mask inverted?"]
+
+
+@case("9 masks whose background is not 0", in_job=True)
+def _(p):   # said "(no masks/ folder?)" although the folder is there
+    for path in sorted((p.capture / "masks").glob("*.png")):
+        write_png(path, np.ones((96, 96)), srgb=False)
+    return run_args(p.capture, p.tmp / "o", "init=visual_hull"), ["masks is all object",
+                                                                   "is their background nonzero?"]
+
+
 def test_refused_writes_leave_the_capture_as_it_was(paths):
     before = capture_listing(paths.capture)
     assert main(["render", f"result={paths.out}", f"cameras={paths.capture / 'sparse' / '0'}",

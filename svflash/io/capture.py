@@ -679,6 +679,9 @@ def photo_problem(radiance: np.ndarray, confidence: np.ndarray, mask: np.ndarray
         count = int((inside < -NEGATIVE_TOLERANCE * max(peak, 0.0)).any(-1).sum())
         return (f"{count} pixels inside its mask are negative (down to {lowest:.3g}; its peak is {peak:.3g}): a photo "
                 "must hold linear radiance >= 0; re-export it without an offset")
+    if peak <= 0.0 and (~mask).any() and float(radiance[~mask].max()) > 0.0:
+        return ("every pixel inside its mask is 0 but the photo is lit outside it: is the mask inverted? (masks are "
+                "nonzero = object, 0 = background)")
     if peak <= 0.0:
         return ("every pixel inside its mask is 0 (an all-black photo: the flash did not fire, the lens was covered "
                 "or the exposure is wrong); remove the photo or shoot it again")
