@@ -920,6 +920,17 @@ def test_render_warns_about_lights_for_no_camera(tmp_path, synthetic_capture, fi
     assert len(list((tmp_path / "views").glob("*.exr"))) == 10
 
 
+def test_render_cameras_may_name_the_capture_folder(tmp_path, synthetic_capture, finished_run):
+    # cameras=CAPTURE was a pycolmap error about missing rigs; it now means the capture's sparse/0
+    for name, cameras in (("model", synthetic_capture / "sparse" / "0"), ("capture", synthetic_capture)):
+        assert main(["render", f"result={finished_run}", f"cameras={cameras}", f"out={tmp_path / name}",
+                     "png=false", "progress=false", "supersample=1"]) == 0
+    frames = sorted(path.name for path in (tmp_path / "model").glob("*.exr"))
+    assert frames and frames == sorted(path.name for path in (tmp_path / "capture").glob("*.exr"))
+    assert all(np.array_equal(read_image(tmp_path / "model" / name), read_image(tmp_path / "capture" / name))
+               for name in frames)
+
+
 def test_a_resume_may_raise_max_iterations_but_not_cut_a_run_back(tmp_path):
     from svflash.errors import UserError
     from svflash.pipeline import _finished_metrics

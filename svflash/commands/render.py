@@ -53,6 +53,17 @@ class RenderOptions(CommandOptions):
     exposure: float = dataclasses.field(default=1.0, metadata={"range": (0.0, None)})
 
 
+def _model_folder(folder: Path) -> Path:
+    """``cameras=``'s COLMAP model: the folder itself, or, for a capture folder, its ``sparse/0``
+    (or ``sparse``) as the capture format has it."""
+    from svflash.io.colmap import find_model_dir
+
+    found = find_model_dir(folder) if folder.is_dir() else None
+    if found is not None and found != folder:
+        log.info("cameras=%s: using the capture's model %s", folder, found)
+    return found or folder
+
+
 def _read_lights(path: str, dtype, device) -> tuple[dict, list]:
     """A lights file: per-image point lights ``{name: {position, intensity}}`` (returned
     first, as name -> PointLight) or a scene ``{"lights": [...]}`` for every view (returned
@@ -130,7 +141,7 @@ def command_render(arguments: List[str]) -> int:
         views, model_dir = turntable_views(state.vertices, options.turntable, options.resolution,
                                            options.elevation_deg, options.fov_deg, options.up, dtype, device), None
     else:
-        model_dir = Path(options.cameras)
+        model_dir = _model_folder(Path(options.cameras))
         views = [(name, torch.as_tensor(pose.intrinsics, dtype=dtype, device=device),
                   torch.as_tensor(pose.world_to_camera, dtype=dtype, device=device), pose.width, pose.height)
                  for name, pose in sorted(read_model(model_dir).items())]
