@@ -302,9 +302,10 @@ def photo_memory(cfg) -> dict:
 def _check_output_outside_capture(output: Path, capture: Path) -> None:
     """The outputs (mesh.ply, config.yaml, ...) must not land among the capture's inputs."""
     from svflash.config import ConfigError
+    from svflash.io.outputs import capture_folder_around
 
-    target, root = output.resolve(), capture.resolve()
-    if target == root or any(target.is_relative_to(root / part) for part in ("images", "masks", "sparse")):
+    inner = capture_folder_around(output)
+    if output.resolve() == capture.resolve() or (inner is not None and inner.parent == capture.resolve()):
         raise ConfigError(f"output={output}: is the capture folder {capture} or one of its input folders; a run "
                           "would write over the capture's files: choose another output= (e.g. beside the capture)")
 

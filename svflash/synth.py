@@ -173,9 +173,9 @@ def _make_room(out: Path, overwrite: bool) -> None:
 
     from svflash.io.outputs import capture_folder_around, inputs_held_by, refuse_writing_over_inputs
 
-    if not overwrite or capture_folder_around(out) is not None:      # never into a capture's images/ etc.
-        refuse_writing_over_inputs(out, "out", or_else="pass overwrite=true to replace it" if overwrite is False
-                                   and capture_folder_around(out) is None else "")
+    inside = capture_folder_around(out) is not None                  # never into a capture's images/ etc.
+    if inside or not overwrite:
+        refuse_writing_over_inputs(out, "out", or_else="" if inside else "pass overwrite=true to replace it")
         return
     if inputs_held_by(out) is None:
         return

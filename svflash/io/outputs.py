@@ -26,7 +26,6 @@ __all__ = ["OutputError", "atomic_path", "write_text_atomic", "write_bytes_atomi
            "refuse_writing_over_inputs", "capture_folder_around"]
 
 CAPTURE_FOLDERS = ("images", "masks", "sparse")       # a capture's inputs (README: the capture format)
-RESULT_FILES = ("mesh.ply", "basis.json")             # what `svflash run` leaves (with metrics.json)
 
 TEMPORARY_MARK = ".partial"
 
