@@ -3,7 +3,8 @@ the command: ``svflash.commands.check``).
 
 Reported: the photos (files, size), which have no pose in the COLMAP model, each photo's
 exposure (tags, overrides, relative exposure, flash EV), the bracket groups, the fraction of
-saturated pixels per photo (inside its mask), the flash-to-ambient SNR
+saturated pixels per photo (inside its mask; in an EXR clipped flat, its pixels at that level),
+the EXR files clipped flat (``radiometry.clip_level``) and their level, the flash-to-ambient SNR
 ``20 log10(||I1 - I2||_F / ||I2||_F)`` of each flash photo I1 with a no-flash photo I2 of the same
 pose (``DIR/no_flash/<same stem>.*``, both exposure-normalised), the capture's warnings, and,
 once a mesh exists (``mesh=FILE`` or the capture's ``mesh.ply``), the *specular coverage*:
@@ -361,6 +362,7 @@ def check_capture(options: CheckOptions) -> tuple[dict, Optional[dict]]:
     if capture is not None:
         report["size"] = [capture.cameras.width, capture.cameras.height]
         report["saturated_fraction"] = _saturated_fractions(capture)
+        report["clipped_exr"] = dict(sorted(plan.clipped.items()))  # file -> level it is flat at: saturated there
         no_flash_dir = Path(options.no_flash) if options.no_flash else root / "no_flash"
         report["flash_snr"] = _snr_pairs(plan, capture, no_flash_dir)
         if mesh_path.is_file() and not planned:

@@ -38,6 +38,11 @@ def _print_report(report: dict) -> None:
     if "saturated_fraction" in report:
         worst = sorted(report["saturated_fraction"].items(), key=lambda item: -item[1])[:3]
         lines.append("  saturated (in mask), worst: " + ", ".join(f"{n} {v:.2%}" for n, v in worst))
+    clipped = report.get("clipped_exr", {})
+    if clipped:
+        lines.append(f"  clipped flat (EXR, counted as saturated): {len(clipped)} files, " +
+                     ", ".join(f"{n} at {float(f'{v:.4g}')}" for n, v in list(clipped.items())[:3]) +
+                     (" ..." if len(clipped) > 3 else ""))
     for pair in report.get("flash_snr", []):
         lines.append(f"  flash SNR {pair.get('photo', '?')} / {pair['no_flash']}: " +
                      (f"{pair['snr_db']:.1f} dB" if "snr_db" in pair else pair["error"]))

@@ -37,13 +37,13 @@ from svflash.io.exif import (
     relative_exposures,
 )
 from svflash.io.images import IMAGE_SUFFIXES, ImageError, read_mask, read_photo
-from svflash.io.radiometry import apply_response, group_brackets, merge_exposures, recover_response
+from svflash.io.radiometry import apply_response, clip_level, group_brackets, merge_exposures, recover_response
 from svflash.io.raw import RAW_COLOURS, RAW_SUFFIXES, is_raw
 from svflash.types import Cameras, Capture, Flash
 
 __all__ = ["CaptureError", "CaptureOptions", "CapturePlan", "load_capture", "read_flash", "read_capture_options",
            "list_images", "is_photo_file", "bracket_groups", "plan_capture", "capture_inputs", "photo_problem",
-           "PHOTO_SUFFIXES", "MASK_SUFFIXES", "response_table", "photo_radiance", "mask_file"]
+           "PHOTO_SUFFIXES", "MASK_SUFFIXES", "response_table", "photo_radiance", "mask_file", "clip_notes"]
 
 UNITS = ("m", "cm", "mm", "unit")
 COLOUR_SPACES = ("srgb", "linear")
@@ -72,7 +72,8 @@ class CaptureOptions:
     colour_space: str = field(default="srgb", metadata={"choices": COLOUR_SPACES})
     exposures: Dict[str, float] = field(default_factory=dict)
     brackets: Union[Dict[str, List[str]], str] = field(default_factory=dict)
-    saturation: float = field(default=0.99, metadata={"range": (0.0, 1.0), "positive": True})
+    saturation: float = field(default=0.99, metadata={"range": (0.0, 1.0), "positive": True})  # of full scale,
+    # integer files; an EXR has none: its clip level is found from the pixels (radiometry.clip_level)
     black: float = field(default=0.002, metadata={"range": (0.0, 1.0)})
     tags: Dict[str, dict] = field(default_factory=dict)  # per file: exposure_time, iso, f_number, flash_ev ...
     exposure_factors: List[str] = field(default_factory=lambda: ["time", "iso", "aperture"],  # what exposure is
@@ -261,7 +262,9 @@ class CapturePlan:
         tags: file name -> its exposure metadata (tags with overrides applied).
         exposures: file name -> relative exposure its values are divided by.
         flash_gain: file name -> flash intensity factor 2**flash_ev.
-        notes: the warnings raised while planning (also logged).
+        notes: the warnings raised while planning (also logged), and those ``load_capture`` adds.
+        clipped: EXR file name -> the level it is clipped flat at (``radiometry.clip_level``),
+            filled by ``load_capture``: its pixels there count as saturated.
     """
     root: Path
     options: CaptureOptions
@@ -272,6 +275,7 @@ class CapturePlan:
     exposures: Dict[str, float]
     flash_gain: Dict[str, float]
     notes: List[str] = field(default_factory=list)
+    clipped: Dict[str, float] = field(default_factory=dict)
 
 
 def _file_tags(files: List[Path], options: CaptureOptions, root: Path, options_path: Path) -> Dict[str, PhotoTags]:
@@ -452,29 +456,40 @@ def _read_file(path: Path, options: CaptureOptions, response: Optional[np.ndarra
 
 
 def _load_photo(members: List[Path], options: CaptureOptions, exposures: Dict[str, float],
-                response: Optional[np.ndarray] = None):
-    """One photo's radiance and confidence from its files (``exposures``: the plan's, per file)."""
+                response: Optional[np.ndarray] = None, clipped: Optional[Dict[str, float]] = None):
+    """One photo's radiance and confidence from its files (``exposures``: the plan's, per file).
+
+    An EXR file has no saturation level of its own: where it is clipped flat (``clip_level``: a
+    JPEG or TIFF converted to EXR, a clamping renderer), its pixels at that level count as
+    saturated, as those at ``options.saturation`` of an integer file do; ``clipped``, when given,
+    gets file name -> clip level of each such file."""
     read = [_read_file(m, options, response) for m in members]
     images = [image for image, _ in read]
     shapes = {im.shape for im in images}
     if len(shapes) > 1:
         raise CaptureError(f"bracket {[m.name for m in members]} mixes image sizes {sorted(shapes)}")
-    exposures = np.array([exposures[m.name] for m in members])
+    relative = np.array([exposures[m.name] for m in members])
     known = [mask for _, mask in read]
     if all(mask is not None for mask in known) and is_raw(members[0]):
         saturated = np.stack(known)
         if len(members) == 1:
-            return images[0] / exposures[0], (~saturated[0]).astype(np.float32)
-        return merge_exposures(np.stack(images), exposures, 1.0 + 1e-6, options.black, saturated=saturated)
+            return images[0] / relative[0], (~saturated[0]).astype(np.float32)
+        return merge_exposures(np.stack(images), relative, 1.0 + 1e-6, options.black, saturated=saturated)
     if response is not None and all(mask is not None for mask in known):
         saturated = np.stack(known)
-        return merge_exposures(np.stack(images), exposures, float(response.max()) * (1 + 1e-6),
+        return merge_exposures(np.stack(images), relative, float(response.max()) * (1 + 1e-6),
                                options.black if len(members) > 1 else 0.0, saturated=saturated)
-    integer_input = members[0].suffix.lower() != ".exr"
-    if len(members) == 1 and not integer_input:
-        return images[0] / exposures[0], np.ones(images[0].shape[:2], np.float32)
-    saturation = options.saturation if integer_input else np.inf
-    return merge_exposures(np.stack(images), exposures, saturation, options.black if len(members) > 1 else 0.0)
+    if members[0].suffix.lower() == ".exr":
+        levels = [clip_level(image) if m.suffix.lower() == ".exr" else None for m, image in zip(members, images)]
+        if clipped is not None:
+            clipped.update({m.name: level for m, level in zip(members, levels) if level is not None})
+        saturated = np.stack([np.zeros(image.shape[:2], bool) if level is None else image.max(-1) >= level
+                              for image, level in zip(images, levels)])
+        if len(members) == 1:
+            return images[0] / relative[0], (~saturated[0]).astype(np.float32)
+        return merge_exposures(np.stack(images), relative, np.inf, options.black, saturated=saturated)
+    return merge_exposures(np.stack(images), relative, options.saturation,
+                           options.black if len(members) > 1 else 0.0)
 
 
 def _falloff_tensors(flash: dict, dtype):
@@ -545,6 +560,7 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
 
     plan = plan if plan is not None else plan_capture(root)
     root, options, flash, groups = plan.root, plan.options, plan.flash, plan.groups
+    plan.clipped.clear()  # filled photo by photo below
     response = response_table(plan)
     model_dir = find_model_dir(root)
     if model_dir is None:
@@ -569,8 +585,9 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
         pose = next((poses[m.name] for m in members if m.name in poses), None)
         if pose is None:
             raise CaptureError(f"{members[0]}: has no pose in {model_dir}; remove the photo or re-run SfM with it")
+        clipped: Dict[str, float] = {}
         try:
-            radiance, confidence = _load_photo(members, options, plan.exposures, response)
+            radiance, confidence = _load_photo(members, options, plan.exposures, response, clipped)
         except ImageError as error:
             raise CaptureError(str(error)) from error
         height, width = radiance.shape[:2]
@@ -589,7 +606,9 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
                 mask = np.ones((height, width), bool)
         else:
             mask = np.ones((height, width), bool)
-        problem = photo_problem(radiance, confidence, mask, options.saturation)
+        problem = photo_problem(radiance, confidence, mask, options.saturation,
+                                max(clipped.values()) if clipped else None)
+        plan.clipped.update(clipped)
         if problem:
             raise CaptureError(f"{members[0]}: {problem}")
         if stack is None:  # the first photo fixes the size; one of another size is refused after the loop
@@ -605,7 +624,9 @@ def load_capture(root: str | Path, *, dtype: torch.dtype = torch.float32, device
     if mask_errors:
         raise CaptureError(mask_errors[0])
     assert stack is not None  # plan_capture refuses a capture without photos
-    for note in mask_notes(names, masks, root / "masks") + grey_notes(names, stack.grey):
+    exr_files = [f.name for files in groups.values() for f in files if f.suffix.lower() == ".exr"]
+    for note in mask_notes(names, masks, root / "masks") + grey_notes(names, stack.grey) + \
+            clip_notes(plan.clipped, exr_files):
         plan.notes.append(note)
         _warn(note)
     for name, (first, pose_size) in pose_sizes.items():
@@ -664,12 +685,15 @@ def flash_distance_problem(position: np.ndarray, world_to_camera: np.ndarray) ->
 NEGATIVE_TOLERANCE = 0.01  # negatives down to 1% of a photo's peak pass: noise around a subtracted black level
 
 
-def photo_problem(radiance: np.ndarray, confidence: np.ndarray, mask: np.ndarray, saturation: float) -> Optional[str]:
+def photo_problem(radiance: np.ndarray, confidence: np.ndarray, mask: np.ndarray, saturation: float,
+                  exr_clip: Optional[float] = None) -> Optional[str]:
     """Why a photo cannot be used, judged inside its mask, or None: values clearly below 0
     (radiance cannot be negative), all 0 (a black photo), or every pixel clipped.
 
     Args:
         radiance: ``(H, W, 3)`` linear; confidence: ``(H, W)`` (0 = clipped); mask: ``(H, W)`` bool.
+        saturation: capture.yaml's (integer files); exr_clip: the level an EXR photo is clipped
+            flat at (``radiometry.clip_level``), None for other files or none found.
     """
     if not mask.any():
         return None  # an empty mask is a warning (mask_notes), all empty an error
@@ -685,10 +709,30 @@ def photo_problem(radiance: np.ndarray, confidence: np.ndarray, mask: np.ndarray
     if peak <= 0.0:
         return ("every pixel inside its mask is 0 (an all-black photo: the flash did not fire, the lens was covered "
                 "or the exposure is wrong); remove the photo or shoot it again")
+    if not (confidence[mask] > 0).any() and exr_clip is not None:
+        return (f"every pixel inside its mask is clipped (the EXR is flat at {_level_text(exr_clip)}: made from a "
+                "clipped source or by a clamping renderer); export linear EXR without clamping, shoot it darker, "
+                "or remove it")
     if not (confidence[mask] > 0).any():
         return (f"every pixel inside its mask is clipped (saturated; capture.yaml's saturation is {saturation}); "
                 "shoot it darker (exposure or flash power), add a darker bracket, or remove it")
     return None
+
+
+def _level_text(level: float) -> str:
+    """A clip level for a message: 4 significant digits, ``1.0`` rather than ``1``."""
+    return str(float(f"{level:.4g}"))
+
+
+def clip_notes(clipped: Dict[str, float], exr_files: List[str]) -> List[str]:
+    """One warning for the EXR files clipped flat (``clipped``: file name -> clip level) among
+    ``exr_files`` (every EXR file of the capture), or none."""
+    if not clipped:
+        return []
+    levels = sorted(set(clipped.values()))
+    at = _level_text(levels[0]) if len(levels) == 1 else f"{_level_text(levels[0])} to {_level_text(levels[-1])}"
+    return [f"{len(clipped)} of {len(exr_files)} EXR photos are clipped flat at {at} (e.g. {sorted(clipped)[0]}): "
+            "those pixels are left out; export linear EXR without clamping to keep the highlights"]
 
 
 def mask_notes(names: List[str], masks: List[torch.Tensor], masks_dir: Path) -> List[str]:

@@ -10,7 +10,10 @@ from typing import List, Optional, Sequence
 import numpy as np
 
 __all__ = ["merge_exposures", "group_brackets", "name_sequence", "recover_response", "apply_response",
-           "srgb_response"]
+           "srgb_response", "clip_level", "CLIP_PLATEAU_PIXELS", "CLIP_BAND"]
+
+CLIP_PLATEAU_PIXELS = 16  # pixels at exactly a float image's maximum that make it a clip level (clip_level)
+CLIP_BAND = 2.0 ** -9     # clip_level's band below the maximum (relative): 2 to 4 steps of a half float
 
 
 def name_sequence(name: str) -> tuple[str, Optional[int]]:
@@ -97,6 +100,31 @@ def apply_response(codes: np.ndarray, response: np.ndarray) -> np.ndarray:
     """Linear values ``(H, W, 3)`` of uint8 ``codes`` ``(H, W, 3)`` through a ``(256, 3)`` response."""
     codes = np.asarray(codes)
     return np.stack([response[codes[..., c], c] for c in range(codes.shape[-1])], axis=-1).astype(np.float32)
+
+
+def clip_level(image: np.ndarray, min_pixels: int = CLIP_PLATEAU_PIXELS) -> Optional[float]:
+    """The level a float image ``(H, W, C)`` (or ``(H, W)``) was clipped at, or None.
+
+    It is the image's maximum M when at least ``min_pixels`` pixels reach exactly M (in any
+    channel) and they outnumber the pixels whose brightest channel lies in the band just below,
+    ``[M (1 - CLIP_BAND), M)``: a flat top. A clipped source (a JPEG or TIFF converted to EXR, a
+    clamping renderer) is flat at its clip level, typically 1.0, with every pixel that was
+    above it; genuine float radiance almost never repeats its exact maximum, and where it does
+    (a smooth peak stored as half floats, whose top step can hold a few dozen pixels at 2048²)
+    each step below holds about as many. None for a maximum <= 0 (a black image) or not finite.
+    """
+    image = np.asarray(image)
+    if image.ndim == 2:
+        image = image[..., None]
+    if image.size == 0:
+        return None
+    brightest = image.max(axis=-1)
+    peak = brightest.max()
+    if not (np.isfinite(peak) and peak > 0):
+        return None
+    plateau = int(np.count_nonzero(brightest == peak))
+    below = int(np.count_nonzero((brightest < peak) & (brightest >= peak * (1.0 - CLIP_BAND))))
+    return float(peak) if plateau >= min_pixels and plateau > below else None
 
 
 def merge_exposures(images: np.ndarray, exposures: np.ndarray, saturation: float = 0.99,
