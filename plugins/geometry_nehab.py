@@ -51,6 +51,7 @@ from svflash.config import choices, switch, value_range
 from svflash.registry import register
 from svflash.stage import Stage
 from svflash.types import Capture, State
+from svflash_plugins.silhouette_options import SilhouetteCover, cover_rounds_option, cover_step_option
 
 __all__ = [
     "MIN_EDGE_FRACTION",
@@ -271,7 +272,7 @@ def _ring_rounds(default: int, help: str):
 
 
 @register("geometry", "nehab")
-class NehabGeometry(Stage):
+class NehabGeometry(SilhouetteCover, Stage):
     """Vertices moved to follow the shading normals (Nehab et al. 2005): one sparse least squares, same faces."""
 
     @dataclass
@@ -288,6 +289,8 @@ class NehabGeometry(Stage):
         silhouettes: bool = switch(False, help="then a uniform offset along the normals matching the masks' "
                                    "areas (with the sub-pixel hull it no longer helps with exact poses, and hurts "
                                    "with SfM poses: benchmarks/geometry.py --silhouettes true)")
+        cover_rounds: int = cover_rounds_option(8)
+        cover_step: float = cover_step_option()
         photometric: bool = switch(True, help="first move the positions along the normals to where the photos "
                                    "agree (svflash.geometry.photometric), then combine them with the normals")
         photometric_range: float = value_range(3.0, 0.0, 100.0, help="coarsest search, +- this many mean edge "
@@ -314,8 +317,12 @@ class NehabGeometry(Stage):
         photometric_within_hull: bool = switch(True, help="no candidate outside the masks' visual hull (the object "
                                                "lies inside every silhouette cone; off where the masks are not "
                                                "trusted)")
-        photometric_hull_margin: int = value_range(0, 0, 8, help="pixels the masks are grown by for "
-                                                   "photometric_within_hull (0: the masks' own edge)")
+        photometric_hull_margin: float = value_range(0.0, 0.0, 8.0, help="pixels the masks are grown by for "
+                                                     "photometric_within_hull (0: the masks' own edge, half way "
+                                                     "between their last pixel's centre and the next one's; 0.5: "
+                                                     "the next one's centre, the most the true outline can lie "
+                                                     "out: better on concave objects, worse on a convex one "
+                                                     "whose hull is already right, README)")
         photometric_keep_silhouettes: bool = switch(True, help="vertices whose move uncovered mask pixels go back "
                                                     "(a move into a concavity keeps the silhouettes; one that pulls "
                                                     "in a contour does not: "

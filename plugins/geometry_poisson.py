@@ -19,10 +19,11 @@ from svflash.geometry.surface import closest_point_transfer, remesh, screened_po
 from svflash.registry import register
 from svflash.stage import Stage
 from svflash.types import Capture, State
+from svflash_plugins.silhouette_options import SilhouetteCover, cover_rounds_option, cover_step_option
 
 
 @register("geometry", "poisson")
-class PoissonGeometry(Stage):
+class PoissonGeometry(SilhouetteCover, Stage):
     """New mesh by screened Poisson with the shading normals; fields carried by closest point."""
 
     @dataclass
@@ -35,6 +36,8 @@ class PoissonGeometry(Stage):
         target_vertices: int = value_range(-1, -1, 10_000_000, help="remesh to about this many vertices "
                                            "(-1: as many as the current mesh; 0: as Poisson gives)")
         remesh: str = choices("isotropic", "loop", "none", help="how to reach target_vertices")
+        cover_rounds: int = cover_rounds_option(0)
+        cover_step: float = cover_step_option()
         silhouettes: bool = switch(False, help="then a uniform offset along the normals matching the masks' "
                                    "areas (with the sub-pixel hull it no longer helps with exact poses, and hurts "
                                    "with SfM poses: benchmarks/geometry.py --silhouettes true)")

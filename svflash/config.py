@@ -183,6 +183,9 @@ class PipelineConfig:
                                                 "test RMSE (1: at the first rise, METHOD.md's rule)")
     keep: str = choices("best", "last", help="the result written: the iteration of lowest test RMSE, or the last")
     resume: bool = True
+    check_init_silhouettes: bool = switch(True, help="refuse a start mesh from a file (init=mesh, or init=auto with "
+                                                     "the capture's mesh) whose silhouettes do not match the masks: "
+                                                     "a mesh in another frame, or photos with wrong poses")
     max_photo_memory_gb: float = value_range(1.0, 0.0, None, help="photos (with their confidences) larger than "
                                              "this stay in files under cache_dir, read one at a time; 0: always")
     cache_dir: str = field(default="", metadata={"help": "where those files go (empty: the system's temporary "

@@ -260,7 +260,8 @@ CONTRACTS: Dict[str, Contract] = {contract.kind: contract for contract in (
              produces=("normals",)),
     Contract("geometry", needs=("vertices", "faces", "normals"), produces=("vertices",),
              rules=(Rule("observations", "None (dropped: they belong to the old mesh)", observations_dropped),),
-             note="may change the vertex count, carrying normals and weights to the new vertices",
+             note="may change the vertex count, carrying normals and weights to the new vertices; finish(capture, "
+                  "state), called once on the kept result before it is written, may move its vertices only",
              declares=("observations",)),
 )}
 

@@ -48,7 +48,7 @@ PROGRESS_FILES = ("metrics.json", "mesh.ply", "basis.json", f"{CHECKPOINT_DIR}/{
 # Config keys that do not change the result (left out of the fingerprint).
 # Keys a result does not depend on (left out of the resume fingerprint).
 NEUTRAL_KEYS = ("capture", "output", "progress", "json", "pipeline.resume", "pipeline.max_photo_memory_gb",
-                "pipeline.cache_dir")
+                "pipeline.cache_dir", "pipeline.check_init_silhouettes")
 # Config keys a resume may raise: the run goes on from its checkpoint to the result a fresh run
 # with the new value gives (a run is never cut back: more iterations done than allowed is refused).
 EXTENDABLE_KEYS = ("pipeline.max_iterations",)
@@ -553,11 +553,41 @@ def _first_state(cfg, output: Path, start: RunStart, capture: Capture, train_cap
     tick = time.perf_counter()
     with _restored_on_failure(output, aside):
         state = init(train_capture, None)
-    metrics["init"] = {"seconds": time.perf_counter() - tick, **_summarise_info(state.info)}
+        seconds = time.perf_counter() - tick
+        agreement = _check_start_mesh(cfg, capture, state)
+    metrics["init"] = {"seconds": seconds, **_summarise_info(state.info), **agreement}
     save_mesh(output / "init_mesh.ply", state.vertices, state.faces)
     log.info("init=%s: %d vertices, %d faces (%.1f s)", init.name, state.num_vertices, len(state.faces),
              metrics["init"]["seconds"])
     return state, metrics, None
+
+
+def _check_start_mesh(cfg, capture: Capture, state: State) -> dict:
+    """A start mesh from a file (the init stage names it in ``info["init_mesh"]``) against the
+    masks of the photos (``svflash.geometry.mask_agreement``), when they are informative and
+    ``pipeline.check_init_silhouettes``: a ``CaptureError`` naming the file (another frame) or
+    the photos (wrong poses); else ``{"mask_iou": median, "mask_iou_photos": n}`` for
+    metrics.json (``{}`` when not checked)."""
+    from svflash.geometry.mask_agreement import mask_agreement
+    from svflash.io.capture import CaptureError
+    from svflash.io.colmap import find_model_dir
+
+    path = state.info.get("init_mesh")
+    if not path or not cfg.pipeline.check_init_silhouettes:
+        return {}
+    tick = time.perf_counter()
+    agreement = mask_agreement(state.vertices, state.faces, capture)
+    if agreement is None:  # the masks are not informative (none, or all object)
+        return {}
+    given = cfg.init.get("path")
+    model = find_model_dir(Path(capture.source)) if capture.source else None
+    problem = agreement.problem(f"init.path={given}" if given else str(path), capture.units,
+                                str(model) if model is not None else "sparse/0")
+    if problem:
+        raise CaptureError(f"{problem} (pipeline.check_init_silhouettes=false skips this check)")
+    log.info("init mesh against the masks: median IoU %.3f over %d photos (%.2f s)", agreement.median,
+             len(agreement.iou), time.perf_counter() - tick)
+    return {"mask_iou": agreement.median, "mask_iou_photos": len(agreement.iou)}
 
 
 def _iterate(cfg, output: Path, stages: dict, capture: Capture, train_capture: Capture, state: State,
@@ -637,6 +667,25 @@ def _stop_rule(cfg, record: dict, state: State, best: Optional[State],
     return best, best_test, None
 
 
+def _finished_geometry(cfg, stages: dict, capture: Capture, state: State, metrics: dict) -> State:
+    """The kept ``state`` after the geometry stage's ``finish`` (on the training photos); when it
+    moved the mesh, ``metrics["final"]`` records what it did and the photometric errors of the
+    result as written (the iterations' records are of the mesh before it)."""
+    stage = stages.get("geometry")
+    if stage is None:
+        return state
+    tick = time.perf_counter()
+    finished = stage.finish(capture.subset(capture.train), state)
+    if finished is state or torch.equal(finished.vertices, state.vertices):
+        return state
+    errors = _photometric(finished, capture, cfg.progress)
+    metrics["final"] = {"seconds": time.perf_counter() - tick, **_summarise_info(finished.info), **errors}
+    log.info("geometry=%s finish: %s; test PSNR %s dB", stage.name,
+             ", ".join(f"{key} {value}" for key, value in _summarise_info(finished.info).items()),
+             "n/a" if errors.get("test_psnr_db") is None else f"{errors['test_psnr_db']:.2f}")
+    return finished
+
+
 def _finish(cfg, output: Path, start: RunStart, capture: Capture, state: State, metrics: dict,
             best: Optional[State], stopped: Optional[dict], seconds_total) -> dict:
     """Write the result (the best or the last state, ``pipeline.keep``), the plot, the config and
@@ -649,6 +698,7 @@ def _finish(cfg, output: Path, start: RunStart, capture: Capture, state: State, 
         metrics["stopped"] = {"reason": "max_iterations", "iteration": state.iteration,
                               "best_iteration": (best or state).iteration}
     final = state if cfg.pipeline.keep == "last" or best is None else best
+    final = _finished_geometry(cfg, start.stages, capture, final, metrics)
     metrics["best_iteration"] = final.iteration
     metrics["seconds_total"] = seconds_total()
     save_result(output, final)

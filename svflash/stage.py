@@ -55,5 +55,12 @@ class Stage(ABC):
     def __call__(self, capture: Capture, state: Optional[State]) -> State:
         """Return the next state (``state`` is None only for ``init`` stages)."""
 
+    def finish(self, capture: Capture, state: State) -> State:
+        """A ``geometry`` stage's last word on the result: called once by the pipeline on the
+        kept state (the best or the last iteration's), with the training capture, before the
+        result is written. It may move vertices (same faces, nothing else changed but
+        ``info``). The default returns ``state``; the other kinds must not override it."""
+        return state
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.cfg})"

@@ -269,6 +269,24 @@ def check_contract(stage_cls, config, capture, state) -> None:
                                  field=problems[0][0])
 
 
+def check_finish(stage_cls, config, capture, state) -> None:
+    """A geometry stage's ``finish`` on its own output returns a State that differs from it in
+    ``vertices`` (finite, same count) and ``info`` only; the other kinds must not override it."""
+    if stage_cls.kind != "geometry":
+        _require(getattr(stage_cls, "finish", None) is Stage.finish,
+                 f"a {stage_cls.kind} stage must not override finish(): the pipeline calls it only for the "
+                 "geometry stage", "finish")
+        return
+    result = _run(stage_cls, config, capture, state)
+    finished = stage_cls(config).finish(capture, result)
+    _require(isinstance(finished, State), f"finish() must return a State, got {type(finished).__name__}", "finish")
+    changed = [f for f in STATE_FIELDS if f not in ("vertices", "info")
+               and not _same(getattr(result, f), getattr(finished, f))]
+    _require(not changed, f"finish() changed {sorted(changed)}; it may move vertices only", ", ".join(changed))
+    _require(finished.vertices.shape == result.vertices.shape and bool(torch.isfinite(finished.vertices).all()),
+             "finish() must keep the vertex count and finite positions", "vertices")
+
+
 CHECKS: Dict[str, Callable] = {
     "interface": check_interface,
     "config_round_trip": check_config_round_trip,
@@ -278,6 +296,7 @@ CHECKS: Dict[str, Callable] = {
     "device_and_dtype": check_device_and_dtype,
     "deterministic": check_deterministic,
     "contract": check_contract,
+    "finish": check_finish,
 }
 
 

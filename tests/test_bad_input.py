@@ -729,6 +729,22 @@ def _(p):
         ["photometric_keep_silhouettes"]
 
 
+@case("new keys: geometry.cover_rounds negative")
+def _(p):
+    return run_args(p.clean, p.out, "geometry=nehab", "geometry.cover_rounds=-1"), ["geometry.cover_rounds=-1"]
+
+
+@case("new keys: geometry.cover_step not a number")
+def _(p):
+    return run_args(p.clean, p.out, "geometry=poisson", "geometry.cover_step=quarter"), ["cover_step"]
+
+
+@case("new keys: geometry.photometric_hull_margin negative")
+def _(p):
+    return run_args(p.clean, p.out, "geometry=nehab", "geometry.photometric_hull_margin=-0.5"), \
+        ["geometry.photometric_hull_margin=-0.5"]
+
+
 @case("works: no such capture")
 def _(p):
     return run_args(p.tmp / "nowhere", p.out), ["capture=", "no such directory"]

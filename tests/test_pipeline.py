@@ -35,6 +35,18 @@ def test_readme_main_command_on_the_bundled_example(tmp_path):
     metrics = json.loads((tmp_path / "example" / "metrics.json").read_text())
     assert metrics["init"]["vertices"] == 2562
     assert metrics["iterations"][0]["stages"]["observe"]["unobserved_vertices"] < 100
+    # geometry=nehab's finish: the kept mesh's contour vertices moved out until its silhouettes cover the masks
+    from svflash.io.checkpoint import read_checkpoint
+    from svflash.io.result import load_mesh
+
+    final = metrics["final"]
+    assert final["cover_rounds"] >= 1 and final["cover_uncovered_after"] < 0.5 * final["cover_uncovered_before"]
+    state, _, best = read_checkpoint(tmp_path / "example" / "checkpoints")
+    kept = best if best is not None else state
+    written = load_mesh(tmp_path / "example" / "mesh.ply")["vertices"]
+    moved = (abs(written - kept.vertices.numpy()) > 1e-7).any(-1)           # mesh.ply holds float32 positions
+    assert int(moved.sum()) == final["cover_moved"] > 0
+    assert final["test_psnr_db"] >= metrics["iterations"][kept.iteration - 1]["test_psnr_db"] - 0.05
 
 
 def test_resume_continues_from_the_last_checkpoint(tmp_path, synthetic_capture):

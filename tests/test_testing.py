@@ -64,3 +64,21 @@ def test_catches_nondeterminism(small_scene):
         return state.replace(normals=state.geometric_normals() + 1e-3 * noise)
     with pytest.raises(AssertionError, match="deterministic"):
         check_stage(stage(body), scene=small_scene)
+
+
+def test_catches_a_finish_that_changes_more_than_the_vertices(small_scene):
+    """A geometry stage's finish may move vertices only; another kind may not have one."""
+    geometry = faulty_stage("geometry", lambda capture, state: state.replace(observations=None),
+                            outputs=("vertices", "observations"))
+    report = check_stage(geometry, scene=small_scene)                       # the default finish passes
+    assert report["finish"] == "passed"
+    geometry.finish = lambda self, capture, state: state.replace(faces=state.faces.flip(1))
+    with pytest.raises(AssertionError, match="finish.*faces"):
+        check_stage(geometry, scene=small_scene)
+    geometry.finish = lambda self, capture, state: state.replace(vertices=state.vertices * float("nan"))
+    with pytest.raises(AssertionError, match="finish.*finite"):
+        check_stage(geometry, scene=small_scene)
+    normals = stage(lambda capture, state: state.replace(normals=state.geometric_normals()))
+    normals.finish = lambda self, capture, state: state
+    with pytest.raises(AssertionError, match="must not override finish"):
+        check_stage(normals, scene=small_scene)

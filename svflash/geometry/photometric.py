@@ -98,7 +98,7 @@ def aggregate_costs(costs: Tensor, edges: Tensor, rounds: int) -> Tensor:
     return torch.where(allowed, mean, torch.full_like(mean, math.inf))
 
 
-def outside_masks(capture: Capture, points: Tensor, margin: int = 1) -> Tensor:
+def outside_masks(capture: Capture, points: Tensor, margin: float = 1) -> Tensor:
     """``(N,)`` bool: points outside the visual hull of ``capture``'s masks
     (:func:`svflash.geometry.silhouette.points_outside_masks`)."""
     from svflash.geometry.silhouette import points_outside_masks
@@ -159,7 +159,7 @@ def photometric_costs(capture: Capture, observations: Observations, vertices: Te
                       shading_normals: Tensor, basis: Tensor, weights: Tensor, row_weight: Tensor,
                       offsets: Tensor, patch: int = 3, spacing: float = 0.0, brdf_kwargs=None,
                       max_photos: int = 0, within_hull: bool = False, max_specular: float = 1.0,
-                      compare: str = "model", hull_margin: int = 1) -> Tensor:
+                      compare: str = "model", hull_margin: float = 1) -> Tensor:
     """``(P, T)`` cost of moving each vertex by each of ``offsets`` ``(T,)`` along ``normals``.
 
     Args:
@@ -192,7 +192,7 @@ def photometric_costs(capture: Capture, observations: Observations, vertices: Te
 
 def candidate_costs(capture: Capture, rows: ComparedRows, vertices: Tensor, normals: Tensor, offsets: Tensor,
                     patch: int = 3, spacing: float = 0.0, within_hull: bool = False, compare: str = "model",
-                    hull_margin: int = 1) -> Tensor:
+                    hull_margin: float = 1) -> Tensor:
     """``(P, T)`` cost of each of ``offsets`` ``(T,)`` along ``normals`` ``(P, 3)`` from
     ``vertices`` ``(P, 3)``, over the prepared ``rows`` (:func:`photometric_costs` has the
     arguments). Each photo is converted and its rows' patch points projected once for all

@@ -22,7 +22,8 @@ import torch
 from torch import Tensor
 
 __all__ = ["informative_masks", "silhouette_offset", "fit_silhouettes", "silhouette_step", "uncovered_mask_pixels",
-           "restore_lost_coverage", "points_outside_masks"]
+           "restore_lost_coverage", "points_outside_masks", "contour_faces_beside", "cover_mask_edges",
+           "pixel_footprint", "cover_step", "covered_state"]
 
 
 def informative_masks(masks: Tensor) -> bool:
@@ -98,6 +99,33 @@ def silhouette_step(vertices: Tensor, faces: Tensor, capture, enabled: bool = Tr
                            capture.cameras.world_to_camera, max_offset=2.0 * mean_edge_length(vertices, faces))
 
 
+def pixel_footprint(vertices: Tensor, cameras) -> float:
+    """The mean size of a pixel on the object (scene units): the cameras' mean distance to the
+    centre of ``vertices`` ``(P, 3)`` over their mean focal length (``cameras``: a ``Cameras``)."""
+    centre = vertices.detach().mean(0)
+    distance = (cameras.centres.to(centre) - centre).norm(dim=-1).mean()
+    return float(distance / cameras.intrinsics[:, 0, 0].to(centre).mean())
+
+
+def cover_step(vertices: Tensor, faces: Tensor, capture, rounds: int, step_pixels: float) -> Tuple[Tensor, dict]:
+    """A geometry stage's silhouette cover: :func:`cover_mask_edges` on the capture's (training)
+    photos with steps of ``step_pixels`` pixel footprints (:func:`pixel_footprint`), when
+    ``rounds`` > 0 and the masks are informative; else the vertices unchanged. Returns vertices
+    and facts for the log."""
+    if rounds <= 0 or capture.masks is None or not informative_masks(capture.masks):
+        return vertices, {"cover_moved": 0}
+    step = step_pixels * pixel_footprint(vertices, capture.cameras)
+    return cover_mask_edges(vertices, faces, capture.masks, capture.cameras.intrinsics,
+                            capture.cameras.world_to_camera, step, rounds=rounds)
+
+
+def covered_state(capture, state, rounds: int, step_pixels: float):
+    """``state`` (a ``State``) with its mesh's silhouettes covering the masks of ``capture``
+    (:func:`cover_step`), its ``info`` the cover's facts; ``state`` itself when nothing moved."""
+    vertices, facts = cover_step(state.vertices, state.faces, capture, rounds, step_pixels)
+    return state if not facts.get("cover_moved") else state.replace(vertices=vertices, info=facts)
+
+
 def uncovered_mask_pixels(vertices: Tensor, faces: Tensor, masks: Tensor, intrinsics: Tensor,
                           world_to_camera: Tensor, platform: str = "auto") -> list:
     """Per photo the flat pixel indices (``(n_k,)`` numpy int64, row-major) inside the mask
@@ -165,23 +193,123 @@ def restore_lost_coverage(before: Tensor, after: Tensor, faces: Tensor, masks: T
                        "coverage_rounds": rounds_run}
 
 
+def contour_faces_beside(face_ids: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """The faces (unique, ``(n,)`` int64) seen at the 8 neighbours of ``pixels`` (flat indices into
+    ``face_ids`` ``(H, W)``, -1 where no face): for uncovered mask pixels, the faces of the
+    silhouette just inside them."""
+    height, width = face_ids.shape
+    rows, columns = np.divmod(pixels, width)
+    seen = []
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            y, x = rows + dy, columns + dx
+            inside = (y >= 0) & (y < height) & (x >= 0) & (x < width)
+            seen.append(face_ids[y[inside], x[inside]])
+    faces = np.concatenate(seen) if seen else np.zeros(0, dtype=np.int64)
+    return np.unique(faces[faces >= 0]).astype(np.int64)
+
+
+def cover_mask_edges(vertices: Tensor, faces: Tensor, masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor,
+                     step: float, margin: float = 0.5, rounds: int = 4, max_facing: float = 0.5,
+                     platform: str = "auto") -> Tuple[Tensor, dict]:
+    """``vertices`` ``(P, 3)`` with the contour vertices beside uncovered mask pixels moved out.
+
+    A binary mask of an antialiased photo holds a pixel where the object covers more than half
+    of it, so the true outline passes between the centre of the mask's last pixel and that of
+    the first background pixel: the mesh's silhouette must reach the first (else a mask pixel is
+    left uncovered, and renders background) and may reach the second (``margin`` 1/2 pixel: the
+    visual hull's bound, :func:`points_outside_masks`). Each round, per photo, the vertices of
+    the faces seen beside its uncovered mask pixels (:func:`contour_faces_beside`) whose normal
+    is within ``max_facing`` (the cosine with the viewing ray) of the silhouette plane move out
+    along their normals by ``step`` (scene units, e.g. a quarter pixel footprint), a vertex once
+    a round whatever the photos asking; moves that leave the hull bound go back. The rounds end
+    after ``rounds``, or when a round covers less than 1 % of the uncovered pixels (that round
+    is undone). ``faces`` ``(F, 3)``, ``masks`` ``(K, H, W)`` bool, ``intrinsics`` ``(K, 3, 3)``,
+    ``world_to_camera`` ``(K, 4, 4)``. Returns the vertices and ``{"cover_moved": vertices moved,
+    "cover_uncovered_before": uncovered mask pixels over all photos, "cover_uncovered_after",
+    "cover_rounds": rounds kept}``.
+    """
+    from svflash.geometry.mesh import vertex_normals
+
+    faces_np = faces.cpu().numpy()
+    positions, previous = vertices.clone(), None
+    counts = []                                   # uncovered pixels over all photos, at each round's start
+    kept = 0                                      # rounds whose moves stay
+    for round_index in range(int(rounds) + 1):
+        seen = _face_ids_and_uncovered(positions, faces, masks, intrinsics, world_to_camera, platform)
+        counts.append(sum(len(pixels) for _, pixels in seen))
+        if previous is not None:
+            if counts[-2] - counts[-1] < 0.01 * counts[-2]:
+                positions, counts[-1] = previous, counts[-2]              # that round covered too little: undone
+                break
+            kept += 1
+        if round_index == int(rounds) or counts[-1] == 0:
+            break
+        normals = vertex_normals(positions, faces)
+        push = np.zeros(vertices.shape[0], dtype=bool)
+        for k, (ids, pixels) in enumerate(seen):
+            if not len(pixels):
+                continue
+            near = np.unique(faces_np[contour_faces_beside(ids, pixels)].reshape(-1))
+            centre = -world_to_camera[k][:3, :3].T @ world_to_camera[k][:3, 3]
+            rays = positions[near] - centre.to(positions)
+            facing = (normals[near] * rays).sum(-1).abs() / rays.norm(dim=-1).clamp_min(1e-30)
+            push[near[(facing <= max_facing).cpu().numpy()]] = True
+        chosen = torch.as_tensor(push, device=vertices.device).nonzero()[:, 0]
+        trial = positions[chosen] + step * normals[chosen]
+        inside = ~points_outside_masks(trial, masks, intrinsics, world_to_camera, margin)
+        previous, positions = positions, positions.clone()
+        positions[chosen[inside]] = trial[inside]
+    moved = (positions != vertices).any(-1)
+    return positions, {"cover_moved": int(moved.sum()), "cover_uncovered_before": int(counts[0]),
+                       "cover_uncovered_after": int(counts[-1]), "cover_rounds": kept}
+
+
+def _face_ids_and_uncovered(vertices: Tensor, faces: Tensor, masks: Tensor, intrinsics: Tensor,
+                            world_to_camera: Tensor, platform: str = "auto") -> list:
+    """Per photo ``(face ids (H, W) int, -1 where no face; the flat indices of its mask pixels
+    that no face covers)``, from one rendering of the mesh (pixel centres)."""
+    from svflash.render.rasterize import Rasterizer
+
+    count, height, width = masks.shape
+    seen = []
+    with Rasterizer(vertices.detach().cpu(), faces.cpu(), width, height, platform) as raster:
+        for k in range(count):
+            ids, _ = raster.face_ids(intrinsics[k], world_to_camera[k])
+            ids = np.asarray(ids).reshape(height, width)
+            mask = masks[k].cpu().numpy().astype(bool)
+            seen.append((ids, np.flatnonzero(mask & (ids < 0))))
+    return seen
+
+
 def points_outside_masks(points: Tensor, masks: Tensor, intrinsics: Tensor, world_to_camera: Tensor,
-                         margin: int = 1) -> Tensor:
+                         margin: float = 1) -> Tensor:
     """``(N,)`` bool: ``points`` ``(N, 3)`` that some photo frames more than ``margin`` pixels
-    outside the object's mask (the mask grown by ``margin`` pixels, bilinear value below 1/2),
-    that is, points outside the visual hull of the ``masks`` ``(K, H, W)`` (cameras
-    ``intrinsics`` ``(K, 3, 3)``, ``world_to_camera`` ``(K, 4, 4)``). The margin keeps the true
-    surface at a silhouette, which projects onto the mask's edge, inside."""
+    outside the object's mask, that is, points outside the visual hull of the ``masks``
+    ``(K, H, W)`` grown by ``margin`` pixels (cameras ``intrinsics`` ``(K, 3, 3)``,
+    ``world_to_camera`` ``(K, 4, 4)``). The margin keeps the true surface at a silhouette, which
+    projects onto the mask's edge, within reach.
+
+    The edge of a mask is where its bilinear value is 1/2 (half way between the centres of its
+    last object pixel and its first background pixel). A whole ``margin`` grows the mask by
+    that many pixels (a max-pool) and keeps the 1/2 level; a fraction moves the level: the mask
+    is grown by ``n = floor(margin + 1/2)`` pixels and a point is outside where the bilinear
+    value is below ``1/2 - (margin - n)`` (the level lies ``margin`` pixels out, across an edge
+    along a pixel row or column)."""
+    import math
+
     import torch.nn.functional as F
 
     from svflash.render.observe import project_points, sample_in_frame
 
+    grow = int(math.floor(margin + 0.5))
+    level = 0.5 - (margin - grow)                                                   # in (0, 1]
     outside = torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
     for k in range(len(masks)):
         pixel, depth = project_points(points, intrinsics[k].to(points), world_to_camera[k].to(points))
         mask = masks[k].to(points.dtype)[None, None]
-        if margin > 0:
-            mask = F.max_pool2d(mask, 2 * margin + 1, stride=1, padding=margin)
+        if grow > 0:
+            mask = F.max_pool2d(mask, 2 * grow + 1, stride=1, padding=grow)
         value = sample_in_frame(mask[0], pixel)[:, 0]                               # NaN outside the frame
-        outside |= (depth > 0) & (value < 0.5)
+        outside |= (depth > 0) & (value < level)
     return outside

@@ -82,14 +82,18 @@ def pick_evenly(indices: Sequence[int], count: int) -> List[int]:
     return [indices[p] for p in dict.fromkeys(positions.tolist())]
 
 
+FINAL_ERROR_KEYS = ("train_rmse", "test_rmse", "train_psnr_db", "test_psnr_db")
+
+
 def final_record(metrics: dict) -> dict:
-    """The iteration record of the kept state (``best_iteration``), else the last one ({} if none)."""
+    """The iteration record of the kept state (``best_iteration``), else the last one ({} if none),
+    with the errors of the result as written where the geometry stage's ``finish`` moved it
+    (``metrics["final"]``)."""
     iterations = metrics.get("iterations", [])
     best = metrics.get("best_iteration")
-    for record in iterations:
-        if record.get("iteration") == best:
-            return record
-    return iterations[-1] if iterations else {}
+    record = next((r for r in iterations if r.get("iteration") == best), iterations[-1] if iterations else {})
+    final = metrics.get("final") or {}
+    return {**record, **{key: final[key] for key in FINAL_ERROR_KEYS if key in final}}
 
 
 def _view_panels(state, capture, indices: List[int]):

@@ -13,7 +13,7 @@ import pytest
 from report_helpers import PageParser, decode_png
 
 from svflash.cli import main
-from svflash.report.run_report import SECTION_IDS
+from svflash.report.run_report import SECTION_IDS, final_record
 
 CHROMIUM = Path("/usr/bin/chromium")
 
@@ -68,13 +68,15 @@ def test_views_use_the_runs_split_and_reproduce_its_rmse(report, finished_run):
     pipeline's train/test RMSE in metrics.json, and the split must be the run's."""
     _, page = report
     metrics = json.loads((finished_run / "metrics.json").read_text())
+    assert metrics["final"]["cover_moved"] > 0          # the written mesh is not the last iteration's
     rows = page.tables["view-errors"][1:]
     for split in ("train", "test"):
         chosen = [r for r in rows if r[1] == split]
         assert sorted(r[0] for r in chosen) == sorted(metrics["photos"][split])
         squared = sum(float(r[2]) ** 2 * int(r[3]) for r in chosen)
         pooled = math.sqrt(squared / sum(int(r[3]) for r in chosen))
-        assert pooled == pytest.approx(metrics["iterations"][-1][f"{split}_rmse"], rel=2e-4)
+        # the result as written: after the geometry stage's finish (metrics["final"]), as the report's summary says
+        assert pooled == pytest.approx(final_record(metrics)[f"{split}_rmse"], rel=2e-4)
 
 
 def test_timings_table_matches_metrics(report, finished_run):
