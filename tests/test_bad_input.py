@@ -745,6 +745,11 @@ def _(p):
         ["geometry.photometric_hull_margin=-0.5"]
 
 
+@case("new keys: pipeline.check_init_silhouettes not a boolean")
+def _(p):
+    return run_args(p.clean, p.out, "pipeline.check_init_silhouettes=sometimes"), ["check_init_silhouettes"]
+
+
 @case("works: no such capture")
 def _(p):
     return run_args(p.tmp / "nowhere", p.out), ["capture=", "no such directory"]

@@ -40,9 +40,11 @@ def _print_report(report: dict) -> None:
         lines.append("  saturated (in mask), worst: " + ", ".join(f"{n} {v:.2%}" for n, v in worst))
     clipped = report.get("clipped_exr", {})
     if clipped:
+        from svflash.errors import some_of
+        from svflash.io.radiometry import clip_level_text
+
         lines.append(f"  clipped flat (EXR, counted as saturated): {len(clipped)} files, " +
-                     ", ".join(f"{n} at {float(f'{v:.4g}')}" for n, v in list(clipped.items())[:3]) +
-                     (" ..." if len(clipped) > 3 else ""))
+                     some_of((f"{n} at {clip_level_text(v)}" for n, v in clipped.items()), shown=3))
     for pair in report.get("flash_snr", []):
         lines.append(f"  flash SNR {pair.get('photo', '?')} / {pair['no_flash']}: " +
                      (f"{pair['snr_db']:.1f} dB" if "snr_db" in pair else pair["error"]))

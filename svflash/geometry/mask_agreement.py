@@ -128,14 +128,15 @@ class MaskAgreement:
 def mask_agreement(vertices: Tensor, faces: Tensor, capture, views: Optional[int] = VIEWS,
                    platform: str = "auto") -> Optional[MaskAgreement]:
     """``MaskAgreement`` of the mesh ``vertices`` ``(P, 3)``, ``faces`` ``(F, 3)`` and the
-    ``capture``'s masks, on up to ``views`` of its photos whose mask is neither empty nor
-    (almost) full, spread evenly over them in name order (the order they were taken, usually);
-    None when those are not more than half of the photos (the masks say little: the rule of
-    ``svflash.geometry.silhouette.informative_masks``, here from pixel counts, without a float
-    copy of all the masks)."""
+    ``capture``'s masks, on up to ``views`` of its photos whose mask separates object and
+    background (``svflash.geometry.silhouette.separating_masks``), spread evenly over them in
+    name order (the order they were taken, usually); None when the masks say little
+    (``informative_masks``: those are not more than half of the photos)."""
+    from svflash.geometry.silhouette import separating_masks
+
     masks = capture.masks
-    coverage = masks.flatten(1).sum(1).cpu().numpy() / max(masks[0].numel(), 1)
-    usable = [k for k in np.argsort(capture.names, kind="stable") if 0.0 < coverage[k] < 0.99]
+    separating = separating_masks(masks).cpu().numpy()
+    usable = [k for k in np.argsort(capture.names, kind="stable") if separating[k]]
     if not 2 * len(usable) > len(masks):
         return None
     photos = [usable[i] for i in evenly_spaced(len(usable), views)]

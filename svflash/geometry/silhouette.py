@@ -21,15 +21,21 @@ import numpy as np
 import torch
 from torch import Tensor
 
-__all__ = ["informative_masks", "silhouette_offset", "fit_silhouettes", "silhouette_step", "uncovered_mask_pixels",
-           "restore_lost_coverage", "points_outside_masks", "contour_faces_beside", "cover_mask_edges",
-           "pixel_footprint", "cover_step", "covered_state"]
+__all__ = ["separating_masks", "informative_masks", "silhouette_offset", "fit_silhouettes", "silhouette_step",
+           "uncovered_mask_pixels", "restore_lost_coverage", "points_outside_masks", "contour_faces_beside",
+           "cover_mask_edges", "pixel_footprint", "cover_step", "covered_state"]
+
+
+def separating_masks(masks: Tensor) -> Tensor:
+    """``(K,)`` bool: the photos whose mask ``(K, H, W)`` separates object from background
+    (neither empty nor 99 % object), from pixel counts (no float copy of the masks)."""
+    covered = masks.flatten(1).sum(1, dtype=torch.float64) / max(masks[0].numel(), 1)
+    return (covered > 0.0) & (covered < 0.99)
 
 
 def informative_masks(masks: Tensor) -> bool:
     """Whether ``masks`` ``(K, H, W)`` separate object from background in most photos."""
-    covered = masks.flatten(1).float().mean(1)
-    return bool(((covered > 0.0) & (covered < 0.99)).float().mean() > 0.5)
+    return bool(2 * int(separating_masks(masks).sum()) > len(masks))
 
 
 def _boundary_pixels(covered: np.ndarray) -> int:

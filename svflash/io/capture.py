@@ -37,7 +37,14 @@ from svflash.io.exif import (
     relative_exposures,
 )
 from svflash.io.images import IMAGE_SUFFIXES, ImageError, read_mask, read_photo
-from svflash.io.radiometry import apply_response, clip_level, group_brackets, merge_exposures, recover_response
+from svflash.io.radiometry import (
+    apply_response,
+    clip_level,
+    clip_level_text,
+    group_brackets,
+    merge_exposures,
+    recover_response,
+)
 from svflash.io.raw import RAW_COLOURS, RAW_SUFFIXES, is_raw
 from svflash.types import Cameras, Capture, Flash
 
@@ -710,7 +717,7 @@ def photo_problem(radiance: np.ndarray, confidence: np.ndarray, mask: np.ndarray
         return ("every pixel inside its mask is 0 (an all-black photo: the flash did not fire, the lens was covered "
                 "or the exposure is wrong); remove the photo or shoot it again")
     if not (confidence[mask] > 0).any() and exr_clip is not None:
-        return (f"every pixel inside its mask is clipped (the EXR is flat at {_level_text(exr_clip)}: made from a "
+        return (f"every pixel inside its mask is clipped (the EXR is flat at {clip_level_text(exr_clip)}: made from a "
                 "clipped source or by a clamping renderer); export linear EXR without clamping, shoot it darker, "
                 "or remove it")
     if not (confidence[mask] > 0).any():
@@ -719,18 +726,13 @@ def photo_problem(radiance: np.ndarray, confidence: np.ndarray, mask: np.ndarray
     return None
 
 
-def _level_text(level: float) -> str:
-    """A clip level for a message: 4 significant digits, ``1.0`` rather than ``1``."""
-    return str(float(f"{level:.4g}"))
-
-
 def clip_notes(clipped: Dict[str, float], exr_files: List[str]) -> List[str]:
     """One warning for the EXR files clipped flat (``clipped``: file name -> clip level) among
     ``exr_files`` (every EXR file of the capture), or none."""
     if not clipped:
         return []
-    levels = sorted(set(clipped.values()))
-    at = _level_text(levels[0]) if len(levels) == 1 else f"{_level_text(levels[0])} to {_level_text(levels[-1])}"
+    levels = [clip_level_text(level) for level in sorted(set(clipped.values()))]
+    at = levels[0] if len(levels) == 1 else f"{levels[0]} to {levels[-1]}"
     return [f"{len(clipped)} of {len(exr_files)} EXR photos are clipped flat at {at} (e.g. {sorted(clipped)[0]}): "
             "those pixels are left out; export linear EXR without clamping to keep the highlights"]
 

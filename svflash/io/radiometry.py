@@ -10,7 +10,7 @@ from typing import List, Optional, Sequence
 import numpy as np
 
 __all__ = ["merge_exposures", "group_brackets", "name_sequence", "recover_response", "apply_response",
-           "srgb_response", "clip_level", "CLIP_PLATEAU_PIXELS", "CLIP_BAND"]
+           "srgb_response", "clip_level", "clip_level_text", "CLIP_PLATEAU_PIXELS", "CLIP_BAND"]
 
 CLIP_PLATEAU_PIXELS = 16  # pixels at exactly a float image's maximum that make it a clip level (clip_level)
 CLIP_BAND = 2.0 ** -9     # clip_level's band below the maximum (relative): 2 to 4 steps of a half float
@@ -125,6 +125,11 @@ def clip_level(image: np.ndarray, min_pixels: int = CLIP_PLATEAU_PIXELS) -> Opti
     plateau = int(np.count_nonzero(brightest == peak))
     below = int(np.count_nonzero((brightest < peak) & (brightest >= peak * (1.0 - CLIP_BAND))))
     return float(peak) if plateau >= min_pixels and plateau > below else None
+
+
+def clip_level_text(level: float) -> str:
+    """A clip level for a message: 4 significant digits, ``1.0`` rather than ``1``."""
+    return str(float(f"{level:.4g}"))
 
 
 def merge_exposures(images: np.ndarray, exposures: np.ndarray, saturation: float = 0.99,
